@@ -1,0 +1,213 @@
+"""Pose compounding and polar-line transforms, each returning its Jacobians. Pure functions.
+
+Conventions: a pose is (x, y, θ); ``a ⊕ b`` places pose b, given in frame a, in a's parent frame.
+A line (ρ, φ) is the set of points p with p·(cos φ, sin φ) = ρ, with ρ ≥ 0 and φ ∈ (−π, π].
+When a transform makes ρ negative (the frame origin crossed the line) the line is re-expressed as
+(−ρ, φ + π); the Jacobian's ρ row changes sign with it, so value and Jacobian stay consistent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def wrap_angle(angle: ArrayLike) -> FloatArray:
+    """Wrap angles into (−π, π]."""
+    a = np.asarray(angle, dtype=float)
+    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return wrapped
+
+
+def rotation(theta: float) -> FloatArray:
+    """The 2×2 rotation matrix of angle θ."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Poses
+# ---------------------------------------------------------------------------------------------
+
+
+def compound(a: ArrayLike, b: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """a ⊕ b with J1⊕ = ∂(a⊕b)/∂a and J2⊕ = ∂(a⊕b)/∂b (both 3×3)."""
+    xa, ya, ta = np.asarray(a, dtype=float)
+    xb, yb, tb = np.asarray(b, dtype=float)
+    c, s = np.cos(ta), np.sin(ta)
+    result = np.array([xa + c * xb - s * yb, ya + s * xb + c * yb, float(wrap_angle(ta + tb))])
+    j1 = np.array([[1.0, 0.0, -s * xb - c * yb], [0.0, 1.0, c * xb - s * yb], [0.0, 0.0, 1.0]])
+    j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return result, j1, j2
+
+
+def compose(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """a ⊕ b, value only."""
+    return compound(a, b)[0]
+
+
+def inverse(a: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """⊖a with J⊖ = ∂(⊖a)/∂a (3×3)."""
+    x, y, t = np.asarray(a, dtype=float)
+    c, s = np.cos(t), np.sin(t)
+    result = np.array([-c * x - s * y, s * x - c * y, float(wrap_angle(-t))])
+    jac = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])
+    return result, jac
+
+
+def between(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """⊖a ⊕ b: pose b expressed in frame a (e.g. the odometry increment from a to b)."""
+    return compose(inverse(a)[0], b)
+
+
+def compose_many(poses: ArrayLike, b: ArrayLike) -> FloatArray:
+    """Each pose of an (n, 3) array ⊕ b."""
+    p = np.atleast_2d(np.asarray(poses, dtype=float))
+    xb, yb, tb = np.asarray(b, dtype=float)
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    out = np.empty_like(p)
+    out[:, 0] = p[:, 0] + c * xb - s * yb
+    out[:, 1] = p[:, 1] + s * xb + c * yb
+    out[:, 2] = wrap_angle(p[:, 2] + tb)
+    return out
+
+
+def transform_points(pose: ArrayLike, points: ArrayLike) -> FloatArray:
+    """Points (n, 2) given in frame ``pose`` expressed in the parent frame."""
+    x, y, t = np.asarray(pose, dtype=float)
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return pts @ rotation(t).T + np.array([x, y])
+
+
+# ---------------------------------------------------------------------------------------------
+# Polar lines
+# ---------------------------------------------------------------------------------------------
+
+
+def normalize_line(line: ArrayLike) -> FloatArray:
+    """Bring a line (ρ, φ) to ρ ≥ 0, φ ∈ (−π, π]."""
+    rho, phi = np.asarray(line, dtype=float)
+    if rho < 0.0:
+        rho, phi = -rho, phi + np.pi
+    return np.array([rho, float(wrap_angle(phi))])
+
+
+def transform_line(
+    pose_ab: ArrayLike, line_b: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The lab's tfPolarLine: a line seen in frame B expressed in frame A, given ᴬx_B.
+
+    Returns (line_a, F1, F2) with F1 = ∂line_a/∂ᴬx_B (2×3) and F2 = ∂line_a/∂line_b (2×2).
+    φ_a = φ_b + θ and ρ_a = ρ_b + x cos φ_a + y sin φ_a; if ρ_a < 0 the line is flipped.
+    """
+    x, y, t = np.asarray(pose_ab, dtype=float)
+    rho_b, phi_b = np.asarray(line_b, dtype=float)
+    phi = phi_b + t
+    c, s = np.cos(phi), np.sin(phi)
+    lever = -x * s + y * c  # ∂ρ_a/∂φ_a
+    rho = rho_b + x * c + y * s
+    f1 = np.array([[c, s, lever], [0.0, 0.0, 1.0]])
+    f2 = np.array([[1.0, lever], [0.0, 1.0]])
+    if rho < 0.0:
+        rho, phi = -rho, phi + np.pi
+        f1[0] *= -1.0
+        f2[0] *= -1.0
+    return np.array([rho, float(wrap_angle(phi))]), f1, f2
+
+
+def observe_line(
+    pose: ArrayLike, line_world: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The measurement function h: a world line seen from the robot at ``pose``.
+
+    Returns (z, H_r, H_f) with H_r = ∂z/∂pose (2×3) and H_f = ∂z/∂line_world (2×2).
+    This is tfPolarLine(⊖pose, line) written out: φ_z = φ − θ, ρ_z = ρ − x cos φ − y sin φ.
+    """
+    x, y, t = np.asarray(pose, dtype=float)
+    rho_w, phi_w = np.asarray(line_world, dtype=float)
+    c, s = np.cos(phi_w), np.sin(phi_w)
+    rho = rho_w - x * c - y * s
+    h_r = np.array([[-c, -s, 0.0], [0.0, 0.0, -1.0]])
+    h_f = np.array([[1.0, x * s - y * c], [0.0, 1.0]])
+    phi = phi_w - t
+    if rho < 0.0:
+        rho, phi = -rho, phi + np.pi
+        h_r[0] *= -1.0
+        h_f[0] *= -1.0
+    return np.array([rho, float(wrap_angle(phi))]), h_r, h_f
+
+
+def observe_lines(pose: ArrayLike, lines_world: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Vectorized h for many world lines (n, 2), *without* the ρ ≥ 0 flip.
+
+    Returns signed predictions (n, 2) and the shared ∂/∂φ_w lever (n,) so callers can align
+    each observation to the prediction's sign (see :func:`align_line_observations`).
+    """
+    x, y, t = np.asarray(pose, dtype=float)
+    lines = np.asarray(lines_world, dtype=float).reshape(-1, 2)
+    c, s = np.cos(lines[:, 1]), np.sin(lines[:, 1])
+    pred = np.empty_like(lines)
+    pred[:, 0] = lines[:, 0] - x * c - y * s
+    pred[:, 1] = wrap_angle(lines[:, 1] - t)
+    return pred, x * s - y * c
+
+
+def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float]:
+    """Innovation z − h for lines, robust to the representation flip near ρ = 0.
+
+    (ρ, φ) and (−ρ, φ + π) are the same line. The observation is expressed in the convention of
+    the prediction (its normal within ±90°), so the innovation is small whenever the lines are
+    close. Returns the innovation and the sign s (±1) applied to the observed ρ; the observation
+    covariance must be transformed with D = diag(s, 1) accordingly (DRDᵀ).
+    """
+    rho_z, phi_z = np.asarray(z, dtype=float)
+    rho_h, phi_h = np.asarray(predicted, dtype=float)
+    dphi = float(wrap_angle(phi_z - phi_h))
+    if abs(dphi) > np.pi / 2:
+        return np.array([-rho_z - rho_h, float(wrap_angle(dphi - np.pi))]), -1.0
+    return np.array([rho_z - rho_h, dphi]), 1.0
+
+
+def line_from_points(p1: ArrayLike, p2: ArrayLike) -> FloatArray:
+    """The line (ρ, φ) through two distinct points."""
+    a = np.asarray(p1, dtype=float)
+    b = np.asarray(p2, dtype=float)
+    d = b - a
+    length = float(np.hypot(d[0], d[1]))
+    if length == 0.0:
+        raise ValueError("a segment needs two distinct endpoints")
+    normal = np.array([-d[1], d[0]]) / length
+    return normalize_line([float(normal @ a), float(np.arctan2(normal[1], normal[0]))])
+
+
+def point_line_distance(points: ArrayLike, line: ArrayLike) -> FloatArray:
+    """Signed distance of points (n, 2) to a line: positive on the side away from the origin."""
+    rho, phi = np.asarray(line, dtype=float)
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return pts @ np.array([np.cos(phi), np.sin(phi)]) - rho
+
+
+def project_onto_line(points: ArrayLike, line: ArrayLike) -> FloatArray:
+    """Orthogonal projection of points (n, 2) onto a line."""
+    rho, phi = np.asarray(line, dtype=float)
+    n = np.array([np.cos(phi), np.sin(phi)])
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return pts - np.outer(pts @ n - rho, n)
+
+
+def line_distance(segment: ArrayLike, line: ArrayLike) -> float:
+    """The lab's lineDist: how far an observed segment lies from a map line.
+
+    The mean absolute distance of the segment's two endpoints to the line; zero when the
+    segment lies on the line. Used to reject far-away lines and to test drawing.
+    """
+    d = point_line_distance(np.asarray(segment, dtype=float).reshape(2, 2), line)
+    return float(np.mean(np.abs(d)))
+
+
+def line_direction(line: ArrayLike) -> FloatArray:
+    """Unit direction vector along the line (the normal rotated by +90°)."""
+    phi = float(np.asarray(line, dtype=float)[1])
+    return np.array([-np.sin(phi), np.cos(phi)])
