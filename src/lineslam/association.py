@@ -1,0 +1,141 @@
+"""Data association: Mahalanobis distances, the χ² gate, nearest neighbour.
+
+Individual compatibility of observation i with feature j:
+    v_ij = z_i ⊖ h(x̂_r, f̂_j)      (angles wrapped, lines aligned to the prediction's sign)
+    S_ij = H_j P H_jᵀ + R_i        (H_j touches only the robot and feature j)
+    D²_ij = v_ijᵀ S_ij⁻¹ v_ij      compatible when D²_ij < χ²_2(confidence)
+Everything is vectorized over the m observations and n features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
+
+from lineslam.features.base import FeatureKind, FloatArray, model_for
+from lineslam.state import JointState
+
+IntArray = np.ndarray
+
+
+@lru_cache(maxsize=64)
+def chi2_threshold(confidence: float, dof: int = 2) -> float:
+    """The gate: the χ² quantile with ``dof`` degrees of freedom (the lab's chi_thres)."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    return float(chi2.ppf(confidence, dof))
+
+
+@dataclass(frozen=True)
+class Compatibility:
+    """Innovations, their covariances and Mahalanobis distances for all (obs, feature) pairs."""
+
+    feature_indices: IntArray  # (n,) state indices of the candidate features
+    innovations: FloatArray  # (m, n, 2)
+    covariances: FloatArray  # (m, n, 2, 2)  S_ij
+    observation_covariances: FloatArray  # (m, n, 2, 2)  R_i aligned to prediction j
+    d2: FloatArray  # (m, n)
+    h_r: FloatArray  # (n, 2, 3)
+    h_f: FloatArray  # (n, 2, 2)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.d2.shape[0]), int(self.d2.shape[1]))
+
+
+def predicted_covariances(
+    state: JointState, feature_indices: IntArray, h_r: FloatArray, h_f: FloatArray
+) -> FloatArray:
+    """H_j P H_jᵀ for each feature j (n, 2, 2), from the robot, cross and feature blocks."""
+    p_rr = state.P[:3, :3]
+    p_rf = state.robot_feature_covariances(feature_indices)  # (n, 3, 2)
+    p_ff = state.feature_covariances(feature_indices)  # (n, 2, 2)
+    a = np.einsum("nij,jk,nlk->nil", h_r, p_rr, h_r)
+    b = np.einsum("nij,njk,nlk->nil", h_r, p_rf, h_f)
+    c = np.einsum("nij,njk,nlk->nil", h_f, p_ff, h_f)
+    return a + b + np.swapaxes(b, 1, 2) + c
+
+
+def mahalanobis2(v: FloatArray, s: FloatArray) -> FloatArray:
+    """vᵀ S⁻¹ v for stacks of 2-vectors and 2×2 matrices (closed-form inverse)."""
+    a, b, d = s[..., 0, 0], s[..., 0, 1], s[..., 1, 1]
+    det = a * d - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = (v[..., 0] ** 2 * d - 2.0 * v[..., 0] * v[..., 1] * b + v[..., 1] ** 2 * a) / det
+    return np.where(det > 0.0, q, np.inf)
+
+
+def compatibility(
+    state: JointState,
+    kind: FeatureKind,
+    z: FloatArray,
+    r: FloatArray,
+    feature_indices: IntArray | None = None,
+) -> Compatibility:
+    """Individual compatibility of observations z (m, 2) of one kind with that kind's features."""
+    if feature_indices is None:
+        feature_indices = state.indices_of_kind(kind)
+    idx = np.asarray(feature_indices, dtype=int)
+    model = model_for(kind)
+    m = np.asarray(z).reshape(-1, 2).shape[0]
+    if idx.size == 0 or m == 0:
+        n = int(idx.size)
+        return Compatibility(
+            idx,
+            np.zeros((m, n, 2)),
+            np.zeros((m, n, 2, 2)),
+            np.zeros((m, n, 2, 2)),
+            np.full((m, n), np.inf),
+            np.zeros((n, 2, 3)),
+            np.zeros((n, 2, 2)),
+        )
+    predicted, h_r, h_f = model.predict(state.pose, state.feature_values(idx))
+    v, r_aligned = model.innovations(z, np.asarray(r, dtype=float), predicted)
+    s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
+    return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+
+
+@dataclass
+class Association:
+    """Result of association for one scan."""
+
+    pairs: list[tuple[int, int]] = field(default_factory=list)  # (observation, column)
+    new: list[int] = field(default_factory=list)  # compatible with no feature: new features
+    ambiguous: list[int] = field(default_factory=list)  # compatible, but lost their feature
+
+
+def nearest_neighbour(compat: Compatibility, threshold: float) -> Association:
+    """Gated nearest neighbour with one feature per observation and one observation per feature.
+
+    Pairs are taken in increasing D², so when two observations want the same feature the closer
+    one gets it; the other is reported ambiguous (not a new feature: that would duplicate it).
+    """
+    m, n = compat.shape
+    result = Association()
+    if m == 0:
+        return result
+    if n == 0:
+        result.new = list(range(m))
+        return result
+    d2 = compat.d2
+    gated = d2 < threshold
+    obs_idx, feat_idx = np.nonzero(gated)
+    order = np.argsort(d2[obs_idx, feat_idx], kind="stable")
+    taken_obs: set[int] = set()
+    taken_feat: set[int] = set()
+    for k in order:
+        i, j = int(obs_idx[k]), int(feat_idx[k])
+        if i in taken_obs or j in taken_feat:
+            continue
+        taken_obs.add(i)
+        taken_feat.add(j)
+        result.pairs.append((i, j))
+    result.pairs.sort()
+    for i in range(m):
+        if i in taken_obs:
+            continue
+        (result.ambiguous if gated[i].any() else result.new).append(i)
+    return result

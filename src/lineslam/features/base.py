@@ -1,0 +1,60 @@
+"""The contract every landmark model fulfils, so state, association and update stay generic."""
+
+from __future__ import annotations
+
+from enum import IntEnum
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+FEATURE_DIM = 2
+
+
+class FeatureKind(IntEnum):
+    LINE = 0
+    POINT = 1
+
+
+class FeatureModel(Protocol):
+    """Measurement model of one landmark kind, vectorized over features and observations."""
+
+    kind: FeatureKind
+
+    def predict(
+        self, pose: FloatArray, features: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """h for n features (n, 2): predictions (n, 2), H_r (n, 2, 3), H_f (n, 2, 2).
+
+        Predictions may be in an unnormalized form (e.g. a signed ρ): ``innovations`` aligns
+        each observation to it.
+        """
+        ...
+
+    def innovations(
+        self, z: FloatArray, r: FloatArray, predicted: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Innovations of m observations against n predictions: v (m, n, 2) and the observation
+        covariances expressed in the prediction's convention, R' (m, n, 2, 2)."""
+        ...
+
+    def initialize(self, pose: FloatArray, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The inverse g: a feature from one observation. Returns f (2,), G_r (2, 3), G_z (2, 2)."""
+        ...
+
+    def normalize(self, feature: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The canonical form of a feature and the Jacobian D of that re-parametrization."""
+        ...
+
+
+def model_for(kind: FeatureKind) -> FeatureModel:
+    """The model of a feature kind (imported lazily: points are optional for line maps)."""
+    if kind == FeatureKind.LINE:
+        from lineslam.features.lines import LINE_MODEL
+
+        return LINE_MODEL
+    from lineslam.features.points import POINT_MODEL
+
+    return POINT_MODEL
