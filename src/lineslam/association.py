@@ -11,12 +11,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray, model_for
 from lineslam.state import JointState
+
+if TYPE_CHECKING:
+    from lineslam.config import AssociationConfig
 
 IntArray = np.ndarray
 
@@ -53,10 +57,9 @@ def predicted_covariances(
     p_rr = state.P[:3, :3]
     p_rf = state.robot_feature_covariances(feature_indices)  # (n, 3, 2)
     p_ff = state.feature_covariances(feature_indices)  # (n, 2, 2)
-    a = np.einsum("nij,jk,nlk->nil", h_r, p_rr, h_r)
-    b = np.einsum("nij,njk,nlk->nil", h_r, p_rf, h_f)
-    c = np.einsum("nij,njk,nlk->nil", h_f, p_ff, h_f)
-    return a + b + np.swapaxes(b, 1, 2) + c
+    h_r_t = np.swapaxes(h_r, 1, 2)
+    b = h_r @ p_rf @ np.swapaxes(h_f, 1, 2)
+    return (h_r @ p_rr) @ h_r_t + b + np.swapaxes(b, 1, 2) + h_f @ p_ff @ np.swapaxes(h_f, 1, 2)
 
 
 def mahalanobis2(v: FloatArray, s: FloatArray) -> FloatArray:
@@ -107,12 +110,17 @@ class Association:
     ambiguous: list[int] = field(default_factory=list)  # compatible, but lost their feature
 
 
-def nearest_neighbour(compat: Compatibility, threshold: float) -> Association:
+def nearest_neighbour(
+    compat: Compatibility, threshold: float, new_threshold: float | None = None
+) -> Association:
     """Gated nearest neighbour with one feature per observation and one observation per feature.
 
     Pairs are taken in increasing D², so when two observations want the same feature the closer
     one gets it; the other is reported ambiguous (not a new feature: that would duplicate it).
+    An unpaired observation is new only if its D² to every feature is ≥ ``new_threshold``
+    (default: ``threshold``); otherwise it is ambiguous.
     """
+    new_threshold = threshold if new_threshold is None else new_threshold
     m, n = compat.shape
     result = Association()
     if m == 0:
@@ -134,8 +142,25 @@ def nearest_neighbour(compat: Compatibility, threshold: float) -> Association:
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
+    near = d2 < new_threshold
     for i in range(m):
         if i in taken_obs:
             continue
-        (result.ambiguous if gated[i].any() else result.new).append(i)
+        (result.ambiguous if near[i].any() else result.new).append(i)
     return result
+
+
+def associate(compat: Compatibility, state: JointState, config: AssociationConfig) -> Association:
+    """The configured association method on one scan's individual compatibilities."""
+    threshold = chi2_threshold(config.confidence, 2)
+    new_threshold = chi2_threshold(config.new_feature_confidence, 2)
+    if config.method == "jcbb":
+        return joint_compatibility_branch_and_bound(compat, state, config.confidence)
+    return nearest_neighbour(compat, threshold, new_threshold)
+
+
+def joint_compatibility_branch_and_bound(
+    compat: Compatibility, state: JointState, confidence: float
+) -> Association:
+    """JCBB (Neira & Tardós 2001)."""
+    raise NotImplementedError("JCBB is not implemented yet")

@@ -61,7 +61,8 @@ class ScanRecord:
 
     @property
     def bearings(self) -> FloatArray:
-        return self.angle_min + self.angle_increment * np.arange(self.ranges.shape[0])
+        n = self.ranges.shape[0]
+        return np.asarray(self.angle_min + self.angle_increment * np.arange(n), dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +107,9 @@ class TruthRecord:
     pose: FloatArray  # (3,)
 
 
-Record = OdometryRecord | MotionRecord | ScanRecord | LineObservations | PointObservations | TruthRecord
+Record = (
+    OdometryRecord | MotionRecord | ScanRecord | LineObservations | PointObservations | TruthRecord
+)
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,12 +17,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.linalg import cho_factor, solve_triangular
 
 from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
 from lineslam.geometry import compound, wrap_angle
 
 POSE_DIM = 3
+
+Indices = Sequence[int] | NDArray[np.integer]
 
 
 @dataclass
@@ -65,8 +68,21 @@ class JointState:
         if covariance is not None:
             self._P[:POSE_DIM, :POSE_DIM] = covariance
         self.features: list[FeatureInfo] = []
+        self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
         self._index_of_id: dict[int, int] = {}
         self._next_id = 0
+
+    def copy(self) -> JointState:
+        """An independent copy (used by benchmarks, Monte Carlo and JCBB-style look-ahead)."""
+        import copy as _copy
+
+        out = _copy.copy(self)
+        out._x = self._x.copy()
+        out._P = self._P.copy()
+        out.features = [_copy.copy(f) for f in self.features]
+        out._kinds = self._kinds.copy()
+        out._index_of_id = dict(self._index_of_id)
+        return out
 
     # -- views ------------------------------------------------------------------------------
 
@@ -80,7 +96,7 @@ class JointState:
         return self._x[: self._dim]
 
     @property
-    def P(self) -> FloatArray:  # noqa: N802 - the conventional name
+    def P(self) -> FloatArray:
         """The covariance (a view: do not keep it across augment or remove)."""
         return self._P[: self._dim, : self._dim]
 
@@ -101,25 +117,25 @@ class JointState:
         """Row of the first component of feature ``index``."""
         return POSE_DIM + FEATURE_DIM * index
 
-    def feature_values(self, indices: Sequence[int] | None = None) -> FloatArray:
+    def feature_values(self, indices: Indices | None = None) -> FloatArray:
         """Values (k, 2) of the features at ``indices`` (all when None)."""
         f = self._x[POSE_DIM : self._dim].reshape(-1, FEATURE_DIM)
         return f.copy() if indices is None else f[np.asarray(indices, dtype=int)]
 
-    def feature_covariances(self, indices: Sequence[int] | None = None) -> FloatArray:
+    def feature_covariances(self, indices: Indices | None = None) -> FloatArray:
         """Marginal covariances (k, 2, 2) of features."""
         idx = np.arange(self.n_features) if indices is None else np.asarray(indices, dtype=int)
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return self._P[rows[:, :, None], rows[:, None, :]]
 
-    def robot_feature_covariances(self, indices: Sequence[int]) -> FloatArray:
+    def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
         idx = np.asarray(indices, dtype=int)
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
 
-    def indices_of_kind(self, kind: FeatureKind) -> FloatArray:
-        return np.array([i for i, f in enumerate(self.features) if f.kind == kind], dtype=int)
+    def indices_of_kind(self, kind: FeatureKind) -> NDArray[np.intp]:
+        return np.flatnonzero(self._kinds == int(kind))
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
@@ -197,6 +213,7 @@ class JointState:
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = 0.5 * (p_new + p_new.T)
         self._dim = n + FEATURE_DIM * k
+        self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
         ids = []
         for i in range(k):
             fid = self._next_id
@@ -220,7 +237,7 @@ class JointState:
 
     def update(
         self,
-        feature_indices: Sequence[int],
+        feature_indices: Indices,
         innovations: FloatArray,
         h_r: FloatArray,
         h_f: FloatArray,
@@ -239,57 +256,59 @@ class JointState:
             return UpdateReport(0.0, 0)
         n = self._dim
         p = self._P[:n, :n]
+        k = FEATURE_DIM * m
         cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
-        p_fcols = p[:, cols].reshape(n, m, FEATURE_DIM)
-        pht = np.einsum("nk,mjk->nmj", p[:, :POSE_DIM], h_r) + np.einsum(
-            "nmk,mjk->nmj", p_fcols, h_f
-        )
-        pht = pht.reshape(n, FEATURE_DIM * m)  # P Hᵀ
-        s = np.einsum("mjk,kc->mjc", h_r, pht[:POSE_DIM]) + np.einsum(
-            "mjk,mkc->mjc", h_f, pht[cols].reshape(m, FEATURE_DIM, FEATURE_DIM * m)
-        )
-        s = s.reshape(FEATURE_DIM * m, FEATURE_DIM * m)
+        # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
+        pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
+        p_f = np.ascontiguousarray(p[:, cols]).reshape(n, m, FEATURE_DIM).transpose(1, 0, 2)
+        pht += np.matmul(p_f, h_f.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(n, k)
+        # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
+        s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
+        s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
         for i in range(m):
             b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
             s[b, b] += r[i]
         s = 0.5 * (s + s.T)
         chol, _ = cho_factor(s, lower=True, check_finite=False)
-        lower = np.tril(chol)
-        w = solve_triangular(lower, pht.T, lower=True, check_finite=False).T  # (N, 2m)
-        white = solve_triangular(lower, np.ravel(innovations), lower=True, check_finite=False)
+        # L⁻¹ is only 2m × 2m: inverting it once is cheaper than a triangular solve per column.
+        l_inv = solve_triangular(np.tril(chol), np.eye(k), lower=True, check_finite=False)
+        w = pht @ l_inv.T  # (N, 2m) = P Hᵀ L⁻ᵀ
+        white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
         # w @ w.T is computed by BLAS syrk, so it is exactly symmetric and P stays so.
         p -= w @ w.T
         self._canonicalize()
-        return UpdateReport(float(white @ white), FEATURE_DIM * m)
+        return UpdateReport(float(white @ white), k)
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
         self._x[2] = wrap_angle(self._x[2])
-        for i, info in enumerate(self.features):
-            o = self.offset(i)
-            f = self._x[o : o + FEATURE_DIM]
-            canon, d = model_for(info.kind).normalize(f)
-            self._x[o : o + FEATURE_DIM] = canon
-            if d[0, 0] < 0.0 or d[1, 1] < 0.0:
+        if not self.features:
+            return
+        n = self._dim
+        values = self._x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
+        for kind in set(self._kinds.tolist()):
+            mask = self._kinds == kind
+            canon, negate = model_for(FeatureKind(kind)).canonical(values[mask])
+            values[mask] = canon
+            if negate.any():
                 # A sign flip of one component negates its row and column of P.
-                n = self._dim
-                for c in range(FEATURE_DIM):
-                    if d[c, c] < 0.0:
-                        self._P[o + c, :n] *= -1.0
-                        self._P[:n, o + c] *= -1.0
+                rows = (POSE_DIM + FEATURE_DIM * np.flatnonzero(mask)[:, None] + np.arange(2))[
+                    negate
+                ]
+                self._P[rows, :n] *= -1.0
+                self._P[:n, rows] *= -1.0
 
     # -- removal ----------------------------------------------------------------------------
 
-    def remove(self, feature_indices: Sequence[int]) -> None:
+    def remove(self, feature_indices: Indices) -> None:
         """Delete features: their entries of x and their rows and columns of P."""
         drop = set(int(i) for i in feature_indices)
         if not drop:
             return
         keep_features = [i for i in range(self.n_features) if i not in drop]
         rows = np.concatenate(
-            [np.arange(POSE_DIM)]
-            + [self.offset(i) + np.arange(FEATURE_DIM) for i in keep_features]
+            [np.arange(POSE_DIM)] + [self.offset(i) + np.arange(FEATURE_DIM) for i in keep_features]
         ).astype(int)
         x = self._x[rows].copy()
         p = self._P[np.ix_(rows, rows)]
@@ -297,4 +316,5 @@ class JointState:
         self._x[: self._dim] = x
         self._P[: self._dim, : self._dim] = p
         self.features = [self.features[i] for i in keep_features]
+        self._kinds = self._kinds[keep_features]
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}

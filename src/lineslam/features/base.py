@@ -40,12 +40,19 @@ class FeatureModel(Protocol):
         covariances expressed in the prediction's convention, R' (m, n, 2, 2)."""
         ...
 
-    def initialize(self, pose: FloatArray, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def initialize(
+        self, pose: FloatArray, z: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The inverse g: a feature from one observation. Returns f (2,), G_r (2, 3), G_z (2, 2)."""
         ...
 
     def normalize(self, feature: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The canonical form of a feature and the Jacobian D of that re-parametrization."""
+        ...
+
+    def canonical(self, features: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Vectorized ``normalize`` for (n, 2) features, whose D is a diagonal of ±1: the
+        canonical values and which components changed sign (n, 2)."""
         ...
 
 

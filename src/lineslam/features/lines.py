@@ -61,5 +61,15 @@ class LineModel:
             return normalize_line(feature), np.diag([-1.0, 1.0])
         return np.array([feature[0], float(wrap_angle(feature[1]))]), np.eye(2)
 
+    def canonical(self, features: FloatArray) -> tuple[FloatArray, np.ndarray]:
+        out = np.array(features, dtype=float).reshape(-1, 2)
+        flip = out[:, 0] < 0.0
+        out[flip, 0] *= -1.0
+        out[flip, 1] += np.pi
+        out[:, 1] = wrap_angle(out[:, 1])
+        negate = np.zeros(out.shape, dtype=bool)
+        negate[:, 0] = flip
+        return out, negate
+
 
 LINE_MODEL = LineModel()

@@ -1,0 +1,269 @@
+"""The `lineslam` command: a thin typer layer over the pipeline.
+
+Parse options → build a validated Config → open the source → pipeline.run → write the results
+folder → report. Known errors (LineslamError) become one line on stderr and exit code 2;
+anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from lineslam.errors import LineslamError
+
+app = typer.Typer(
+    name="lineslam",
+    help="Feature-based EKF-SLAM for 2D wheeled robots (line and point maps).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=True)
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def fail(message: str) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(EXIT_USER_ERROR)
+
+
+def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    node = tree
+    *parents, leaf = dotted.split(".")
+    for key in parents:
+        node = node.setdefault(key, {})
+    node[leaf] = value
+
+
+def _overrides(pairs: dict[str, Any]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for key, value in pairs.items():
+        if value is not None:
+            _set(tree, key, value)
+    return tree
+
+
+def _parse_set(items: list[str] | None) -> dict[str, Any]:
+    """``--set section.key=value`` pairs (values parsed as YAML scalars)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            fail(f"--set {item!r}: expected section.key=value")
+        try:
+            out[key.strip()] = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            out[key.strip()] = raw
+    return out
+
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
+StageOpt = Annotated[str | None, typer.Option(help="predict | augment | slam (the lab's stages).")]
+MinObsOpt = Annotated[
+    int | None,
+    typer.Option("--min-observations", help="Sightings before a feature enters the map."),
+]
+ConfidenceOpt = Annotated[
+    float | None, typer.Option(help="χ² gate confidence in (0, 1) (the lab's chi_thres).")
+]
+SeedOpt = Annotated[int | None, typer.Option(help="Seed of the simulated world's noise.")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Any config value, e.g. --set motion.sigma_xy_m=0.03."),
+]
+
+
+def build_config(
+    config_file: Path | None,
+    source_path: Path | None,
+    options: dict[str, Any],
+    sets: list[str] | None = None,
+) -> tuple[Any, str]:
+    """The effective Config for a source: defaults ← the source kind's recommendations ← file ←
+    command-line options. Returns (config, source kind)."""
+    from lineslam.config import load_config
+    from lineslam.sources import guess_kind
+    from lineslam.sources.recommended import recommended_config
+
+    overrides = _overrides(options)
+    overrides.update({k: v for k, v in _overrides(_parse_set(sets)).items()})
+    kind = overrides.get("source", {}).get("kind", "auto")
+    if kind == "auto":
+        kind = guess_kind(source_path)
+    config = load_config(config_file, overrides, base=recommended_config(kind, source_path))
+    return config, kind
+
+
+@app.command()
+def run(
+    source: Annotated[
+        Path | None,
+        typer.Argument(help="Log, bag or dataset folder. None: the built-in simulated world."),
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")] = Path("results/run"),
+    config_file: ConfigOpt = None,
+    stage: StageOpt = None,
+    min_observations: MinObsOpt = None,
+    confidence: ConfidenceOpt = None,
+    association: Annotated[str | None, typer.Option(help="nn | jcbb.")] = None,
+    motion: Annotated[str | None, typer.Option(help="odometry | icp.")] = None,
+    seed: SeedOpt = None,
+    laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
+    sigma_xy: Annotated[
+        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step [m].")
+    ] = None,
+    sigma_theta: Annotated[
+        float | None, typer.Option("--odom-sigma-theta", help="Odometry σ per step [deg].")
+    ] = None,
+    frontend: Annotated[
+        str | None, typer.Option(help="auto | lines (simulator's) | scan (extract from scans).")
+    ] = None,
+    scan_topic: Annotated[str | None, typer.Option(help="Bag scan topic.")] = None,
+    odom_topic: Annotated[str | None, typer.Option(help="Bag odometry topic.")] = None,
+    robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
+    max_scans: Annotated[int | None, typer.Option(help="Stop after this many scans.")] = None,
+    reference: Annotated[
+        Path | None, typer.Option(help="Reference poses (TUM) to compare with.")
+    ] = None,
+    relations: Annotated[
+        Path | None, typer.Option(help="Kümmerle relations file to evaluate against.")
+    ] = None,
+    sets: SetOpt = None,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
+    try:
+        config, kind = build_config(
+            config_file,
+            source,
+            {
+                "stage": stage,
+                "map.min_observations": min_observations,
+                "association.confidence": confidence,
+                "association.method": association,
+                "motion.model": motion,
+                "motion.sigma_xy_m": sigma_xy,
+                "motion.sigma_theta_deg": sigma_theta,
+                "sim.seed": seed,
+                "sim.laps": laps,
+                "frontend": frontend,
+                "source.scan_topic": scan_topic,
+                "source.odom_topic": odom_topic,
+                "source.robot": robot,
+                "source.max_scans": max_scans,
+            },
+            sets,
+        )
+        if not plots:
+            config = config.model_copy(
+                update={"output": config.output.model_copy(update={"plots": False})}
+            )
+        from lineslam.runner import run_and_write
+
+        summary = run_and_write(
+            source,
+            kind,
+            config,
+            out,
+            reference=reference,
+            relations=relations,
+            progress=not quiet,
+            console=console,
+        )
+    except LineslamError as err:
+        fail(str(err))
+        return
+    console.print(summary, highlight=False)
+    if summary.interrupted:
+        raise typer.Exit(EXIT_INTERRUPTED)
+
+
+@app.command("config")
+def show_config(
+    source: Annotated[Path | None, typer.Argument(help="Source whose defaults apply.")] = None,
+    config_file: ConfigOpt = None,
+    stage: StageOpt = None,
+    min_observations: MinObsOpt = None,
+    confidence: ConfidenceOpt = None,
+    seed: SeedOpt = None,
+    sets: SetOpt = None,
+) -> None:
+    """Print the effective config (YAML) for SOURCE and the given options."""
+    from lineslam.config import dump_config
+
+    try:
+        config, _ = build_config(
+            config_file,
+            source,
+            {
+                "stage": stage,
+                "map.min_observations": min_observations,
+                "association.confidence": confidence,
+                "sim.seed": seed,
+            },
+            sets,
+        )
+    except LineslamError as err:
+        fail(str(err))
+        return
+    sys.stdout.write(dump_config(config))
+
+
+@app.command()
+def bench(
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print JSON instead of tables.")
+    ] = False,
+    repeats: Annotated[int, typer.Option(help="Timed repetitions per size.")] = 30,
+    sizes: Annotated[
+        str, typer.Option(help="Comma-separated feature counts n.")
+    ] = "50,100,200,400,1000",
+) -> None:
+    """Per-step cost of predict / associate / augment / update vs a bare rank-10 update."""
+    import json
+
+    from lineslam.bench import filter_step_table, format_filter_table
+
+    try:
+        ns = [int(s) for s in sizes.split(",") if s.strip()]
+    except ValueError:
+        fail(f"--sizes {sizes!r}: expected comma-separated integers")
+        return
+    rows = filter_step_table(ns, repeats=repeats)
+    if json_output:
+        sys.stdout.write(json.dumps({"filter_step": rows}, indent=2) + "\n")
+    else:
+        Console().print(format_filter_table(rows))
+
+
+def limit_blas_threads() -> None:
+    """One BLAS thread unless the user chose otherwise.
+
+    EKF updates are rank-2m products of at most a few thousand rows: extra BLAS threads only
+    add synchronization, and on a busy 2-core machine their spinning made updates ~20× slower.
+    Must run before numpy is first imported.
+    """
+    import os
+
+    threads = os.environ.get("LINESLAM_BLAS_THREADS", "1")
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, threads)
+
+
+def main() -> None:
+    limit_blas_threads()
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,157 @@
+"""Validated configuration (pydantic), loadable from YAML; every default works out of the box.
+
+Angles are given in degrees here (the edge) and converted to radians where they are used.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from lineslam.errors import ConfigError
+from lineslam.frontend.line_extraction import LineExtractionParams
+from lineslam.sim.robot import SimConfig
+from lineslam.sources.base import SourceOptions
+
+Stage = Literal["predict", "augment", "slam"]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class MotionConfig(_Section):
+    """Odometry noise: σ per step, optionally growing with distance and rotation travelled.
+
+    σ_xy = sigma_xy_m + xy_per_m · d,   σ_θ = sigma_theta_deg + theta_per_rad_deg · |Δθ|
+                                          + theta_per_m_deg · d      (d: distance of the step)
+    """
+
+    sigma_xy_m: float = Field(0.025, ge=0.0)
+    sigma_theta_deg: float = Field(2.0, ge=0.0)
+    xy_per_m: float = Field(0.0, ge=0.0)
+    theta_per_rad_deg: float = Field(0.0, ge=0.0)
+    theta_per_m_deg: float = Field(0.0, ge=0.0)
+    model: Literal["odometry", "icp"] = "odometry"
+
+    def covariance(self, u: np.ndarray) -> np.ndarray:
+        """Q for one increment u = (dx, dy, dθ)."""
+        d = float(np.hypot(u[0], u[1]))
+        s_xy = self.sigma_xy_m + self.xy_per_m * d
+        s_th = np.deg2rad(
+            self.sigma_theta_deg
+            + self.theta_per_rad_deg * abs(float(u[2]))
+            + self.theta_per_m_deg * d
+        )
+        return np.diag([s_xy**2, s_xy**2, s_th**2])
+
+
+class AssociationConfig(_Section):
+    """Mahalanobis gating at the χ²(2) quantile of ``confidence`` (the lab's chi_thres).
+
+    An observation that passes no gate becomes a new feature only when it is also outside the
+    much wider ``new_feature_confidence`` gate of every feature: a correct pairing fails the
+    association gate with probability 1 − confidence, and each such miss would otherwise add a
+    duplicate of a wall already mapped. Observations in between are ignored for this scan.
+    """
+
+    method: Literal["nn", "jcbb"] = "nn"
+    confidence: float = Field(0.95, gt=0.0, lt=1.0)
+    new_feature_confidence: float = Field(0.9999, gt=0.0, lt=1.0)
+
+
+class MapConfig(_Section):
+    """Tentative features and deletion.
+
+    A new feature is tentative until it has been observed ``min_observations`` times; it is
+    then added to the joint state. Tentative features not seen for ``tentative_timeout_steps``
+    steps are dropped. ``max_misses`` (None: never) deletes features predicted in view but not
+    observed that many times in a row.
+    """
+
+    min_observations: int = Field(1, ge=1)
+    tentative_timeout_steps: int = Field(10, ge=1)
+    max_misses: int | None = Field(None, ge=1)
+    view_range_m: float = Field(8.0, gt=0.0)
+
+
+class OutputConfig(_Section):
+    plots: bool = True
+
+
+class Config(_Section):
+    """Everything a run needs. ``Config()`` runs SLAM on the built-in simulated world."""
+
+    stage: Stage = "slam"
+    motion: MotionConfig = MotionConfig()
+    association: AssociationConfig = AssociationConfig()
+    map: MapConfig = MapConfig()
+    extraction: LineExtractionParams = LineExtractionParams()
+    source: SourceOptions = SourceOptions()
+    sim: SimConfig = SimConfig()
+    output: OutputConfig = OutputConfig()
+    frontend: Literal["auto", "lines", "scan"] = "auto"
+
+    @model_validator(mode="after")
+    def _gates_are_nested(self) -> Config:
+        a = self.association
+        if a.new_feature_confidence < a.confidence:
+            raise ValueError("association.new_feature_confidence must be ≥ association.confidence")
+        return self
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _describe(err: ValidationError, origin: str) -> str:
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "config"
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{origin}: {where}: {first['msg']}{more}"
+
+
+def load_config(
+    path: Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    base: dict[str, Any] | None = None,
+) -> Config:
+    """Config from defaults ← ``base`` (e.g. a source's recommendations) ← YAML file ← overrides.
+
+    Raises ConfigError with one line naming the file and the offending key.
+    """
+    data: dict[str, Any] = dict(base or {})
+    origin = "config"
+    if path is not None:
+        origin = str(path)
+        try:
+            loaded = yaml.safe_load(Path(path).read_text()) or {}
+        except OSError as err:
+            raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from err
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: a config file must hold a mapping of sections")
+        data = _merge(data, loaded)
+    if overrides:
+        data = _merge(data, overrides)
+        origin = origin if path is not None else "option"
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_describe(err, origin)) from err
+
+
+def dump_config(config: Config) -> str:
+    """The effective config as YAML (what `lineslam config` prints and runs store)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

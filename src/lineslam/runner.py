@@ -1,0 +1,168 @@
+"""Run a source end to end and write its results folder: the job behind `lineslam run`.
+
+Kept apart from pipeline.py so the core stays free of files and terminals; the CLI, the
+`stages` command and the sweeps all call ``run_and_write``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from lineslam.config import Config
+from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
+from lineslam.output import write_results
+from lineslam.pipeline import Result, StepOutput, run
+from lineslam.sources import open_source
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from rich.console import Console
+
+
+@dataclass
+class RunSummary:
+    """What `lineslam run` reports: the key metrics and where the files went."""
+
+    out_dir: Path
+    metrics: dict[str, Any]
+    files: list[Path] = field(default_factory=list)
+    interrupted: bool = False
+
+    def __rich__(self) -> Any:
+        from rich.table import Table
+
+        table = Table(title=f"lineslam results → {self.out_dir}", show_header=False)
+        keys = [
+            "steps",
+            "features",
+            "truth_features",
+            "truth_landmarks",
+            "ate_rmse_m",
+            "odometry_ate_rmse_m",
+            "reference_ate_rmse_m",
+            "odometry_reference_ate_rmse_m",
+            "map_rmse_rho_m",
+            "map_rmse_phi_deg",
+            "map_rmse_m",
+            "anees",
+            "runtime_s",
+            "realtime_factor",
+        ]
+        for key in keys:
+            if key in self.metrics and self.metrics[key] is not None:
+                value = self.metrics[key]
+                table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+        for key in ("associations", "relations", "odometry_relations"):
+            if key in self.metrics:
+                table.add_row(
+                    key,
+                    ", ".join(
+                        f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                        for k, v in self.metrics[key].items()
+                    ),
+                )
+        if self.interrupted:
+            table.add_row("interrupted", "yes: results hold the steps done so far")
+        return table
+
+
+def reference_metrics(
+    result: Result, reference: Path | None, relations: Path | None
+) -> dict[str, Any]:
+    """Metrics against a reference trajectory (aligned ATE) and a relations file."""
+    from lineslam.sources.tum import read_relations, read_tum
+
+    out: dict[str, Any] = {}
+    if reference is not None:
+        ref_t, ref_p = read_tum(reference)
+        ref = interpolate_poses(ref_t, ref_p, result.stamps, max_gap_s=1.0)
+        out["reference_ate_rmse_m"] = ate_rmse_aligned(result.poses, ref)
+        out["odometry_reference_ate_rmse_m"] = ate_rmse_aligned(result.odometry_poses, ref)
+    if relations is not None:
+        rel = read_relations(relations)
+        import numpy as np
+
+        table = np.column_stack([rel.t1, rel.t2, rel.delta])
+        out["relations"] = relation_errors(result.stamps, result.poses, table)
+        out["odometry_relations"] = relation_errors(result.stamps, result.odometry_poses, table)
+    return out
+
+
+def run_source(
+    source_path: Path | None,
+    kind: str,
+    config: Config,
+    on_step: Callable[[StepOutput], None] | None = None,
+) -> Result:
+    """Open a source and run the filter over it (no files)."""
+    with open_source(source_path, config.source, config.sim) as source:
+        return run(
+            source,
+            config,
+            source_kind=kind,
+            on_step=on_step,
+            source_name=getattr(source, "name", kind),
+        )
+
+
+def run_and_write(
+    source_path: Path | None,
+    kind: str,
+    config: Config,
+    out_dir: Path,
+    *,
+    reference: Path | None = None,
+    relations: Path | None = None,
+    progress: bool = False,
+    console: Console | None = None,
+    on_step: Callable[[StepOutput], None] | None = None,
+) -> RunSummary:
+    """Run and write the results folder. Ctrl-C stops the run and still writes what it has."""
+    callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
+    bar = None
+    if progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(
+            TextColumn("[bold]lineslam[/] {task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed} steps, {task.fields[features]} features"),
+            TimeElapsedColumn(),
+            console=console,
+            transient=True,
+        )
+        total = _expected_steps(kind, config)
+        task = bar.add_task(kind, total=total, features=0)
+
+        def advance(step: StepOutput) -> None:
+            bar.update(task, advance=1, features=len(step.map))
+
+        callbacks.append(advance)
+
+    def on_each(step: StepOutput) -> None:
+        for cb in callbacks:
+            cb(step)
+
+    if bar is not None:
+        bar.start()
+    try:
+        result = run_source(source_path, kind, config, on_step=on_each)
+    finally:
+        if bar is not None:
+            bar.stop()
+    interrupted = result.interrupted
+    metrics = run_metrics(result)
+    metrics.update(reference_metrics(result, reference, relations))
+    files = write_results(result, out_dir, metrics, plots=config.output.plots)
+    return RunSummary(out_dir, metrics, files, interrupted)
+
+
+def _expected_steps(kind: str, config: Config) -> int | None:
+    if kind != "sim":
+        return config.source.max_scans
+    from lineslam.sim.robot import default_route, step_count
+
+    return step_count(config.sim, default_route()) + 1
