@@ -1,0 +1,198 @@
+"""The one reader interface every data source implements, its options, and shared helpers.
+
+A source is a context manager and an iterable of time-ordered :mod:`lineslam.records`. It reads
+the data front to back; there is no seeking, no ``len`` and no indexing, because none of the
+underlying formats (text logs, gzip streams, bags ordered by receive time) offer honest random
+access. Each call of ``iter(source)`` starts a fresh pass from the beginning of the data.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Generator, Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Annotated, Literal, Protocol, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from lineslam.errors import SourceError
+from lineslam.records import (
+    FloatArray,
+    LineObservations,
+    PointObservations,
+    Record,
+    ScanRecord,
+    TruthMap,
+)
+
+SourceKind = Literal["auto", "carmen", "rosbag", "mrclam", "victoria", "sim"]
+
+#: Record types that count as one "scan" for ``SourceOptions.max_scans``: one exteroceptive
+#: measurement instant, whether raw (a laser scan) or preprocessed (point or line observations).
+EXTEROCEPTIVE = (ScanRecord, PointObservations, LineObservations)
+
+
+class Source(Protocol):
+    """What the pipeline reads from: named, optionally file-backed, time-ordered records.
+
+    ``truth_map`` is the known map (simulator walls, MRCLAM landmark survey) or None.
+    ``__exit__`` closes every file the source opened; leaving the ``with`` block early (e.g.
+    after ``max_scans``) is fine.
+    """
+
+    name: str
+    path: Path | None
+    truth_map: TruthMap | None
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+    def __iter__(self) -> Iterator[Record]: ...
+
+
+class SourceOptions(BaseModel):
+    """How to open and window a source. Every field has a default that works for the shared data.
+
+    ``laser_frame`` None means "the frame_id in the scan headers". ``start``/``end`` are a window
+    in data time (the records' stamps, seconds; for Victoria Park, pose ids); ``max_scans``
+    stops after that many exteroceptive records (laser scans, or point-observation instants for
+    MRCLAM and Victoria Park). ``max_valid_range_m`` lowers every scan's ``range_max`` (CARMEN
+    FLASER logs have no range_max field; there the default threshold is 81.0 m, just below the
+    81.83 / 81.91 m no-return codes of the SICK LMS).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: SourceKind = "auto"
+    scan_topic: str = "/scan"
+    odom_topic: str = "/odom"
+    base_frame: str = "base_link"
+    laser_frame: str | None = None
+    truth_topic: str | None = None
+    robot: Annotated[int, Field(ge=1, le=5)] = 1
+    max_valid_range_m: Annotated[float, Field(gt=0.0)] | None = None
+    start: float | None = None
+    end: float | None = None
+    max_scans: Annotated[int, Field(ge=1)] | None = None
+    #: MRCLAM range noise (σ, m). Residuals of robots 1–3 against the Vicon truth have a
+    #: standard deviation of 0.12–0.19 m.
+    mrclam_range_sigma_m: Annotated[float, Field(gt=0.0)] = 0.15
+    #: MRCLAM bearing noise (σ, degrees, like every angle in the config). The residuals have a
+    #: standard deviation of 0.7–1.1° (robust estimate 0.35–0.65°).
+    mrclam_bearing_sigma_deg: Annotated[float, Field(gt=0.0)] = 1.0
+
+    @model_validator(mode="after")
+    def _window_is_ordered(self) -> SourceOptions:
+        if self.start is not None and self.end is not None and self.end < self.start:
+            raise ValueError(f"end ({self.end}) is before start ({self.start})")
+        return self
+
+
+def windowed(records: Iterator[Record], options: SourceOptions) -> Generator[Record, None, None]:
+    """Apply the time window and ``max_scans`` to a time-ordered record stream.
+
+    Stops reading as soon as a record passes ``end`` (the stream is time ordered, so nothing
+    later can fall inside the window) or the ``max_scans``-th exteroceptive record is out, and
+    then closes ``records`` if it is a generator.
+    """
+    start, end, limit = options.start, options.end, options.max_scans
+    count = 0
+    try:
+        for record in records:
+            if start is not None and record.stamp < start:
+                continue
+            if end is not None and record.stamp > end:
+                return
+            yield record
+            if limit is not None and isinstance(record, EXTEROCEPTIVE):
+                count += 1
+                if count >= limit:
+                    return
+    finally:
+        if isinstance(records, Generator):
+            records.close()  # stopping early closes the reader's files now, not at GC time
+
+
+class FileSource:
+    """Shared plumbing of the file-backed readers: the context manager and one pass at a time.
+
+    Subclasses implement :meth:`_records`, a generator that opens its files inside ``with``
+    blocks; closing the generator (``close()``, ``__exit__``, a new pass) therefore closes the
+    files. The subclass guarantees time order; this class applies the options' window.
+    """
+
+    name: str
+    path: Path | None
+    truth_map: TruthMap | None
+
+    def __init__(self, path: Path, options: SourceOptions, *, name: str | None = None) -> None:
+        self.path = Path(path)
+        self.options = options
+        self.name = name or self.path.name
+        self.truth_map = None
+        self._pass: Generator[Record, None, None] | None = None
+
+    def _records(self) -> Iterator[Record]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[Record]:
+        self.close()
+        self._pass = windowed(self._records(), self.options)
+        return self._pass
+
+    def close(self) -> None:
+        """Stop the current pass, if any, and close its files."""
+        current, self._pass = self._pass, None
+        if current is not None:
+            current.close()  # runs the pass's ``with`` exits, closing its files
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.path)!r})"
+
+
+def require_file(path: Path, what: str) -> None:
+    """Fail early, with one line, when ``path`` is not a readable regular file."""
+    if not path.exists():
+        raise SourceError(f"{path}: no such file ({what})")
+    if not path.is_file():
+        raise SourceError(f"{path}: is not a file ({what})")
+    if not os.access(path, os.R_OK):
+        raise SourceError(f"{path}: not readable (permission denied)")
+
+
+def parse_floats(tokens: list[str], where: str, what: str) -> FloatArray:
+    """Convert whitespace-split fields to floats, naming the first bad field in the error."""
+    try:
+        return np.array(tokens, dtype=np.float64)
+    except ValueError as err:
+        bad = next((i for i, t in enumerate(tokens) if not _is_float(t)), 0)
+        raise SourceError(
+            f"{where}: {what} field {bad + 1} {tokens[bad][:20]!r} is not a number"
+        ) from err
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
