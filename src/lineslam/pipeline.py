@@ -137,7 +137,7 @@ class Result:
         return float(self.stamps[-1] - self.stamps[0]) if self.steps > 1 else 0.0
 
 
-@dataclass
+@dataclass(eq=False)
 class _Tentative:
     """A candidate line seen too few times to enter the state (kept outside x and P)."""
 
