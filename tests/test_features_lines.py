@@ -29,7 +29,9 @@ def test_predict_matches_observe_line_and_its_jacobians() -> None:
                 return LINE_MODEL.predict(pose, f[None])[0][0]
 
             np.testing.assert_allclose(h_r[j], numerical_jacobian(signed, pose, [1]), atol=1e-6)
-            np.testing.assert_allclose(h_f[j], numerical_jacobian(signed_f, lines[j], [1]), atol=1e-6)
+            np.testing.assert_allclose(
+                h_f[j], numerical_jacobian(signed_f, lines[j], [1]), atol=1e-6
+            )
 
 
 def test_prediction_is_smooth_where_the_robot_crosses_the_line() -> None:

@@ -48,15 +48,21 @@ def test_compound_jacobians_match_central_differences() -> None:
     for _ in range(50):
         a, b = random_pose(RNG), random_pose(RNG)
         _, j1, j2 = g.compound(a, b)
-        np.testing.assert_allclose(j1, numerical_jacobian(lambda p: g.compose(p, b), a, [2]), atol=1e-7)
-        np.testing.assert_allclose(j2, numerical_jacobian(lambda p: g.compose(a, p), b, [2]), atol=1e-7)
+        np.testing.assert_allclose(
+            j1, numerical_jacobian(lambda p: g.compose(p, b), a, [2]), atol=1e-7
+        )
+        np.testing.assert_allclose(
+            j2, numerical_jacobian(lambda p: g.compose(a, p), b, [2]), atol=1e-7
+        )
 
 
 def test_inverse_jacobian_matches_central_differences() -> None:
     for _ in range(50):
         a = random_pose(RNG)
         _, jac = g.inverse(a)
-        np.testing.assert_allclose(jac, numerical_jacobian(lambda p: g.inverse(p)[0], a, [2]), atol=1e-7)
+        np.testing.assert_allclose(
+            jac, numerical_jacobian(lambda p: g.inverse(p)[0], a, [2]), atol=1e-7
+        )
 
 
 def test_transform_line_maps_points_on_the_line() -> None:
@@ -155,9 +161,7 @@ def test_segment_to_line() -> None:
 
 
 @settings(max_examples=50)
-@given(
-    st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10)
-)
+@given(st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10))
 def test_segment_line_contains_both_endpoints(x1: float, y1: float, x2: float, y2: float) -> None:
     if np.hypot(x2 - x1, y2 - y1) < 1e-3:
         return

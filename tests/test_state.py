@@ -105,7 +105,9 @@ def test_one_equation_augmentation_equals_sequential() -> None:
 def test_augment_beyond_capacity_keeps_values() -> None:
     state = JointState([0, 0, 0], capacity=1)
     for i in range(40):
-        state.augment(np.array([[1.0 + i, 0.1 * i]]), np.array([np.eye(2) * 0.01]), FeatureKind.LINE)
+        state.augment(
+            np.array([[1.0 + i, 0.1 * i]]), np.array([np.eye(2) * 0.01]), FeatureKind.LINE
+        )
     assert state.n_features == 40 and state.dim == 83
     np.testing.assert_allclose(state.feature_values()[:, 0], 1.0 + np.arange(40))
 
