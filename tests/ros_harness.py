@@ -157,18 +157,58 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+def _process_table() -> dict[int, tuple[int, int]]:
+    """{pid: (parent pid, start time in clock ticks)} of every process, from /proc."""
+    table: dict[int, tuple[int, int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rfind(")") + 2 :].split()  # after "pid (comm) "
+        if fields[0] in ("Z", "X"):  # exited, waiting to be reaped: nothing left to stop
+            continue
+        table[int(entry.name)] = (int(fields[1]), int(fields[19]))
+    return table
+
+
+def descendants(pid: int) -> dict[int, int]:
+    """{pid: start time} of every process below ``pid`` (children, grandchildren, ...)."""
+    table = _process_table()
+    found: dict[int, int] = {}
+    frontier = [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, (ppid, started) in table.items():
+            if ppid == parent and child not in found:
+                found[child] = started
+                frontier.append(child)
+    return found
+
+
+def _same_process_alive(pid: int, started: int) -> bool:
+    """Whether ``pid`` still runs *and* is the process seen before (not a reused PID)."""
+    entry = _process_table().get(pid)
+    return entry is not None and entry[1] == started
+
+
 def stop_process(
     proc: subprocess.Popen[bytes],
     timeouts: tuple[float, float, float] = (10.0, 5.0, 5.0),
 ) -> int | None:
-    """Stop ``proc`` and everything in its process group, by its PID; return its exit code.
+    """Stop ``proc`` and everything it started, by PID; return its exit code.
 
     SIGINT first (what Ctrl-C sends: roscore and roslaunch then shut their children down
-    cleanly), then SIGTERM, then SIGKILL, each followed by a wait. The group is the one
-    ``start`` created with ``start_new_session``, whose id is the process's PID, so nothing
-    outside what the test started is signalled.
+    cleanly), then SIGTERM, then SIGKILL, each followed by a wait, sent to the process group
+    that ``start`` created with ``start_new_session`` (its id is the process's PID). roslaunch
+    puts each node in a session of its own, outside that group, so the PIDs of all descendants
+    are noted before the first signal, and any that outlive their parent are stopped the same
+    way, each by its PID (checked against its start time, so a reused PID is left alone).
     """
     pgid = proc.pid
+    below = descendants(proc.pid)
     for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts, strict=True):
         if proc.poll() is not None and not _group_alive(pgid):
             break
@@ -181,6 +221,21 @@ def stop_process(
             time.sleep(0.05)
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=1.0)
+    below.update(
+        {pid: started for pid, started in descendants(proc.pid).items() if pid not in below}
+    )
+    for sig, timeout in zip((signal.SIGTERM, signal.SIGKILL), timeouts[1:], strict=True):
+        alive = [pid for pid, started in below.items() if _same_process_alive(pid, started)]
+        if not alive:
+            break
+        for pid in alive:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, sig)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and any(
+            _same_process_alive(pid, below[pid]) for pid in alive
+        ):
+            time.sleep(0.05)
     return proc.returncode
 
 
@@ -361,15 +416,23 @@ class RosSession:
         """``rosbag play -q -r RATE BAG``: publish a recorded bag in this session."""
         return self.start(name, ["rosbag", "play", "-q", "-r", f"{rate:g}", *extra, str(bag)])
 
-    def launch(self, args: Sequence[str], name: str = "roslaunch") -> RosProcess:
-        """``roslaunch lineslam_ros ekf_slam.launch ARGS`` on this session's master."""
-        return self.start(name, ["roslaunch", "--wait", "lineslam_ros", "ekf_slam.launch", *args])
+    def launch(
+        self, args: Sequence[str], env: dict[str, str] | None = None, name: str = "roslaunch"
+    ) -> RosProcess:
+        """``roslaunch --wait lineslam_ros ekf_slam.launch ARGS`` on this session's master."""
+        argv = ["roslaunch", "--wait", "lineslam_ros", "ekf_slam.launch", *args]
+        return self.start(name, argv, env=env)
 
-    def probe(self, topics: dict[str, str], name: str = "probe") -> Probe:
-        """Subscribe to ``topics`` ({topic: type}) in a probe process; read it with the Probe."""
+    def probe(self, topics: dict[str, str], name: str = "probe", full: bool = False) -> Probe:
+        """Subscribe to ``topics`` ({topic: type}) in a probe process; read it with the Probe.
+
+        ``full`` records every pose of each nav_msgs/Path message (see ``_summarize``).
+        """
         out = self.workdir / f"{name}.jsonl"
         spec = [f"{topic}={kind}" for topic, kind in topics.items()]
-        proc = self.python(name, [str(Path(__file__).resolve()), "probe", "--out", str(out), *spec])
+        flags = ["--full"] if full else []
+        script = str(Path(__file__).resolve())
+        proc = self.python(name, [script, "probe", "--out", str(out), *flags, *spec])
         probe = Probe(process=proc, path=out)
         wait_until(
             lambda: probe.ready() or not proc.running(), 30.0, what=f"probe {name} to subscribe"
@@ -418,28 +481,39 @@ class RosSession:
 
 @dataclass
 class Probe:
-    """The reading side of a probe process: the messages it has written so far."""
+    """The reading side of a probe process: the messages it has written so far.
+
+    Reads the JSON-lines file incrementally (only what was appended since the last look), so
+    polling it often stays cheap while a bag plays.
+    """
 
     process: RosProcess
     path: Path
+    _rows: list[dict[str, Any]] = field(default_factory=list)
+    _offset: int = 0
 
     def ready(self) -> bool:
-        return any(row.get("event") == "ready" for row in self._rows())
+        return any(row.get("event") == "ready" for row in self.rows())
 
-    def _rows(self) -> list[dict[str, Any]]:
+    def rows(self) -> list[dict[str, Any]]:
+        """Every row written so far (messages and events)."""
         try:
-            text = self.path.read_text()
+            with self.path.open("rb") as handle:
+                handle.seek(self._offset)
+                chunk = handle.read()
         except FileNotFoundError:
-            return []
-        rows = []
-        for line in text.splitlines():
-            with contextlib.suppress(json.JSONDecodeError):  # a line being written
-                rows.append(json.loads(line))
-        return rows
+            return self._rows
+        end = chunk.rfind(b"\n")
+        if end >= 0:  # a line without its newline is still being written: leave it
+            for line in chunk[: end + 1].splitlines():
+                with contextlib.suppress(json.JSONDecodeError):
+                    self._rows.append(json.loads(line))
+            self._offset += end + 1
+        return self._rows
 
     def messages(self, topic: str) -> list[dict[str, Any]]:
         """Summaries of the messages received on ``topic``, oldest first."""
-        return [row for row in self._rows() if row.get("topic") == topic]
+        return [row for row in self.rows() if row.get("topic") == topic]
 
     def count(self, topic: str) -> int:
         return len(self.messages(topic))
@@ -495,8 +569,12 @@ def _yaw(q: Any) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
-def _summarize(kind: str, msg: Any) -> dict[str, Any]:
-    """A JSON-able digest of one message: what the tests assert on."""
+def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
+    """A JSON-able digest of one message: what the tests assert on.
+
+    ``full`` adds every pose of a nav_msgs/Path (costly per message: for a one-off probe of a
+    latched path, not for following a growing path at every step).
+    """
     if kind == "geometry_msgs/PoseWithCovarianceStamped":
         p = msg.pose.pose
         cov = list(msg.pose.covariance)
@@ -516,7 +594,13 @@ def _summarize(kind: str, msg: Any) -> dict[str, Any]:
         }
     if kind == "nav_msgs/Path":
         last = msg.poses[-1].pose if msg.poses else None
+        poses = (
+            [[q.pose.position.x, q.pose.position.y, _yaw(q.pose.orientation)] for q in msg.poses]
+            if full
+            else None
+        )
         return {
+            "poses": poses,
             "stamp": msg.header.stamp.to_sec(),
             "frame": msg.header.frame_id,
             "length": len(msg.poses),
@@ -568,6 +652,7 @@ def _probe_main(argv: Sequence[str]) -> int:
 
     parser = argparse.ArgumentParser(prog="ros_harness probe")
     parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--full", action="store_true", help="every pose of each Path")
     parser.add_argument("topics", nargs="+", help="topic=package/Type")
     args = parser.parse_args(rospy.myargv(list(argv))[0:])
     rospy.init_node("lineslam_test_probe", anonymous=True, disable_signals=False)
@@ -575,7 +660,7 @@ def _probe_main(argv: Sequence[str]) -> int:
 
     def writer(topic: str, kind: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
-            row = {"topic": topic, "received": time.time(), **_summarize(kind, msg)}
+            row = {"topic": topic, "received": time.time(), **_summarize(kind, msg, args.full)}
             out.write(json.dumps(row) + "\n")
 
         return callback

@@ -14,6 +14,7 @@ import pytest
 from tests.conftest import dataset
 from tests.ros_harness import (
     RosSession,
+    descendants,
     free_port,
     master_answers,
     ros,  # noqa: F401  (pytest fixture)
@@ -54,6 +55,26 @@ def test_master_is_private_and_everything_stops(ros: RosSession) -> None:  # noq
     assert not sleeper.running() and not master.running()
     assert _group_gone(sleeper.pid) and _group_gone(master.pid)
     assert not master_answers(f"http://127.0.0.1:{ros.port}")
+
+
+def test_stop_reaches_children_in_their_own_session(ros: RosSession) -> None:  # noqa: F811
+    """Like roslaunch's nodes: a child that left the process group is still stopped by PID."""
+    parent = ros.start("spawner", ["bash", "-c", "setsid sleep 600 & wait"])
+    wait_until(lambda: bool(descendants(parent.pid)), 10.0, what="the child to start")
+    (child,) = descendants(parent.pid)
+    assert os.getpgid(child) != parent.pid
+    ros.stop(parent)
+    assert not parent.running()
+    wait_until(lambda: not _alive(child), 10.0, what="the child to go")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 def test_two_sessions_do_not_share_a_master(tmp_path: Path) -> None:

@@ -306,6 +306,9 @@ class LineslamNode:
                 try:
                     tf = self._tf_buffer.lookup_transform(base, frame, rospy.Time(0))
                     pose = convert.pose_from_transform(tf.transform)
+                    rospy.loginfo(
+                        "lineslam: laser %s at %s in %s (tf)", frame, np.round(pose, 4), base
+                    )
                 except (
                     tf2_ros.LookupException,
                     tf2_ros.ConnectivityException,
@@ -326,8 +329,6 @@ class LineslamNode:
                         time.sleep(0.02)
             if pose is None:  # shutting down
                 pose = np.asarray(self.params.laser_pose or (0.0, 0.0, 0.0), dtype=float)
-            else:
-                rospy.loginfo("lineslam: laser %s at %s in %s", frame, np.round(pose, 4), base)
         self._laser_poses[frame] = pose
         return pose
 
