@@ -1,0 +1,756 @@
+"""Line extraction from one 2D laser scan: clusters → split-and-merge → weighted (ρ, φ) fits.
+
+The steps, in the order :func:`extract_lines` runs them:
+
+1. :func:`scan_points` drops invalid readings and places the beam end points in the robot base
+   frame (``scan.laser_pose`` applied).
+2. ``_clusters`` cuts the point sequence at range jumps and at gaps of missing beams. The allowed
+   jump grows with range (an adaptive breakpoint detector, Borges & Aldon 2004): consecutive
+   points on a wall seen at grazing angle λ are ``r·sin Δ / sin(λ − Δ)`` apart, so a fixed
+   threshold would shred far walls or glue near objects. In a full 360° scan whose first and
+   last clusters touch, the two are joined across the wrap-around.
+3. ``_split`` cuts a segment while a point lies farther than ``split_distance_m`` from the
+   segment's total-least-squares line, at the point farthest from the chord (iterative
+   end-point fit finds corners; the fitted line, not the chord through two noisy end points,
+   decides whether to cut). The breakpoint joins neither piece. Pieces with fewer than
+   ``min_points`` points are dropped.
+4. Every segment gets a weighted least-squares fit in (ρ, φ) with its 2×2 covariance (see
+   :func:`fit_line` for the model; all segments are fitted at once from per-segment moment
+   sums, which is what makes ~5,000 scans/s possible in numpy).
+5. ``_merge`` joins adjacent segments of one cluster whose lines agree by a χ²(2) test on the
+   difference of their (ρ, φ) — split-and-merge over-splits walls at spikes and mixed pixels,
+   and merging is cheap because the moment sums of a merged segment are the sums of its parts.
+6. Segments shorter than ``min_length_m`` are dropped; end points are the projections of the
+   first and last points onto the fitted line; with simulator labels, each segment gets the
+   majority label of its beams.
+
+Frames. Everything is computed in the robot base frame: the beam end points are transformed
+first and each line is fitted there. Perpendicular distances are invariant under a rigid
+transform and the per-beam weights only need the beam direction (bearing + laser θ), so the
+base-frame fit *is* the laser-frame fit carried through ``geometry.transform_line``: line_base
+= tfPolarLine(laser_pose, line_laser) and cov_base = F2 cov_laser F2ᵀ, exactly (the tests check
+this). Fitting in the base frame saves the per-line transform, which matters at 200 µs a scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from lineslam.geometry import wrap_angle
+from lineslam.records import LineObservations, ScanRecord
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
+#: a point almost along the wall, so the model would trust it without bound; real beams get a
+#: wide footprint there instead. The floor caps a beam's weight at that of an 84° incidence.
+COS2_INCIDENCE_FLOOR = 0.01
+
+_FULL_TURN = 2.0 * math.pi
+
+
+class LineExtractionParams(BaseModel):
+    """Parameters of :func:`extract_lines`; the defaults suit indoor lidars (SICK, Hokuyo).
+
+    Frozen and strict (unknown keys are errors) so a typo in a YAML config fails loudly instead
+    of silently running with a default.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    range_sigma_m: float = Field(
+        0.02, gt=0.0, description="standard deviation of one range reading (m)"
+    )
+    bearing_sigma_deg: float = Field(
+        0.1, ge=0.0, description="standard deviation of one beam's bearing (degrees)"
+    )
+    max_valid_range_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="readings at or beyond this are 'no return' (old CARMEN logs use 81.83)",
+    )
+    cluster_jump_m: float = Field(
+        0.2, gt=0.0, description="smallest point-to-point distance that splits clusters (m)"
+    )
+    cluster_grazing_deg: float = Field(
+        10.0,
+        gt=0.0,
+        lt=90.0,
+        description="walls seen at a grazing angle below this are cut into clusters; "
+        "makes the jump threshold grow with range",
+    )
+    max_gap_beams: int = Field(
+        3, ge=0, description="more missing beams than this between two points split clusters"
+    )
+    split_distance_m: float = Field(
+        0.08, gt=0.0, description="split a segment where a point is farther than this from it"
+    )
+    min_points: int = Field(6, ge=2, description="fewest points of a reported line")
+    min_length_m: float = Field(0.3, ge=0.0, description="shortest reported segment (m)")
+    merge_confidence: float = Field(
+        0.99,
+        gt=0.0,
+        lt=1.0,
+        description="χ²(2) confidence of the test that merges adjacent collinear segments",
+    )
+    max_segments: int = Field(
+        200, ge=1, description="bound on the segments of one scan (bounds the split loop)"
+    )
+
+    @property
+    def merge_chi2(self) -> float:
+        """The χ²(2) quantile at ``merge_confidence``: −2 ln(1 − p), exact for 2 dof."""
+        return -2.0 * math.log1p(-self.merge_confidence)
+
+    @property
+    def bearing_sigma_rad(self) -> float:
+        return math.radians(self.bearing_sigma_deg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Valid points
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Points:
+    """The valid beams of a scan, in scan order, with their end points in the base frame."""
+
+    beams: IntArray  # (m,) beam index into scan.ranges
+    ranges: FloatArray  # (m,)
+    directions: FloatArray  # (m,) beam direction in the base frame (bearing + laser θ)
+    x: FloatArray  # (m,)
+    y: FloatArray  # (m,)
+
+    def take(self, order: IntArray) -> _Points:
+        return _Points(
+            self.beams[order],
+            self.ranges[order],
+            self.directions[order],
+            self.x[order],
+            self.y[order],
+        )
+
+
+def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
+    """The valid readings as base-frame points; see :func:`scan_points`."""
+    ranges = np.asarray(scan.ranges, dtype=np.float64).reshape(-1)
+    cap = float(scan.range_max)
+    if params.max_valid_range_m is not None:
+        cap = min(cap, params.max_valid_range_m)
+    # NaN fails both comparisons and −inf fails the first, so only +inf needs its own test,
+    # and only when the cap is not finite.
+    valid = (ranges > scan.range_min) & (ranges < cap)
+    if not math.isfinite(cap):
+        valid &= np.isfinite(ranges)
+    beams = valid.nonzero()[0]
+    r = ranges[beams]
+    lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
+    directions = np.multiply(beams, scan.angle_increment, dtype=np.float64)
+    directions += scan.angle_min + lt
+    x = np.cos(directions)
+    x *= r
+    x += lx
+    y = np.sin(directions)
+    y *= r
+    y += ly
+    return _Points(beams, r, directions, x, y)
+
+
+def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatArray, IntArray]:
+    """The valid beam end points (n, 2) in the robot base frame and their beam indices (n,).
+
+    A reading is invalid when it is NaN, ±inf, ≤ range_min, ≥ range_max or ≥
+    ``params.max_valid_range_m``. Points keep scan order.
+    """
+    pts = _valid_points(scan, params)
+    return np.column_stack((pts.x, pts.y)), pts.beams
+
+
+# ---------------------------------------------------------------------------------------------
+# Clusters
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Cluster:
+    start: int
+    end: int  # exclusive
+    ring: bool  # the cluster closes on itself around the robot (a full scan of one room)
+
+
+def _is_full_turn(n: int, increment: float) -> bool:
+    """A scan whose beams cover the whole circle (the last beam may repeat the first)."""
+    step = abs(increment)
+    return n > 2 and abs(n * step - _FULL_TURN) <= 1.5 * step
+
+
+def _jump_ratio(delta: float, grazing: float) -> float:
+    """sin Δ / sin(λ − Δ): distance between neighbours on a wall at grazing angle λ, per metre.
+
+    Δ is the angle between the two beams; past λ the ratio is capped (any jump is allowed and
+    only ``max_gap_beams`` separates the points).
+    """
+    return math.sin(delta) / math.sin(max(grazing - delta, 1e-3))
+
+
+@lru_cache(maxsize=64)
+def _jump_table(step: float, grazing: float, max_step: int) -> FloatArray:
+    """:func:`_jump_ratio` for beam steps 0..max_step; it depends on the scan geometry only."""
+    table = np.array([_jump_ratio(step * i, grazing) for i in range(max_step + 1)])
+    table.flags.writeable = False
+    return table
+
+
+def _clusters(
+    pts: _Points, scan: ScanRecord, params: LineExtractionParams
+) -> tuple[_Points, list[_Cluster]]:
+    """Cut the points at range jumps and gaps; join the ends of a full 360° scan.
+
+    Two neighbouring points stay in one cluster when at most ``max_gap_beams`` beams between
+    them are missing and their distance is at most max(cluster_jump_m, r·sin Δ / sin(λ − Δ) +
+    3σ_r), r the nearer range, Δ the angle between the beams, λ = ``cluster_grazing_deg``.
+    Returns the points (rotated when the wrap-around was joined, so that every cluster is a
+    contiguous slice) and the clusters.
+    """
+    m = pts.x.shape[0]
+    step = abs(scan.angle_increment)
+    grazing = math.radians(params.cluster_grazing_deg)
+    noise = 3.0 * params.range_sigma_m
+    jump = params.cluster_jump_m
+    max_step = params.max_gap_beams + 1
+
+    x, y, r, beams = pts.x, pts.y, pts.ranges, pts.beams
+    gaps = beams[1:] - beams[:-1]
+    dx = x[1:] - x[:-1]
+    dy = y[1:] - y[:-1]
+    allowed = np.minimum(r[:-1], r[1:])
+    table = _jump_table(step, grazing, max_step)
+    if int(gaps.max()) > 1:  # missing beams widen the angle between neighbours
+        allowed *= table[np.minimum(gaps, max_step)]
+    else:
+        allowed *= float(table[1])
+    allowed += noise
+    np.maximum(allowed, jump, out=allowed)
+    cut = (gaps > max_step) | (dx * dx + dy * dy > allowed * allowed)
+    starts = [0, *(np.flatnonzero(cut) + 1).tolist()]
+
+    joined = False
+    n = scan.ranges.shape[0]
+    if _is_full_turn(n, scan.angle_increment):
+        # Beam steps from the last valid beam forward to the first, minus the overlap when the
+        # last beam repeats the first direction.
+        overlap = (n * step - _FULL_TURN) / step
+        steps = max(0, round(n - int(pts.beams[-1]) + int(pts.beams[0]) - overlap))
+        if steps <= max_step:
+            d2 = (pts.x[0] - pts.x[-1]) ** 2 + (pts.y[0] - pts.y[-1]) ** 2
+            near = min(float(r[0]), float(r[-1]))
+            ok = max(jump, near * _jump_ratio(step * steps, grazing) + noise)
+            joined = bool(d2 <= ok * ok)
+
+    if not joined:
+        ends = [*starts[1:], m]
+        return pts, [_Cluster(s, e, False) for s, e in zip(starts, ends, strict=True)]
+    if len(starts) == 1:
+        # One closed contour around the robot. Start it at the point farthest from the first
+        # point: the farthest point of a polygon from any point is a vertex, so the artificial
+        # cut at the start falls on a corner, never across a wall.
+        d2_all = (pts.x - pts.x[0]) ** 2 + (pts.y - pts.y[0]) ** 2
+        shift = int(np.argmax(d2_all))
+        order = (np.arange(m) + shift) % m
+        return pts.take(order), [_Cluster(0, m, True)]
+    # Rotate so the last cluster runs straight on into the first one.
+    shift = starts[-1]
+    order = (np.arange(m) + shift) % m
+    new_starts = [0, *(s + m - shift for s in starts[1:-1])]
+    ends = [*new_starts[1:], m]
+    return pts.take(order), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Split (iterative end-point fit)
+# ---------------------------------------------------------------------------------------------
+
+
+def _prefix_sums(x: FloatArray, y: FloatArray) -> FloatArray:
+    """Running sums of (x, y, x², xy, y²) with a leading zero row, shape (m + 1, 5).
+
+    The sums over any index range [s, e) are one row difference away, so the split loop gets
+    each segment's total-least-squares line in O(1).
+    """
+    m = x.shape[0]
+    f = np.empty((m + 1, 5))
+    f[0] = 0.0
+    f[1:, 0] = x
+    f[1:, 1] = y
+    np.multiply(x, x, out=f[1:, 2])
+    np.multiply(x, y, out=f[1:, 3])
+    np.multiply(y, y, out=f[1:, 4])
+    return np.cumsum(f, axis=0, out=f)
+
+
+def _tls(prefix: FloatArray, s: int, e: int) -> tuple[float, float]:
+    """Unweighted total-least-squares line (ρ, φ) of points [s, e), ρ possibly negative."""
+    sx, sy, sxx, sxy, syy = (prefix[e] - prefix[s]).tolist()
+    n = e - s
+    mx, my = sx / n, sy / n
+    phi = 0.5 * math.atan2(2.0 * (sx * my - sxy), (syy - sy * my) - (sxx - sx * mx))
+    return mx * math.cos(phi) + my * math.sin(phi), phi
+
+
+def _split(
+    x: FloatArray, y: FloatArray, clusters: list[_Cluster], params: LineExtractionParams
+) -> tuple[list[int], list[int], list[int], list[float]]:
+    """Cut clusters into segments whose points all lie within ``split_distance_m`` of a line.
+
+    Whether to cut is decided on the segment's total-least-squares line: a chord through two
+    noisy end points would see √2 σ of noise near the ends and cut walls there by chance,
+    leaving short pieces biased by the very point that caused the cut. *Where* to cut is the
+    point farthest from the chord (iterative end-point fit), which lands on the corner of an
+    L-shape where the fitted line would sit between the two walls.
+
+    Returns the segments' starts, (exclusive) ends, cluster indices and total-least-squares
+    normals (the first guess of φ for the weights), in scan order. Pieces with fewer than
+    ``min_points`` points are dropped as soon as they appear: no line can come of them.
+    Splitting stops once ``max_segments`` segments exist; the rest are kept unsplit.
+    """
+    threshold = params.split_distance_m
+    min_points = params.min_points
+    budget = params.max_segments
+    prefix = _prefix_sums(x, y)
+    # (start, end, cluster, ring); the stack top is the next segment in scan order.
+    stack = [
+        (c.start, c.end, i, c.ring)
+        for i, c in reversed(list(enumerate(clusters)))
+        if c.end - c.start >= min_points
+    ]
+    starts: list[int] = []
+    ends: list[int] = []
+    owner: list[int] = []
+    normals: list[float] = []
+    # Every visit either ends a segment (at most m/2: each holds ≥ 2 points) or consumes its
+    # breakpoint, which no later segment holds (at most m): 2m visits always suffice.
+    for _ in range(2 * x.shape[0] + 1):
+        if not stack:
+            break
+        s, e, cid, ring = stack.pop()
+        k = -1
+        if ring:
+            # A closed contour is no line; cut it at the point farthest from its start.
+            far = (x[s:e] - x[s]) ** 2 + (y[s:e] - y[s]) ** 2
+            k = int(far.argmax())
+            phi = 0.0
+        else:
+            rho, phi = _tls(prefix, s, e)
+            d = x[s:e] * math.cos(phi)
+            d += y[s:e] * math.sin(phi)
+            if max(d[d.argmax()] - rho, rho - d[d.argmin()]) > threshold:
+                x0, y0 = float(x[s]), float(y[s])
+                vx, vy = float(x[e - 1]) - x0, float(y[e - 1]) - y0
+                cross = x[s:e] * vy  # |chord| × signed distance to the chord, + c0
+                cross -= y[s:e] * vx
+                c0 = x0 * vy - y0 * vx
+                kmax, kmin = int(cross.argmax()), int(cross.argmin())
+                k = kmax if cross[kmax] - c0 >= c0 - cross[kmin] else kmin
+        if 0 < k < e - s - 1 and len(starts) + len(stack) + 2 <= budget:
+            # The breakpoint itself joins neither piece: when noise caused the cut it is the
+            # outlier, and as an end point it would tilt the piece it joined (and fail the
+            # merge test). At a true corner it is the one reading that mixes both walls.
+            j = s + k
+            if e - j - 1 >= min_points:
+                stack.append((j + 1, e, cid, False))
+            if j - s >= min_points:
+                stack.append((s, j, cid, False))
+        else:
+            starts.append(s)
+            ends.append(e)
+            owner.append(cid)
+            normals.append(phi)
+    if stack:  # unreachable by the bound above; kept so an edit cannot lose segments
+        raise AssertionError("split loop bound exceeded")
+    return starts, ends, owner, normals
+
+
+# ---------------------------------------------------------------------------------------------
+# Weighted least-squares fit from moment sums
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Segments:
+    """Contiguous, disjoint, ordered index ranges [start, end) over the points.
+
+    ``bounds`` interleaves starts and ends (s0, e0, s1, e1, ...), the form ``np.add.reduceat``
+    sums ranges with; ``runs`` are the lengths of the 2k + 1 alternating gap/segment runs, the
+    form ``np.repeat`` spreads one value per segment over its points with.
+    """
+
+    starts: IntArray
+    ends: IntArray
+    bounds: IntArray
+    runs: IntArray
+
+    @staticmethod
+    def of(starts: list[int], ends: list[int], m: int) -> _Segments:
+        s = np.array(starts, dtype=np.int64)
+        e = np.array(ends, dtype=np.int64)
+        bounds = np.empty(2 * s.shape[0], dtype=np.int64)
+        bounds[0::2] = s
+        bounds[1::2] = e
+        runs = np.empty(2 * s.shape[0] + 1, dtype=np.int64)
+        runs[0] = s[0]
+        runs[1:-1] = bounds[1:] - bounds[:-1]
+        runs[-1] = m - e[-1]
+        return _Segments(s, e, bounds, runs)
+
+    def spread(self, values: FloatArray | IntArray, fill: float = 0.0) -> FloatArray:
+        """One value per segment repeated over its points; points between segments get fill."""
+        out = np.full(2 * self.starts.shape[0] + 1, fill)
+        out[1::2] = values
+        return out.repeat(self.runs)
+
+
+def _moments(
+    pts: _Points,
+    segments: _Segments,
+    phi: FloatArray,
+    range_var: FloatArray | float,
+    bearing_term: FloatArray | None,
+) -> FloatArray:
+    """Weighted moment sums (Σw, Σwx, Σwy, Σwx², Σwxy, Σwy²) per segment, shape (6, k).
+
+    ``phi`` (one per segment) is the line normal at which the weights w_i = 1 / var d_i are
+    evaluated (see :func:`fit_line`): var d_i = σ_r² cos² α_i + r_i² σ_θ² sin² α_i, α_i the
+    incidence angle of beam i on that line. ``bearing_term`` is r_i² σ_θ² (None when σ_θ = 0).
+    """
+    x, y = pts.x, pts.y
+    m = x.shape[0]
+    c2 = np.cos(pts.directions - segments.spread(phi))
+    c2 *= c2
+    f = np.zeros((6, m + 1))
+    w = f[0, :m]
+    np.maximum(c2, COS2_INCIDENCE_FLOOR, out=w)
+    w *= range_var
+    if bearing_term is not None:
+        np.subtract(1.0, c2, out=c2)
+        c2 *= bearing_term
+        w += c2
+    np.divide(1.0, w, out=w)
+    np.multiply(w, x, out=f[1, :m])
+    np.multiply(w, y, out=f[2, :m])
+    np.multiply(f[1, :m], x, out=f[3, :m])
+    np.multiply(f[1, :m], y, out=f[4, :m])
+    np.multiply(f[2, :m], y, out=f[5, :m])
+    # reduceat also sums the gaps between segments (odd slots); they are dropped.
+    return np.add.reduceat(f, segments.bounds, axis=1)[:, ::2]
+
+
+class _Fit(NamedTuple):
+    """Lines fitted from moment sums, one entry per segment (row layout: cheap to slice)."""
+
+    rho: FloatArray
+    phi: FloatArray
+    var_rho: FloatArray
+    cov_rho_phi: FloatArray
+    var_phi: FloatArray
+    ok: NDArray[np.bool_]  # False for a degenerate segment (all points coincide)
+    cos: FloatArray  # cos φ, sin φ: reused for the end points
+    sin: FloatArray
+
+    def lines(self) -> FloatArray:
+        out = np.empty((self.rho.shape[0], 2))
+        out[:, 0] = self.rho
+        out[:, 1] = self.phi
+        return out
+
+    def covariances(self) -> FloatArray:
+        out = np.empty((self.rho.shape[0], 2, 2))
+        out[:, 0, 0] = self.var_rho
+        out[:, 0, 1] = self.cov_rho_phi
+        out[:, 1, 0] = self.cov_rho_phi
+        out[:, 1, 1] = self.var_phi
+        return out
+
+
+def _fit_moments(mom: FloatArray) -> _Fit:
+    """Weighted LSQ lines and their covariances from moment sums (6, k); see :func:`fit_line`.
+
+    S_aa = Σ w (a − ā)² is the larger eigenvalue of the weighted scatter matrix.
+    """
+    w, sx, sy = mom[0], mom[1], mom[2]
+    mx = sx / w
+    my = sy / w
+    sxx = mom[3] - sx * mx
+    sxy = mom[4] - sx * my
+    syy = mom[5] - sy * my
+    dyx = syy - sxx
+    sxy *= -2.0
+    phi = np.arctan2(sxy, dyx)
+    phi *= 0.5
+    c, s = np.cos(phi), np.sin(phi)
+    rho = mx * c
+    rho += my * s
+    flip = rho < 0.0
+    if flip.any():
+        np.abs(rho, out=rho)
+        phi = wrap_angle(phi + np.pi * flip)
+        sign = 1.0 - 2.0 * flip
+        c *= sign
+        s *= sign
+    a_bar = my * c
+    a_bar -= mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
+    saa = np.hypot(dyx, sxy)
+    saa += sxx
+    saa += syy
+    saa *= 0.5
+    # A spread along the line below 1e-9 of the points' mean square distance from the origin
+    # is rounding noise of the moment sums: the points coincide and there is no line.
+    ok = saa > 1e-9 * (mom[3] + mom[5])
+    var_phi = 1.0 / np.maximum(saa, 1e-300)
+    cross = a_bar * var_phi
+    a_bar *= cross
+    a_bar += 1.0 / w
+    return _Fit(rho, phi, a_bar, cross, var_phi, ok, c, s)
+
+
+def fit_line(
+    ranges: ArrayLike,
+    bearings: ArrayLike,
+    range_sigma: ArrayLike,
+    bearing_sigma: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Weighted least-squares line (ρ, φ) through range/bearing readings, with its covariance.
+
+    ``ranges`` (m) and ``bearings`` (rad) are polar readings about the origin; ``range_sigma``
+    (m, scalar or one per beam) and ``bearing_sigma`` (rad) their noise.
+
+    The model (after Pfister, Roumeliotis & Burdick, ICRA 2003). The point of beam i is
+    p_i = r_i (cos θ_i, sin θ_i) and its signed distance to the line is
+    d_i = p_i·n(φ) − ρ with n(φ) = (cos φ, sin φ). To first order in the reading noise,
+    var d_i = σ_r² cos² α_i + r_i² σ_θ² sin² α_i with α_i = θ_i − φ the incidence angle: range
+    noise acts along the beam, bearing noise across it, and only their components along n
+    move the point off the line. The fit minimizes Σ w_i d_i² with w_i = 1 / var d_i; for fixed
+    weights the minimizer is closed-form: the weighted centroid p̄ and scatter S give
+    φ = ½ atan2(−2 S_xy, S_yy − S_xx) and ρ = p̄·n(φ) (flipped to ρ ≥ 0).
+
+    The covariance is the Gauss–Markov one, (Σ w_i g_i g_iᵀ)⁻¹ with g_i = ∂d_i/∂(ρ, φ) =
+    (−1, a_i), where a_i = p_i·t(φ) is the point's coordinate along the line, t = (−sin φ,
+    cos φ). With W = Σw, ā the weighted mean of a and S_aa = Σ w (a − ā)² the inverse is
+    var φ = 1/S_aa, cov(ρ, φ) = ā/S_aa, var ρ = 1/W + ā²/S_aa: the ρ uncertainty grows with
+    the distance of the segment's centre from the foot of the normal, and ρ and φ correlate.
+
+    The weights depend on φ. They are evaluated at the unweighted total-least-squares normal
+    and the weighted fit is solved once: the two normals differ by far less than either's
+    error, so iterating (as Pfister et al. do) changes φ by a second-order amount.
+    :func:`extract_lines` fits every segment the same way.
+
+    Raises ValueError on fewer than two readings, mismatched shapes, non-finite or
+    non-positive input, or coincident points.
+    """
+    r = np.asarray(ranges, dtype=np.float64).reshape(-1)
+    b = np.asarray(bearings, dtype=np.float64).reshape(-1)
+    if r.shape != b.shape:
+        raise ValueError(f"ranges {r.shape} and bearings {b.shape} differ in shape")
+    if r.shape[0] < 2:
+        raise ValueError(f"a line needs at least two readings, got {r.shape[0]}")
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(b)) and np.all(r > 0.0)):
+        raise ValueError("ranges must be finite and positive, bearings finite")
+    sigma = np.broadcast_to(np.asarray(range_sigma, dtype=np.float64), r.shape)
+    if not (np.all(np.isfinite(sigma)) and np.all(sigma > 0.0)):
+        raise ValueError("range_sigma must be finite and positive")
+    if not (math.isfinite(bearing_sigma) and bearing_sigma >= 0.0):
+        raise ValueError("bearing_sigma must be finite and non-negative")
+    m = r.shape[0]
+    pts = _Points(np.arange(m), r, b, r * np.cos(b), r * np.sin(b))
+    phi = _tls(_prefix_sums(pts.x, pts.y), 0, m)[1]
+    bearing_term = (bearing_sigma * bearing_sigma) * r * r if bearing_sigma > 0.0 else None
+    mom = _moments(pts, _Segments.of([0], [m], m), np.array([phi]), sigma * sigma, bearing_term)
+    fit = _fit_moments(mom)
+    cov = fit.covariances()[0]
+    if not (fit.ok[0] and np.all(np.isfinite(cov))):
+        raise ValueError("the readings do not span a line (all points coincide)")
+    return fit.lines()[0], cov
+
+
+# ---------------------------------------------------------------------------------------------
+# Merge
+# ---------------------------------------------------------------------------------------------
+
+
+def _pair_chi2(
+    line1: tuple[float, float],
+    cov1: tuple[float, float, float],
+    line2: tuple[float, float],
+    cov2: tuple[float, float, float],
+) -> float:
+    """χ²(2) statistic of the difference of two independent estimates of (ρ, φ).
+
+    Adjacent segments share no point, so the difference has covariance C1 + C2 (given as
+    (var ρ, cov ρφ, var φ)). The first line is re-expressed in the second's convention when
+    their normals point apart ((ρ, φ) ≡ (−ρ, φ + π), which matters for lines passing near the
+    origin), with the sign of its ρ row flipped in C1.
+    """
+    e_phi = (line1[1] - line2[1] + math.pi) % _FULL_TURN - math.pi
+    sign = 1.0
+    if abs(e_phi) > 0.5 * math.pi:
+        sign = -1.0
+        e_phi = (e_phi + _FULL_TURN) % _FULL_TURN - math.pi
+    e_rho = sign * line1[0] - line2[0]
+    a = cov1[0] + cov2[0]
+    b = sign * cov1[1] + cov2[1]
+    d = cov1[2] + cov2[2]
+    return (d * e_rho * e_rho - 2.0 * b * e_rho * e_phi + a * e_phi * e_phi) / (a * d - b * b)
+
+
+def _merge(
+    moments: FloatArray, owner: list[int], params: LineExtractionParams
+) -> tuple[list[int], FloatArray, _Fit]:
+    """Merge runs of adjacent segments of one cluster that pass the χ²(2) collinearity test.
+
+    ``moments`` (6, k) are the segments' moment sums; the moments of a merged group are their
+    sums. Each round merges every passing pair whose χ² is a local minimum among its
+    neighbours (so no segment takes part in two merges at once and the most collinear pairs
+    go first), refits, and tests again: at most k − 1 rounds. The few pairs of a scan are
+    tested in plain Python, which beats numpy's per-call cost at this size.
+
+    Returns the index of each group's first segment, the groups' moment sums and their fit.
+    """
+    fit = _fit_moments(moments)
+    first = list(range(len(owner)))
+    groups = list(owner)
+    threshold = params.merge_chi2
+    for _ in range(len(owner) - 1):
+        n = len(first)
+        candidates = [i for i in range(n - 1) if groups[i] == groups[i + 1]]
+        if not candidates:
+            break
+        rho, phi = fit.rho.tolist(), fit.phi.tolist()
+        var_rho, cov, var_phi = fit.var_rho.tolist(), fit.cov_rho_phi.tolist(), fit.var_phi.tolist()
+        chi2 = [math.inf] * (n + 1)  # chi2[i + 1] tests groups i and i + 1; padded both ends
+        for i in candidates:
+            chi2[i + 1] = _pair_chi2(
+                (rho[i], phi[i]),
+                (var_rho[i], cov[i], var_phi[i]),
+                (rho[i + 1], phi[i + 1]),
+                (var_rho[i + 1], cov[i + 1], var_phi[i + 1]),
+            )
+        chosen = {
+            i + 1
+            for i in candidates
+            if chi2[i + 1] < threshold and chi2[i + 1] < chi2[i] and chi2[i + 1] <= chi2[i + 2]
+        }
+        if not chosen:
+            break
+        heads = [i for i in range(n) if i not in chosen]
+        moments = np.add.reduceat(moments, heads, axis=1)
+        first = [first[i] for i in heads]
+        groups = [groups[i] for i in heads]
+        fit = _fit_moments(moments)
+    return first, moments, fit
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole front end
+# ---------------------------------------------------------------------------------------------
+
+
+def _empty(stamp: float, labelled: bool) -> LineObservations:
+    return LineObservations(
+        stamp=stamp,
+        lines=np.zeros((0, 2)),
+        covariances=np.zeros((0, 2, 2)),
+        endpoints=np.zeros((0, 2, 2)),
+        truth_ids=np.zeros(0, dtype=np.int64) if labelled else None,
+    )
+
+
+def _majority_labels(labels: IntArray, group: IntArray, n_groups: int) -> IntArray:
+    """The most frequent label per group (ties go to the smallest label, so −1 wins its ties).
+
+    ``group`` is n_groups for points outside every group.
+    """
+    values, inverse = np.unique(labels, return_inverse=True)
+    n_values = values.shape[0]
+    counts = np.bincount(
+        group * n_values + inverse.reshape(-1), minlength=(n_groups + 1) * n_values
+    )
+    return values[counts.reshape(n_groups + 1, n_values)[:n_groups].argmax(axis=1)]
+
+
+def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObservations:
+    """Line segments of one scan, in the robot base frame, with (ρ, φ) covariances.
+
+    Returns lines (k, 2), covariances (k, 2, 2) and endpoints (k, 2, 2) in scan order; k may be
+    0 (a scan without valid readings is not an error). With ``scan.beam_labels`` (simulator),
+    ``truth_ids`` holds each segment's majority beam label, else None.
+    """
+    labelled = scan.beam_labels is not None
+    if scan.beam_labels is not None and scan.beam_labels.shape != scan.ranges.shape:
+        raise ValueError(
+            f"beam_labels {scan.beam_labels.shape} and ranges {scan.ranges.shape} differ in shape"
+        )
+    pts = _valid_points(scan, params)
+    if pts.x.shape[0] < params.min_points:
+        return _empty(scan.stamp, labelled)
+    pts, clusters = _clusters(pts, scan, params)
+    m = pts.x.shape[0]
+    seg_start, seg_end, seg_owner, seg_normal = _split(pts.x, pts.y, clusters, params)
+    if not seg_start:
+        return _empty(scan.stamp, labelled)
+    segments = _Segments.of(seg_start, seg_end, m)
+    k = len(seg_start)
+    range_var = params.range_sigma_m**2
+    bearing_var = params.bearing_sigma_rad**2
+    bearing_term = bearing_var * pts.ranges * pts.ranges if bearing_var > 0.0 else None
+
+    # Fit every segment with weights at its total-least-squares normal (as fit_line does) and
+    # merge. A merged group's parts were weighted at their own normals, so merged groups are
+    # refitted with weights at the group's normal.
+    moments = _moments(pts, segments, np.array(seg_normal), range_var, bearing_term)
+    first_list, moments, fit = _merge(moments, seg_owner, params)
+    n_groups = len(first_list)
+    first = np.array(first_list, dtype=np.int64)
+    sizes = np.empty(n_groups, dtype=np.int64)
+    sizes[:-1] = first[1:] - first[:-1]
+    sizes[-1] = k - first_list[-1]
+    if n_groups < k:
+        group_of_segment = np.arange(n_groups).repeat(sizes)
+        moments = _moments(pts, segments, fit.phi[group_of_segment], range_var, bearing_term)
+        fit = _fit_moments(np.add.reduceat(moments, first, axis=1))
+
+    # End points: projections of the first point of a group's first segment and of the last
+    # point of its last segment, both computed at once as a (2, k) batch.
+    idx = np.empty((2, n_groups), dtype=np.int64)
+    idx[0] = segments.starts[first]
+    idx[1] = segments.ends[first + sizes - 1] - 1
+    px, py = pts.x[idx], pts.y[idx]
+    off = px * fit.cos
+    off += py * fit.sin
+    off -= fit.rho
+    px -= off * fit.cos
+    py -= off * fit.sin
+    endpoints = np.empty((n_groups, 2, 2))
+    endpoints[:, :, 0] = px.T
+    endpoints[:, :, 1] = py.T
+    # Every segment holds at least min_points points (_split drops smaller pieces), so only
+    # the length and degenerate fits remain to filter.
+    keep = (np.hypot(px[1] - px[0], py[1] - py[0]) >= params.min_length_m) & fit.ok
+
+    truth_ids: IntArray | None = None
+    if scan.beam_labels is not None:
+        labels = np.asarray(scan.beam_labels, dtype=np.int64).reshape(-1)[pts.beams]
+        group_of_segment = np.arange(n_groups).repeat(sizes)
+        group_of_point = segments.spread(group_of_segment, fill=n_groups).astype(np.int64)
+        truth_ids = _majority_labels(labels, group_of_point, n_groups)[keep]
+    lines, covs = fit.lines(), fit.covariances()
+    if keep.all():
+        return LineObservations(scan.stamp, lines, covs, endpoints, truth_ids)
+    return LineObservations(scan.stamp, lines[keep], covs[keep], endpoints[keep], truth_ids)
