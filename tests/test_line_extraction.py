@@ -578,6 +578,13 @@ def test_distinct_lines_are_not_merged(walls: list[tuple[tuple[float, float], ..
     assert len(obs) >= 2
 
 
+def test_max_segments_bounds_the_splitting() -> None:
+    corner = [((3.0, -2.0), (3.0, 1.0)), ((3.0, 1.0), (0.5, 2.0))]
+    scan = cast_scan(corner, range_sigma=0.01, rng=np.random.default_rng(15))
+    assert len(extract_lines(scan, params())) == 2
+    assert len(extract_lines(scan, params(max_segments=1))) == 1  # one cluster, never cut
+
+
 def test_endpoints_lie_on_the_line_and_span_the_visible_wall() -> None:
     wall = ((2.0, -1.0), (2.5, 1.0))
     scan = cast_scan([wall], range_sigma=0.02, rng=np.random.default_rng(10))

@@ -102,7 +102,7 @@ class LineExtractionParams(BaseModel):
         description="χ²(2) confidence of the test that merges adjacent collinear segments",
     )
     max_segments: int = Field(
-        200, ge=1, description="bound on the segments of one scan (bounds the split loop)"
+        200, ge=1, description="splitting stops once a scan has this many segments"
     )
 
     @property
@@ -241,7 +241,7 @@ def _clusters(
     allowed += noise
     np.maximum(allowed, jump, out=allowed)
     cut = (gaps > max_step) | (dx * dx + dy * dy > allowed * allowed)
-    starts = [0, *(np.flatnonzero(cut) + 1).tolist()]
+    starts = [0, *(cut.nonzero()[0] + 1).tolist()]
 
     joined = False
     n = scan.ranges.shape[0]
