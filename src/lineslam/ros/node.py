@@ -24,6 +24,7 @@ and processes records in exactly the order the merger releases them.
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -77,6 +78,7 @@ class NodeParams:
     max_wait: float = 0.5
     idle_flush: float = 1.0  # s without messages: process scans still waiting for odometry
     publish_tf: bool = True
+    transform_tolerance: float = 0.1  # s the map→odom transform is dated ahead (as amcl does)
     path_max: int = 0  # 0: keep the whole path
     queue_size: int = 10000
 
@@ -99,6 +101,9 @@ class NodeParams:
             max_wait=float(rospy.get_param("~max_wait", cls.max_wait)),
             idle_flush=float(rospy.get_param("~idle_flush", cls.idle_flush)),
             publish_tf=bool(rospy.get_param("~publish_tf", cls.publish_tf)),
+            transform_tolerance=float(
+                rospy.get_param("~transform_tolerance", cls.transform_tolerance)
+            ),
             path_max=int(rospy.get_param("~path_max", cls.path_max)),
             queue_size=int(rospy.get_param("~queue_size", cls.queue_size)),
         )
@@ -141,6 +146,11 @@ class LineslamNode:
         self._error_warning = RateLimiter(period=5.0)
         self._laser_poses: dict[str, FloatArray] = {}
         self._path: deque[PoseStamped] = deque(maxlen=params.path_max or None)
+        # The header stamp of each scan by its float stamp: outputs carry the scan's exact ROS
+        # time, since a float cannot hold a wall-clock stamp to the nanosecond and tf lookups
+        # at a scan's time fail when the map→odom stamp is even 1 ns earlier.
+        self._scan_stamps: dict[float, Any] = {}
+        self._scan_stamp_order: deque[float] = deque()
         self.steps = 0
         self.errors = 0
         self._last_arrival = time.monotonic()
@@ -275,6 +285,7 @@ class LineslamNode:
         msg: LaserScan = released.item
         frame = self.params.laser_frame or msg.header.frame_id
         scan = convert.scan_record(msg, self.laser_pose(frame))
+        self._remember_stamp(scan.stamp, msg.header.stamp)
         if self._max_valid_range is not None and scan.range_max > self._max_valid_range:
             scan = ScanRecord(
                 stamp=scan.stamp,
@@ -332,11 +343,28 @@ class LineslamNode:
         self._laser_poses[frame] = pose
         return pose
 
+    def _remember_stamp(self, stamp: float, ros_stamp: Any, keep: int = 512) -> None:
+        self._scan_stamps[stamp] = ros_stamp
+        self._scan_stamp_order.append(stamp)
+        while len(self._scan_stamp_order) > keep:
+            self._scan_stamps.pop(self._scan_stamp_order.popleft(), None)
+
+    def ros_stamp(self, stamp: float) -> Any:
+        """The exact ROS time of the scan stamped ``stamp`` (rounded from the float if unknown)."""
+        known = self._scan_stamps.get(stamp)
+        if known is not None:
+            return known
+        secs = math.floor(stamp)
+        nsecs = round((stamp - secs) * 1e9)
+        if nsecs >= 1_000_000_000:
+            secs, nsecs = secs + 1, nsecs - 1_000_000_000
+        return rospy.Time(int(secs), int(nsecs))
+
     # -- publishing ---------------------------------------------------------------------------
 
     def publish(self, output: StepOutput) -> None:
         """Pose, path, map markers and map→odom for one filter step."""
-        stamp = rospy.Time.from_sec(float(output.stamp))
+        stamp = self.ros_stamp(float(output.stamp))
         hdr = convert.header(stamp, self.params.map_frame)
         pose = np.asarray(output.pose, dtype=float)
         self.pose_pub.publish(convert.pose_with_covariance(pose, output.pose_covariance, hdr))
@@ -350,10 +378,14 @@ class LineslamNode:
         self.map_pub.publish(convert.map_markers(output.map, hdr, observed_segments=observed))
 
         if self.params.publish_tf:
+            # Dated ahead of the scan, so that tf users asking for "now" (rviz, planners)
+            # find map→odom until the next step publishes it again, as amcl and gmapping do.
             map_to_odom = np.asarray(self.slam.map_to_odom(), dtype=float)
             if np.all(np.isfinite(map_to_odom)):
+                ahead = stamp + rospy.Duration.from_sec(self.params.transform_tolerance)
+                tf_hdr = convert.header(ahead, self.params.map_frame)
                 self._tf_broadcaster.sendTransform(
-                    convert.transform_msg(map_to_odom, hdr, self.params.odom_frame)
+                    convert.transform_msg(map_to_odom, tf_hdr, self.params.odom_frame)
                 )
 
 
