@@ -78,13 +78,15 @@ def settle(probe: Probe, topic: str, quiet: float = 2.5, timeout: float = 60.0) 
 
 
 def test_node_matches_lineslam_run_on_a_real_bag(ros: RosSession, data_dir: Path) -> None:  # noqa: F811
-    from lineslam.config import Config
+    from lineslam.cli import build_config
     from lineslam.pipeline import run
-    from lineslam.sources import SourceOptions, open_source
+    from lineslam.sources import open_source
 
     bag = dataset(data_dir, "mrpt-sena/sena.bag")
-    with open_source(bag, SourceOptions()) as source:
-        expected = run(source, Config(), source_kind="rosbag")
+    config, kind = build_config(None, bag, {})  # exactly what `lineslam run sena.bag` uses
+    assert kind == "rosbag"
+    with open_source(bag, config.source) as source:
+        expected = run(source, config, source_kind=kind)
     assert expected.steps > 200
 
     node = start_node(ros)

@@ -53,6 +53,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 
 from lineslam.config import Config, load_config
 from lineslam.pipeline import Slam, StepOutput, resolve_frontend
+from lineslam.sources.recommended import recommended_config
 from lineslam.records import FloatArray, OdometryRecord, Record, ScanRecord
 from lineslam.ros import convert
 from lineslam.ros.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
@@ -118,12 +119,19 @@ def _pose3(value: Any) -> tuple[float, float, float]:
 
 
 def node_config() -> Config:
-    """The filter's config from ``~config`` (YAML path, optional) and ``~overrides`` (dict)."""
+    """The filter's config: the defaults of ``~profile`` ("rosbag": a real robot, as
+    `lineslam run` uses for bags; "sim": lineslam's simulated world), then ``~config`` (YAML
+    path, optional), then ``~overrides`` (dict)."""
+    profile = str(rospy.get_param("~profile", "rosbag") or "rosbag")
+    if profile not in ("rosbag", "sim"):
+        raise LineslamError(f"~profile must be 'rosbag' or 'sim', got {profile!r}")
     path = str(rospy.get_param("~config", "") or "")
     overrides = rospy.get_param("~overrides", {}) or {}
     if not isinstance(overrides, dict):
         raise LineslamError(f"~overrides must be a dict of config sections, got {overrides!r}")
-    return load_config(Path(path) if path else None, dict(overrides))
+    base = recommended_config(profile)
+    base.pop("source", None)  # the node reads ROS topics, not a file source
+    return load_config(Path(path) if path else None, dict(overrides), base=base)
 
 
 class LineslamNode:

@@ -38,6 +38,8 @@
 
   <!-- The node -->
   <arg name="config" default="" doc="a lineslam YAML config (empty: the defaults)"/>
+  <arg name="profile" default="$(eval 'sim' if (arg('simulator') or (arg('dataset3') and not arg('dataset1') and not arg('dataset2') and not arg('bag'))) else 'rosbag')"
+       doc="config defaults: sim (lineslam's simulated world) or rosbag (a real robot)"/>
   <arg name="odom_topic" default="/odom"/>
   <arg name="scan_topic" default="/scan"/>
   <arg name="base_frame" default="base_link"/>
@@ -63,6 +65,7 @@
     <param name="scan_topic" value="$(arg scan_topic)"/>
     <param name="base_frame" value="$(arg base_frame)"/>
     <param name="config" value="$(arg config)"/>
+    <param name="profile" value="$(arg profile)"/>
   </node>
 
   <group if="$(arg _play)">
