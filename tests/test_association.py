@@ -1,0 +1,106 @@
+"""Association: χ² gates, Mahalanobis distances, nearest neighbour rules, extent gating."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from lineslam.association import (
+    Compatibility,
+    chi2_threshold,
+    compatibility,
+    gate_by_extent,
+    mahalanobis2,
+    nearest_neighbour,
+    segment_gaps,
+)
+from lineslam.features.base import FeatureKind
+from lineslam.state import JointState
+
+
+def test_chi2_threshold_is_the_quantile() -> None:
+    for conf in (0.5, 0.9, 0.95, 0.99):
+        assert chi2_threshold(conf, 2) == pytest.approx(chi2.ppf(conf, 2))
+    assert chi2_threshold(0.95, 2) == pytest.approx(5.991464547)
+    with pytest.raises(ValueError):
+        chi2_threshold(1.0)
+
+
+def test_mahalanobis_matches_solve() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.normal(size=(2, 2))
+        s = a @ a.T + 0.1 * np.eye(2)
+        v = rng.normal(size=2)
+        assert mahalanobis2(v, s) == pytest.approx(v @ np.linalg.solve(s, v))
+
+
+def compat_from(d2: np.ndarray) -> Compatibility:
+    m, n = d2.shape
+    return Compatibility(
+        np.arange(n),
+        np.zeros((m, n, 2)),
+        np.zeros((m, n, 2, 2)),
+        np.zeros((m, n, 2, 2)),
+        d2,
+        np.zeros((n, 2, 3)),
+        np.zeros((n, 2, 2)),
+    )
+
+
+def test_nearest_neighbour_gives_each_feature_once() -> None:
+    gate = chi2_threshold(0.95)
+    d2 = np.array(
+        [
+            [1.0, 50.0, 50.0],  # obs 0 → feature 0
+            [0.5, 50.0, 50.0],  # obs 1 wants feature 0 too and is closer: it wins
+            [50.0, 50.0, 2.0],  # obs 2 → feature 2
+            [500.0, 500.0, 500.0],  # obs 3: new
+            [9.0, 500.0, 500.0],  # obs 4: outside the gate, inside the new-feature gate
+        ]
+    )
+    a = nearest_neighbour(compat_from(d2), gate, chi2_threshold(0.9999))
+    assert a.pairs == [(1, 0), (2, 2)]
+    assert a.new == [3]
+    assert sorted(a.ambiguous) == [0, 4]
+
+
+def test_every_observation_is_new_in_an_empty_map() -> None:
+    a = nearest_neighbour(compat_from(np.zeros((3, 0))), chi2_threshold(0.95))
+    assert a.new == [0, 1, 2] and not a.pairs
+
+
+def line_state() -> JointState:
+    state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-4, 1e-4, 1e-5]))
+    state.augment(
+        np.array([[2.0, np.pi / 2], [2.0, 0.0]]),  # y = 2 and x = 2
+        np.array([np.diag([1e-4, 1e-5])] * 2),
+        FeatureKind.LINE,
+    )
+    state.features[0].extent = np.array([[-1.0, 2.0], [1.0, 2.0]])
+    state.features[1].extent = np.array([[2.0, -1.0], [2.0, 1.0]])
+    return state
+
+
+def test_compatibility_of_an_exact_observation_is_small() -> None:
+    state = line_state()
+    z = np.array([[2.0, np.pi / 2], [2.0, 0.0]])
+    r = np.array([np.diag([1e-4, 1e-5])] * 2)
+    c = compatibility(state, FeatureKind.LINE, z, r)
+    assert c.d2[0, 0] < 1e-9 and c.d2[1, 1] < 1e-9
+    assert c.d2[0, 1] > 1e3 and c.d2[1, 0] > 1e3
+
+
+def test_segment_gaps_and_extent_gate() -> None:
+    state = line_state()
+    # Segments on y = 2: one overlapping the extent, one 4 m beyond its end.
+    endpoints = np.array([[[0.5, 2.0], [1.5, 2.0]], [[5.0, 2.0], [6.0, 2.0]]])
+    gaps = segment_gaps(state, np.array([0, 1]), endpoints)
+    assert gaps[0, 0] == pytest.approx(0.0) and gaps[1, 0] == pytest.approx(4.0)
+    z = np.array([[2.0, np.pi / 2], [2.0, np.pi / 2]])
+    r = np.array([np.diag([1e-4, 1e-5])] * 2)
+    c = gate_by_extent(compatibility(state, FeatureKind.LINE, z, r), state, endpoints, 1.0)
+    a = nearest_neighbour(c, chi2_threshold(0.95), chi2_threshold(0.9999))
+    assert a.pairs == [(0, 0)]
+    assert a.new == [1]  # a distinct collinear wall becomes its own feature
