@@ -11,12 +11,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray, model_for
+from lineslam.geometry import wrap_angle
 from lineslam.state import JointState
 
 if TYPE_CHECKING:
@@ -77,8 +78,15 @@ def compatibility(
     z: FloatArray,
     r: FloatArray,
     feature_indices: IntArray | None = None,
+    linearization: Literal["current", "first"] = "current",
 ) -> Compatibility:
-    """Individual compatibility of observations z (m, 2) of one kind with that kind's features."""
+    """Individual compatibility of observations z (m, 2) of one kind with that kind's features.
+
+    ``linearization`` says where the Jacobians H_r, H_f are evaluated: at the current feature
+    estimates, or (``"first"``, the first-estimates Jacobian EKF) at each feature's first
+    estimate, with the robot at its current estimate. Predictions and innovations always use
+    the current estimate; S and everything downstream (gating, JCBB, the update) use these H.
+    """
     if feature_indices is None:
         feature_indices = state.indices_of_kind(kind)
     idx = np.asarray(feature_indices, dtype=int)
@@ -95,10 +103,30 @@ def compatibility(
             np.zeros((n, 2, 3)),
             np.zeros((n, 2, 2)),
         )
-    predicted, h_r, h_f = model.predict(state.pose, state.feature_values(idx))
+    current = state.feature_values(idx)
+    predicted, h_r, h_f = model.predict(state.pose, current)
+    if linearization == "first":
+        first = np.array([state.features[j].first_estimate for j in idx], dtype=float)
+        _, h_r, h_f = model.predict(state.pose, _in_chart_of(kind, first, current))
     v, r_aligned = model.innovations(z, np.asarray(r, dtype=float), predicted)
     s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
     return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+
+
+def _in_chart_of(kind: FeatureKind, values: FloatArray, reference: FloatArray) -> FloatArray:
+    """``values`` in the representation of ``reference`` (row by row), for Jacobians at them.
+
+    A line has two representations, (ρ, φ) and (−ρ, φ + π); the state keeps ρ ≥ 0, so a line
+    whose estimate crossed the world origin since its first estimate changed representation,
+    and a Jacobian at the first estimate must be taken in the current one. Points have one.
+    """
+    if kind != FeatureKind.LINE:
+        return values
+    out = np.array(values, dtype=float)
+    flip = np.abs(wrap_angle(out[:, 1] - reference[:, 1])) > np.pi / 2
+    out[flip, 0] *= -1.0
+    out[flip, 1] = wrap_angle(out[flip, 1] + np.pi)
+    return out
 
 
 @dataclass

@@ -246,6 +246,216 @@ def bench(
         Console().print(format_filter_table(rows))
 
 
+# -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------
+
+RunsOpt = Annotated[int, typer.Option(help="Number of seeded runs of the simulated world.")]
+FirstSeedOpt = Annotated[int, typer.Option(help="Seed of the first run (then +1 per run).")]
+WorkersOpt = Annotated[
+    int | None, typer.Option(help="Parallel workers (default: one per CPU; 1: sequential).")
+]
+RayOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--ray",
+        help="Run on Ray: 'auto' starts a local Ray for this run, else a cluster address "
+        "(e.g. ray://head:10001) to connect to. Needs the ray extra.",
+    ),
+]
+
+
+def _sim_config(config_file: Path | None, laps: float | None, sets: list[str] | None) -> Any:
+    config, kind = build_config(config_file, None, {"sim.laps": laps}, sets)
+    if kind != "sim":
+        fail("Monte Carlo runs and sweeps use the simulated world (source.kind sim)")
+    return config
+
+
+def _table_console() -> Console:
+    """stdout for tables: wide enough for them when stdout is a file or a pipe (rich: 80)."""
+    return Console() if sys.stdout.isatty() else Console(width=160)
+
+
+def _progress(total: int, what: str, quiet: bool) -> tuple[Any, Any]:
+    """A progress bar on stderr and its on_done(n) callback (no bar with --quiet)."""
+    if quiet:
+        return None, None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    bar = Progress(
+        f"[bold]lineslam[/] {what}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    )
+    task = bar.add_task(what, total=total)
+    return bar, lambda n: bar.update(task, completed=n)
+
+
+@app.command("eval")
+def evaluate(
+    runs: RunsOpt = 20,
+    first_seed: FirstSeedOpt = 0,
+    laps: Annotated[float | None, typer.Option(help="Laps of each run.")] = 1.0,
+    jacobians: Annotated[
+        str, typer.Option(help="standard, fej, or standard,fej to compare them.")
+    ] = "standard",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Folder for summary.json, runs.csv, plots.")
+    ] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the JSON summary.")] = False,
+    config_file: ConfigOpt = None,
+    sets: SetOpt = None,
+    workers: WorkersOpt = None,
+    ray: RayOpt = None,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).")] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Monte Carlo consistency on the simulated world: ANEES and NIS with their 95 % χ² bands,
+    position/heading RMSE and map error over RUNS seeded runs (standard vs FEJ)."""
+    import json
+
+    from lineslam.studies import executor_spec, run_eval, seed_range
+
+    variants = [j.strip() for j in jacobians.split(",") if j.strip()]
+    try:
+        config = _sim_config(config_file, laps, sets)
+        seeds = seed_range(runs, first_seed)
+        bar, on_done = _progress(runs * len(variants), "Monte Carlo runs", quiet or json_output)
+        if bar is not None:
+            bar.start()
+        try:
+            report = run_eval(
+                config,
+                seeds,
+                jacobians=variants,
+                executor=executor_spec(workers, ray),
+                out_dir=out,
+                plots=plots,
+                on_done=on_done,
+            )
+        finally:
+            if bar is not None:
+                bar.stop()
+    except LineslamError as err:
+        fail(str(err))
+        return
+    if json_output:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
+    else:
+        _table_console().print(report)
+        if out is not None:
+            console.print(f"wrote {len(report.files)} files to {out}", highlight=False)
+
+
+@app.command()
+def sweep(
+    runs: RunsOpt = 10,
+    first_seed: FirstSeedOpt = 0,
+    laps: Annotated[float | None, typer.Option(help="Laps of each run.")] = 1.0,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="A swept parameter and its values, e.g. --set association.confidence=0.9,0.99 "
+            "(repeat for a grid; one value: a fixed setting).",
+        ),
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for sweep.csv and plots.")] = (
+        Path("results/sweep")
+    ),
+    config_file: ConfigOpt = None,
+    workers: WorkersOpt = None,
+    ray: RayOpt = None,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Sweep seeds × parameter values on the simulated world in parallel (local processes or
+    Ray); one merged CSV and plots. Results equal a sequential run of the same seeds."""
+    from lineslam.studies import executor_spec, parse_grid, run_sweep_job, seed_range
+
+    try:
+        config = _sim_config(config_file, laps, None)
+        grid = parse_grid(sets)
+        seeds = seed_range(runs, first_seed)
+        total = runs
+        for values in grid.values():
+            total *= len(values)
+        bar, on_done = _progress(total, "sweep runs", quiet)
+        if bar is not None:
+            bar.start()
+        try:
+            report = run_sweep_job(
+                config,
+                seeds,
+                grid,
+                executor=executor_spec(workers, ray),
+                out_dir=out,
+                plots=plots,
+                on_done=on_done,
+            )
+        finally:
+            if bar is not None:
+                bar.stop()
+    except LineslamError as err:
+        fail(str(err))
+        return
+    _table_console().print(report)
+
+
+@app.command()
+def smooth(
+    source: Annotated[
+        Path | None,
+        typer.Argument(help="Dataset (e.g. an MRCLAM folder). None: the simulated world."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Folder for smoothing.json and TUM files.")
+    ] = None,
+    method: Annotated[str, typer.Option(help="lm (batch Levenberg–Marquardt) | isam2.")] = "lm",
+    runs: Annotated[int, typer.Option(help="Simulated world: seeded runs.")] = 1,
+    first_seed: FirstSeedOpt = 0,
+    laps: Annotated[float | None, typer.Option(help="Simulated world: laps.")] = None,
+    max_scans: Annotated[int | None, typer.Option(help="Stop after this many scans.")] = None,
+    robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
+    config_file: ConfigOpt = None,
+    sets: SetOpt = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """The GTSAM smoothing baseline on the filter's own inputs and associations: ATE of the
+    EKF vs smoothing and the time each took (needs the gtsam extra)."""
+    import json
+
+    from lineslam.studies import run_smooth_job, seed_range
+
+    if method not in ("lm", "isam2"):
+        fail(f"--method {method!r}: expected lm or isam2")
+    try:
+        config, kind = build_config(
+            config_file,
+            source,
+            {"sim.laps": laps, "source.max_scans": max_scans, "source.robot": robot},
+            sets,
+        )
+        seeds = seed_range(runs, first_seed) if kind == "sim" else []
+        report = run_smooth_job(
+            source,
+            kind,
+            config,
+            seeds=seeds,
+            method="isam2" if method == "isam2" else "lm",
+            out_dir=out,
+        )
+    except LineslamError as err:
+        fail(str(err))
+        return
+    if json_output:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
+    else:
+        _table_console().print(report)
+
+
 def limit_blas_threads() -> None:
     """One BLAS thread unless the user chose otherwise.
 

@@ -79,6 +79,19 @@ class MapConfig(_Section):
     view_range_m: float = Field(8.0, gt=0.0)
 
 
+class EkfConfig(_Section):
+    """Where the filter evaluates its measurement Jacobians.
+
+    ``standard``: at the current estimate. ``fej``: the feature part at each feature's first
+    estimate (Huang, Mourikis & Roumeliotis 2008), so that the linearized system keeps the
+    unobservable directions of the true one (global translation and rotation) and the filter
+    does not gain spurious information about them: the cure for the overconfidence of the
+    standard EKF in long runs. Innovations always use the current estimate.
+    """
+
+    jacobians: Literal["standard", "fej"] = "standard"
+
+
 class OutputConfig(_Section):
     plots: bool = True
 
@@ -94,6 +107,7 @@ class Config(_Section):
     source: SourceOptions = SourceOptions()
     sim: SimConfig = SimConfig()
     output: OutputConfig = OutputConfig()
+    ekf: EkfConfig = EkfConfig()
     frontend: Literal["auto", "lines", "scan"] = "auto"
 
     @model_validator(mode="after")

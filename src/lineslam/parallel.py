@@ -8,7 +8,9 @@ sweep run sequentially give identical tables.
 Executors:
 
 * ``"sequential"`` — this process (debugging, tests, one core);
-* ``"process"`` — ``concurrent.futures.ProcessPoolExecutor`` with ``workers`` processes;
+* ``"process"`` — ``concurrent.futures.ProcessPoolExecutor`` with ``workers`` *spawned*
+  processes (a script calling it needs the usual ``if __name__ == "__main__":`` guard, as on
+  macOS and Windows and with Python ≥ 3.14's default everywhere);
 * ``"ray"`` — a Ray cluster: ``ray_address="auto"`` (or None) starts a local Ray for this call and
   shuts it down afterwards; any other address connects to an existing cluster (which must have
   lineslam installed in its Python environment). Ray is an optional extra, imported lazily.
@@ -102,13 +104,18 @@ def _map_processes(
     spec: ExecutorSpec,
     on_done: Callable[[int], None] | None,
 ) -> list[R]:
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    _limit_blas()  # inherited by the workers (they are started after this)
+    # Spawned, not forked: a forked worker inherits this process's already started BLAS
+    # thread pool, and N workers × M BLAS threads on N cores made runs ~10× slower. A spawned
+    # worker imports numpy afresh, after the single-thread setting it inherits from here.
+    _limit_blas()
+    context = multiprocessing.get_context("spawn")
     chunks = _chunks(items, spec.chunk_size)
     results: list[list[R] | None] = [None] * len(chunks)
     done = 0
-    with ProcessPoolExecutor(max_workers=spec.workers, initializer=_limit_blas) as pool:
+    with ProcessPoolExecutor(max_workers=spec.workers, mp_context=context) as pool:
         futures = {pool.submit(_run_chunk, fn, chunk): i for i, chunk in enumerate(chunks)}
         for future in as_completed(futures):
             i = futures[future]

@@ -397,7 +397,10 @@ class Slam:
             return None
         assert self.state is not None
         z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
-        compat = compatibility(self.state, kind, z, obs.covariances)
+        fej = self.config.ekf.jacobians == "fej"
+        compat = compatibility(
+            self.state, kind, z, obs.covariances, linearization="first" if fej else "current"
+        )
         return associate(compat, self.state, self.config.association), compat
 
     def _update(
