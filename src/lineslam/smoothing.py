@@ -283,7 +283,8 @@ class SmoothingResult:
     features: dict[int, FloatArray]
     ate_ekf_m: float
     ate_smoothing_m: float
-    ekf_time_s: float  # the filter run (Result.runtime_s)
+    ekf_time_s: float  # the filter's own steps (Σ step timings: no reading, no decoding)
+    ekf_wall_s: float  # the whole run as timed by the Result (includes reading the source)
     smoothing_time_s: float  # graph building + optimization
     iterations: int
     initial_error: float
@@ -309,6 +310,7 @@ class SmoothingResult:
             "ate_smoothing_m": fin(self.ate_smoothing_m),
             "ratio_ekf_over_smoothing": fin(self.ratio),
             "ekf_time_s": self.ekf_time_s,
+            "ekf_wall_s": self.ekf_wall_s,
             "smoothing_time_s": self.smoothing_time_s,
             "iterations": self.iterations,
             "initial_error": self.initial_error,
@@ -372,7 +374,8 @@ def smooth(
         features=features,
         ate_ekf_m=ate_rmse(result.poses, truth),
         ate_smoothing_m=ate_rmse(poses, truth),
-        ekf_time_s=float(result.runtime_s),
+        ekf_time_s=float(np.sum(result.timings.get("step", np.zeros(0)))),
+        ekf_wall_s=float(result.runtime_s),
         smoothing_time_s=elapsed,
         iterations=iterations,
         initial_error=initial_error,
