@@ -77,3 +77,14 @@ def test_config_command_prints_the_effective_config() -> None:
     assert data["map"]["min_observations"] == 4
     assert data["sim"]["laps"] == 2
     assert data["association"]["confidence"] == 0.95
+
+
+def test_options_and_set_values_merge_section_by_section() -> None:
+    from lineslam.cli import build_config
+
+    config, kind = build_config(
+        None, None, {"source.max_scans": 7}, ["source.robot=2", "map.min_observations=2"]
+    )
+    assert kind == "sim"
+    assert config.source.max_scans == 7 and config.source.robot == 2
+    assert config.map.min_observations == 2

@@ -202,4 +202,9 @@ def open_source(
     factory = SOURCE_KINDS.get(kind)
     if factory is None:  # pragma: no cover - SourceOptions.kind is a Literal of the keys
         raise SourceError(f"unknown source kind {kind!r}; known: {', '.join(SOURCE_KINDS)}")
-    return factory(None if path is None else Path(path), options, sim_config)
+    source = factory(None if path is None else Path(path), options, sim_config)
+    if options.add_odometry_noise is not None:
+        from lineslam.sources.noisy import NoisyOdometrySource
+
+        return NoisyOdometrySource(source, options.add_odometry_noise)
+    return source

@@ -58,6 +58,16 @@ class Source(Protocol):
     def __iter__(self) -> Iterator[Record]: ...
 
 
+class OdometryNoise(BaseModel):
+    """Noise added to each odometry increment (σ per increment; degrees for the angle)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sigma_xy_m: Annotated[float, Field(ge=0.0)] = 0.02
+    sigma_theta_deg: Annotated[float, Field(ge=0.0)] = 1.0
+    seed: int = 0
+
+
 class SourceOptions(BaseModel):
     """How to open and window a source. Every field has a default that works for the shared data.
 
@@ -88,6 +98,9 @@ class SourceOptions(BaseModel):
     #: MRCLAM bearing noise (σ, degrees, like every angle in the config). The residuals have a
     #: standard deviation of 0.7–1.1° (robust estimate 0.35–0.65°).
     mrclam_bearing_sigma_deg: Annotated[float, Field(gt=0.0)] = 1.0
+    #: Corrupt the odometry with this noise and keep the original as the reference (for
+    #: corrected logs such as Freiburg 079, whose odometry fields are the corrected poses).
+    add_odometry_noise: OdometryNoise | None = None
 
     @model_validator(mode="after")
     def _window_is_ordered(self) -> SourceOptions:
