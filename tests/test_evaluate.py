@@ -160,6 +160,7 @@ def test_summarize_hand_case() -> None:
     np.testing.assert_allclose(s.position_rmse_t, np.sqrt((0.01 + 0.04) / 2))
     assert s.nees_band == chi2_band(3, 2)
     assert s.map_error()["map_rmse_rho_m"] == pytest.approx(0.015)
+    assert np.isnan(s.median_run_anees)  # the hand-made traces carry no per-run ANEES
     lo, hi = s.nees_band
     assert s.nees_fraction_in_band == pytest.approx(np.mean([lo <= 2.0 <= hi, lo <= 4.0 <= hi]))
 

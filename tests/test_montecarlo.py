@@ -48,6 +48,7 @@ def test_accuracy_statistics_are_sane(twenty_runs: MonteCarloSummary) -> None:
     assert 0.0 < s.heading_rmse_deg < 3.0
     assert s.map_error()["map_rmse_rho_m"] < 0.05
     assert s.to_json()["runs"] == 20
+    assert 2.0 < s.median_run_anees < 4.5
 
 
 def test_runs_are_reproducible_and_seeds_differ() -> None:

@@ -106,6 +106,17 @@ class MonteCarloSummary:
         return float(self.anees_t[ok].mean()) if ok.any() else float("nan")
 
     @property
+    def median_run_anees(self) -> float:
+        """Median over runs of each run's own time-averaged NEES.
+
+        Robust to the few runs that lose track (a failed association makes one run's NEES
+        explode and dominate the mean): a median near 3 with a large ANEES says "a few runs
+        fail", not "every run is overconfident".
+        """
+        values = [m["anees"] for m in self.per_run if m.get("anees") is not None]
+        return float(np.median(values)) if values else float("nan")
+
+    @property
     def nees_fraction_in_band(self) -> float:
         """Share of steps with ANEES(t) inside the band (≈ confidence when consistent)."""
         ok = np.isfinite(self.anees_t)
@@ -164,6 +175,7 @@ class MonteCarloSummary:
             "anees": _finite(self.anees),
             "nees_band": [lo, hi],
             "consistent": self.consistent,
+            "median_run_anees": _finite(self.median_run_anees),
             "nees_fraction_in_band": _finite(self.nees_fraction_in_band),
             "mean_normalized_nis": _finite(self.mean_normalized_nis),
             "nis_fraction_in_band": _finite(self.nis_fraction_in_band),
