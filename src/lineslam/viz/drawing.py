@@ -7,10 +7,16 @@ from matplotlib.axes import Axes
 from matplotlib.patches import Ellipse
 
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import line_direction
+from lineslam.viz.shapes import CHI2_2_95_SQRT, line_segment_for_drawing
 
-# 95% of a 2-D Gaussian lies inside √χ²₂(0.95) = 2.4477 standard ellipses.
-CHI2_2_95_SQRT = 2.447746830680816
+__all__ = [
+    "CHI2_2_95_SQRT",
+    "covariance_ellipse",
+    "draw_line_map",
+    "draw_robot",
+    "draw_truth_map",
+    "line_segment_for_drawing",
+]
 
 
 def covariance_ellipse(
@@ -22,18 +28,6 @@ def covariance_ellipse(
     angle = float(np.degrees(np.arctan2(vecs[1, 1], vecs[0, 1])))
     width, height = 2 * scale * np.sqrt(vals[1]), 2 * scale * np.sqrt(vals[0])
     return Ellipse(tuple(mean), width, height, angle=angle, **kwargs)
-
-
-def line_segment_for_drawing(
-    line: FloatArray, extent: FloatArray | None, half: float = 1.0
-) -> FloatArray:
-    """Endpoints to draw a line: its observed extent, else a short piece around the foot point."""
-    if extent is not None and np.all(np.isfinite(extent)):
-        return extent
-    rho, phi = line
-    foot = rho * np.array([np.cos(phi), np.sin(phi)])
-    d = line_direction(line)
-    return np.array([foot - half * d, foot + half * d])
 
 
 def draw_line_map(
