@@ -312,8 +312,11 @@ def evaluate(
     plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Monte Carlo consistency on the simulated world: ANEES and NIS with their 95 % χ² bands,
-    position/heading RMSE and map error over RUNS seeded runs (standard vs FEJ)."""
+    """Monte Carlo consistency (ANEES, NIS with 95 % χ² bands) on the simulated world.
+
+    RUNS seeded runs; also position/heading RMSE and map error; --jacobians standard,fej
+    compares the standard EKF with the first-estimates Jacobian EKF.
+    """
     import json
 
     from lineslam.studies import executor_spec, run_eval, seed_range
@@ -371,8 +374,10 @@ def sweep(
     plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Sweep seeds × parameter values on the simulated world in parallel (local processes or
-    Ray); one merged CSV and plots. Results equal a sequential run of the same seeds."""
+    """Sweep seeds × parameters on the simulated world in parallel (processes or Ray).
+
+    One merged CSV and plots; the results equal a sequential run of the same seeds.
+    """
     from lineslam.studies import executor_spec, parse_grid, run_sweep_job, seed_range
 
     try:
@@ -423,8 +428,10 @@ def smooth(
     sets: SetOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """The GTSAM smoothing baseline on the filter's own inputs and associations: ATE of the
-    EKF vs smoothing and the time each took (needs the gtsam extra)."""
+    """EKF vs GTSAM smoothing on the same inputs and associations (ATE and time).
+
+    Needs the gtsam extra: pip install 'lineslam[gtsam]'.
+    """
     import json
 
     from lineslam.studies import run_smooth_job, seed_range

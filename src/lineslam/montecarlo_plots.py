@@ -49,7 +49,8 @@ def plot_nees(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
             s.time_s,
             s.anees_t,
             color=color,
-            lw=1.0,
+            lw=0.8,
+            alpha=0.75,  # several variants overlap: let the one below show through
             label=f"{_label(s, i)}: ANEES {s.anees:.2f} ({s.runs} runs)",
         )
         lo, hi = s.nees_band
