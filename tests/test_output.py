@@ -66,3 +66,13 @@ def test_metrics_are_strict_json(tmp_path: Path, short_result) -> None:
     write_results(short_result, tmp_path, metrics, plots=False)
     text = (tmp_path / "metrics.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
+
+
+def test_written_files_are_not_private(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    path = atomic_write(tmp_path / "a.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask

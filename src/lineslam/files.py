@@ -17,6 +17,10 @@ def atomic_write(path: str | Path, data: str | bytes) -> Path:
     except OSError as err:
         raise OutputError(f"{path}: cannot write: {err.strerror or err}") from err
     try:
+        # mkstemp makes the file private (0600); results are ordinary files (0666 & ~umask).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data.encode("utf-8") if isinstance(data, str) else data)
         os.replace(tmp, path)

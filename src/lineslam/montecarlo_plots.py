@@ -7,18 +7,14 @@ summaries (e.g. standard vs FEJ) share each figure, which is the comparison user
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from lineslam.files import atomic_write, prepare_folder
+from lineslam.files import prepare_folder
+from lineslam.viz.plots import new_figure, save_figure
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -29,11 +25,8 @@ COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:b
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    buf = io.BytesIO()
     fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write(path, buf.getvalue())
+    return save_figure(fig, path, dpi=110)
 
 
 def _label(summary: MonteCarloSummary, i: int) -> str:
@@ -42,7 +35,8 @@ def _label(summary: MonteCarloSummary, i: int) -> str:
 
 def plot_nees(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
     """ANEES(t) of each summary with its N-run 95 % band (log scale: divergence is obvious)."""
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig = new_figure(9, 4.5)
+    ax = fig.subplots()
     for i, s in enumerate(summaries):
         color = COLORS[i % len(COLORS)]
         ax.plot(
@@ -68,7 +62,8 @@ def plot_nees(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
 
 def plot_nis(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
     """Average normalized NIS(t) with its per-step band (it depends on the step's total dof)."""
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig = new_figure(9, 4.5)
+    ax = fig.subplots()
     for i, s in enumerate(summaries):
         color = COLORS[i % len(COLORS)]
         ax.plot(
@@ -91,7 +86,8 @@ def plot_nis(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
 
 def plot_rmse(summaries: Sequence[MonteCarloSummary], path: Path) -> Path:
     """Position and heading RMSE across runs over time."""
-    fig, (ax_p, ax_h) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig = new_figure(9, 6)
+    ax_p, ax_h = fig.subplots(2, 1, sharex=True)
     for i, s in enumerate(summaries):
         color = COLORS[i % len(COLORS)]
         ax_p.plot(s.time_s, s.position_rmse_t, color=color, lw=1.0, label=_label(s, i))
@@ -120,7 +116,8 @@ def plot_sweep(rows: Sequence[dict[str, Any]], x: str, y: str, path: Path) -> Pa
     Rows with another varied parameter are grouped by it (one line per value), so a two-way
     sweep still reads as one figure.
     """
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig = new_figure(8, 4.5)
+    ax = fig.subplots()
     groups: dict[str, list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault(str(row.get("group", "")), []).append(row)

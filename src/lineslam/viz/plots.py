@@ -24,17 +24,19 @@ if TYPE_CHECKING:
     from lineslam.pipeline import Result
 
 
-def _figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
+    """A figure on its own Agg canvas: no pyplot, so no global backend switch."""
     fig = Figure(figsize=(width, height))
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path, dpi: int = 120) -> Path:
+    """Render to PNG in memory, then write atomically."""
     from lineslam.files import atomic_write
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
+    fig.savefig(buf, format="png", dpi=dpi)
     return atomic_write(path, buf.getvalue())
 
 
@@ -45,7 +47,7 @@ def _elapsed(result: Result) -> np.ndarray:
 
 def plot_map(result: Result, path: Path, ellipses: int = 30) -> Path:
     """The estimated map with uncertainty, the true map when known, and the three paths."""
-    fig = _figure(9, 8)
+    fig = new_figure(9, 8)
     ax = fig.add_subplot()
     tm = result.truth_map
     if tm is not None:
@@ -84,7 +86,7 @@ def plot_map(result: Result, path: Path, ellipses: int = 30) -> Path:
     ax.set_title(f"{result.source_name or 'run'} — {result.config.stage}, {result.steps} steps")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_pose_error(result: Result, path: Path) -> Path | None:
@@ -100,7 +102,7 @@ def plot_pose_error(result: Result, path: Path) -> Path | None:
     t = _elapsed(result)[ok]
     err = pose_errors(result.poses[ok], truth[ok])
     sigma = np.sqrt(np.clip(np.diagonal(result.covariances[ok], axis1=1, axis2=2), 0.0, None))
-    fig = _figure(9, 7)
+    fig = new_figure(9, 7)
     axes = fig.subplots(3, 1, sharex=True)
     names = ("x error [m]", "y error [m]", "heading error [deg]")
     scale = (1.0, 1.0, float(np.rad2deg(1.0)))
@@ -117,7 +119,7 @@ def plot_pose_error(result: Result, path: Path) -> Path | None:
     axes[0].legend(loc="upper left", fontsize=8)
     axes[-1].set_xlabel("data time [s]")
     fig.suptitle(f"{result.source_name or 'run'} — pose error and ±3σ ({result.config.stage})")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_nees(result: Result, path: Path, confidence: float = 0.95) -> Path | None:
@@ -128,7 +130,7 @@ def plot_nees(result: Result, path: Path, confidence: float = 0.95) -> Path | No
         return None
     t = _elapsed(result)
     lo, hi = chi2_band(3, 1, confidence)
-    fig = _figure(9, 4.5)
+    fig = new_figure(9, 4.5)
     ax = fig.add_subplot()
     ax.axhspan(lo, hi, color="tab:green", alpha=0.15, lw=0, label=f"{confidence:.0%} χ²(3) band")
     ax.plot(t[ok], values[ok], color="0.3", lw=0.7, label="NEES")
@@ -149,13 +151,13 @@ def plot_nees(result: Result, path: Path, confidence: float = 0.95) -> Path | No
     ax.set_ylabel("NEES")
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3, which="both")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_map_size(result: Result, path: Path) -> Path:
     """Confirmed features after each step: grows without bound in the augmentation stage,
     levels off once SLAM has seen the whole environment."""
-    fig = _figure(9, 4)
+    fig = new_figure(9, 4)
     ax = fig.add_subplot()
     t = _elapsed(result)
     ax.plot(t, result.n_features, color="tab:blue", lw=1.2, label="features in the state")
@@ -176,12 +178,12 @@ def plot_map_size(result: Result, path: Path) -> Path:
     ax.set_title(f"{result.source_name or 'run'} — map size (final {final})")
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_step_time(result: Result, path: Path) -> Path:
     """Wall-clock time of each filter step and its parts (the filter's real-time budget)."""
-    fig = _figure(9, 4.5)
+    fig = new_figure(9, 4.5)
     ax: Axes = fig.add_subplot()
     t = _elapsed(result)
     colors = {
@@ -208,7 +210,7 @@ def plot_step_time(result: Result, path: Path) -> Path:
     ax.set_ylabel("time [ms]")
     ax.legend(loc="upper left", fontsize=8, ncol=5)
     ax.grid(alpha=0.3, which="both")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def write_run_plots(result: Result, out_dir: Path) -> list[Path]:
