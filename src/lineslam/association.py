@@ -1,4 +1,4 @@
-"""Data association: Mahalanobis distances, the χ² gate, nearest neighbour.
+"""Data association: Mahalanobis distances, the χ² gate, nearest neighbour, JCBB.
 
 Individual compatibility of observation i with feature j:
     v_ij = z_i ⊖ h(x̂_r, f̂_j)      (angles wrapped, lines aligned to the prediction's sign)
@@ -183,12 +183,218 @@ def associate(compat: Compatibility, state: JointState, config: AssociationConfi
     threshold = chi2_threshold(config.confidence, 2)
     new_threshold = chi2_threshold(config.new_feature_confidence, 2)
     if config.method == "jcbb":
-        return joint_compatibility_branch_and_bound(compat, state, config.confidence)
+        return joint_compatibility_branch_and_bound(
+            compat,
+            state,
+            config.confidence,
+            new_confidence=config.new_feature_confidence,
+            max_nodes=config.jcbb_max_nodes,
+        )
     return nearest_neighbour(compat, threshold, new_threshold)
 
 
+# -- joint compatibility ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JcbbSearch:
+    """The outcome of the interpretation-tree search (before the NN fallback is applied).
+
+    ``pairs`` are (observation, column) of the best jointly compatible hypothesis, ``d2`` its
+    joint Mahalanobis distance, ``nodes`` the hypotheses tested, ``exhausted`` whether the node
+    budget ran out before the search was complete (then ``pairs`` is only the best so far).
+    """
+
+    pairs: list[tuple[int, int]]
+    d2: float
+    nodes: int
+    exhausted: bool
+
+
+def joint_predicted_covariance(
+    state: JointState, compat: Compatibility, columns: IntArray
+) -> FloatArray:
+    """H P Hᵀ (2k × 2k) for the features at ``columns`` of ``compat``, cross blocks included.
+
+    The off-diagonal blocks H_a P H_bᵀ are what makes joint compatibility worth its cost: every
+    prediction shares the robot's error, so the innovations of a correct hypothesis are
+    correlated and a set of individually plausible but mutually inconsistent pairings is not.
+    Uses the Jacobians ``compatibility`` computed (the one place they are evaluated).
+    """
+    cols = np.asarray(columns, dtype=int)
+    k = cols.shape[0]
+    idx = compat.feature_indices[cols]
+    rows = np.concatenate([np.arange(3), (3 + 2 * idx[:, None] + np.arange(2)).ravel()]).astype(int)
+    p_sub = state.P[np.ix_(rows, rows)]
+    h = np.zeros((2 * k, 3 + 2 * k))
+    h[:, :3] = compat.h_r[cols].reshape(2 * k, 3)
+    for a in range(k):
+        h[2 * a : 2 * a + 2, 3 + 2 * a : 5 + 2 * a] = compat.h_f[cols[a]]
+    c = h @ p_sub @ h.T
+    return np.asarray(0.5 * (c + c.T))
+
+
+def _chol2_inverse(m: FloatArray) -> FloatArray | None:
+    """L⁻¹ for the lower Cholesky factor L of a 2×2 matrix, None unless positive definite."""
+    a = float(m[0, 0])
+    if not a > 0.0:
+        return None
+    l00 = np.sqrt(a)
+    l10 = float(m[1, 0]) / l00
+    d = float(m[1, 1]) - l10 * l10
+    if not d > 0.0:
+        return None
+    l11 = np.sqrt(d)
+    return np.array([[1.0 / l00, 0.0], [-l10 / (l00 * l11), 1.0 / l11]])
+
+
+def jcbb_search(
+    compat: Compatibility,
+    state: JointState,
+    confidence: float,
+    max_nodes: int = 5000,
+    conditional: bool = True,
+) -> JcbbSearch:
+    """Branch and bound over the interpretation tree of the individually compatible pairs.
+
+    Each level is one observation (those with no individually compatible feature are skipped:
+    they can only stay unpaired); its branches are its compatible, still unused features in
+    increasing D², then the "unpaired" branch. A hypothesis with k pairings is kept only if its
+    joint D² = νᵀ S⁻¹ ν < χ²(2k, confidence), with S = H P Hᵀ + R including the cross blocks.
+    With S = L Lᵀ, the inverse factor L⁻¹ and the whitened innovation L⁻¹ν are grown by one
+    2×2 Schur complement per pairing — O(k²) per node with plain matrix products, instead of
+    a fresh O(k³) factorization. The best hypothesis has the most pairings, ties broken by the
+    smaller joint D²; a subtree is cut as soon as it cannot reach the best hypothesis's
+    pairings, and the "unpaired" branch is explored only while it can still exceed them.
+
+    ``conditional``: each new pairing must also pass the individual χ²(2, confidence) gate
+    *given the pairings already in the hypothesis* (its conditional D², the increment of the
+    joint D²). The joint gate alone, at 2k degrees of freedom, has room for one wrong pairing
+    among many right ones — and maximizing pairings then prefers it; once the others pin the
+    robot, a wrong neighbour 0.3 m away is far outside its conditional gate.
+    """
+    m, _ = compat.shape
+    gate = chi2_threshold(confidence, 2)
+    ok = compat.d2 < gate
+    levels = [i for i in range(m) if ok[i].any()]
+    if not levels:
+        return JcbbSearch([], 0.0, 0, False)
+    cand_cols = np.flatnonzero(ok.any(axis=0))
+    c_full = joint_predicted_covariance(state, compat, cand_cols)
+    block_of = {int(c): b for b, c in enumerate(cand_cols)}
+    options: list[list[int]] = []
+    for i in levels:
+        cols = np.flatnonzero(ok[i])
+        options.append([int(c) for c in cols[np.argsort(compat.d2[i, cols], kind="stable")]])
+    thresholds = [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)]
+    n_levels = len(levels)
+
+    best_pairs: list[tuple[int, int]] = []
+    best_d2 = np.inf
+    nodes = 0
+    exhausted = False
+
+    def recurse(
+        level: int,
+        pairs: list[tuple[int, int]],
+        rows: list[int],
+        used: set[int],
+        l_inv: FloatArray,
+        white: FloatArray,
+        d2: float,
+    ) -> None:
+        nonlocal best_pairs, best_d2, nodes, exhausted
+        s = len(pairs)
+        if exhausted or s + (n_levels - level) < len(best_pairs):
+            return
+        if level == n_levels:
+            if s > len(best_pairs) or (s == len(best_pairs) and d2 < best_d2):
+                best_pairs, best_d2 = list(pairs), d2
+            return
+        i = levels[level]
+        for col in options[level]:
+            if col in used:
+                continue
+            nodes += 1
+            if nodes > max_nodes:
+                exhausted = True
+                return
+            b = 2 * block_of[col]
+            d_blk = c_full[b : b + 2, b : b + 2] + compat.observation_covariances[i, col]
+            v = compat.innovations[i, col]
+            if s:
+                cb = l_inv @ c_full[rows, b : b + 2]  # L⁻¹ B, (2s, 2)
+                l22_inv = _chol2_inverse(d_blk - cb.T @ cb)
+                if l22_inv is None:
+                    continue
+                w_new = l22_inv @ (v - cb.T @ white)
+            else:
+                l22_inv = _chol2_inverse(d_blk)
+                if l22_inv is None:
+                    continue
+                cb = np.zeros((0, 2))
+                w_new = l22_inv @ v
+            step_d2 = float(w_new @ w_new)
+            d2_new = d2 + step_d2
+            if d2_new >= thresholds[s] or (conditional and step_d2 >= gate):
+                continue
+            # [[L, 0], [Cᵀ, L22]]⁻¹ = [[L⁻¹, 0], [−L22⁻¹ Cᵀ L⁻¹, L22⁻¹]]
+            inv_new = np.zeros((2 * s + 2, 2 * s + 2))
+            inv_new[: 2 * s, : 2 * s] = l_inv
+            inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
+            inv_new[2 * s :, 2 * s :] = l22_inv
+            pairs.append((i, col))
+            used.add(col)
+            recurse(
+                level + 1,
+                pairs,
+                [*rows, b, b + 1],
+                used,
+                inv_new,
+                np.concatenate([white, w_new]),
+                d2_new,
+            )
+            pairs.pop()
+            used.discard(col)
+            if exhausted:
+                return
+        # The unpaired branch, only if it can still beat the best hypothesis.
+        if s + (n_levels - level - 1) > len(best_pairs):
+            recurse(level + 1, pairs, rows, used, l_inv, white, d2)
+
+    recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
+    return JcbbSearch(sorted(best_pairs), float(best_d2) if best_pairs else 0.0, nodes, exhausted)
+
+
 def joint_compatibility_branch_and_bound(
-    compat: Compatibility, state: JointState, confidence: float
+    compat: Compatibility,
+    state: JointState,
+    confidence: float,
+    *,
+    new_confidence: float | None = None,
+    max_nodes: int = 5000,
 ) -> Association:
-    """JCBB (Neira & Tardós 2001)."""
-    raise NotImplementedError("JCBB is not implemented yet")
+    """JCBB (Neira & Tardós 2001): the largest jointly compatible set of pairings.
+
+    Nearest neighbour judges each pairing alone, so a robot pose error comparable to the
+    spacing of features makes it pair observations with the wrong neighbours; JCBB requires
+    the whole hypothesis to be consistent with one robot pose (see :func:`jcbb_search`). When
+    the search exceeds ``max_nodes`` hypotheses it falls back to nearest neighbour, whose cost
+    is bounded. Result semantics are those of :func:`nearest_neighbour`: unpaired observations
+    are new when outside every feature's ``new_confidence`` gate, ambiguous otherwise.
+    """
+    threshold = chi2_threshold(confidence, 2)
+    new_threshold = chi2_threshold(new_confidence, 2) if new_confidence is not None else threshold
+    m, n = compat.shape
+    if m == 0 or n == 0:
+        return nearest_neighbour(compat, threshold, new_threshold)
+    search = jcbb_search(compat, state, confidence, max_nodes)
+    if search.exhausted:
+        return nearest_neighbour(compat, threshold, new_threshold)
+    result = Association(pairs=list(search.pairs))
+    paired = {i for i, _ in search.pairs}
+    near = compat.d2 < new_threshold
+    for i in range(m):
+        if i not in paired:
+            (result.ambiguous if near[i].any() else result.new).append(i)
+    return result

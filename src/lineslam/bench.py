@@ -1,4 +1,5 @@
-"""`lineslam bench`: per-step filter cost against a bare rank-10 covariance update.
+"""`lineslam bench`: per-step filter cost against a bare rank-10 covariance update, and the
+costs of JCBB (against nearest neighbour) and of ICP odometry per scan.
 
 The reference operation is P − K S Kᵀ for an N×N P and a 10-row update (m = 5 line
 observations): the irreducible O(m·N²) part of any EKF update. A whole lineslam step
@@ -17,6 +18,7 @@ import numpy as np
 from lineslam.association import chi2_threshold, compatibility, nearest_neighbour
 from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LINE_MODEL
+from lineslam.features.points import POINT_MODEL
 from lineslam.geometry import compose
 from lineslam.state import JointState
 
@@ -140,6 +142,132 @@ def format_filter_table(rows: list[dict[str, Any]]) -> Any:
         "bare P−KSKᵀ",
         "step/bare",
     ]
+    for h in heads:
+        table.add_column(h, justify="right")
+    for r in rows:
+        table.add_row(*[str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in cols])
+    return table
+
+
+# -- JCBB -----------------------------------------------------------------------------------
+
+
+def _point_map(n: int, rng: np.random.Generator) -> JointState:
+    """n point landmarks (2 m apart on average, within 30 m), mapped precisely, then a poor
+    prediction (σ 0.2 m, 3°) so that every observation has a few candidates."""
+    state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-6, 1e-6, 1e-8]), capacity=n + 16)
+    side = 2.0 * np.sqrt(n)
+    pts = rng.uniform(-0.5 * side, 0.5 * side, (n, 2)) + np.array([0.5 * side + 1.0, 0.0])
+    z = POINT_MODEL.predict(state.pose, pts)[0]
+    state.augment(z, np.tile(np.diag([1e-4, 1e-6]), (n, 1, 1)), FeatureKind.POINT)
+    state.predict(np.array([0.3, 0.0, 0.0]), np.diag([0.04, 0.04, np.deg2rad(3.0) ** 2]))
+    return state
+
+
+def jcbb_row(n: int, m: int = 10, repeats: int = 30, seed: int = 0) -> dict[str, Any]:
+    """Median association time (ms) of NN and of JCBB (each with the shared compatibility)
+    for m point observations of the m landmarks nearest the robot, among n."""
+    from lineslam.association import jcbb_search, joint_compatibility_branch_and_bound
+
+    rng = np.random.default_rng(seed)
+    state = _point_map(n, rng)
+    pts = state.feature_values()
+    truth = np.array([0.45, 0.1, np.deg2rad(2.0)])  # the prediction is off by ~1σ
+    near = np.argsort(np.hypot(*(pts - truth[:2]).T))[:m]
+    r = np.tile(np.diag([0.05**2, np.deg2rad(1.0) ** 2]), (m, 1, 1))
+    z = POINT_MODEL.predict(truth, pts[near])[0] + rng.normal(size=(m, 2)) * [0.05, 0.017]
+    gate, wide = chi2_threshold(0.95), chi2_threshold(0.9999)
+    compat = compatibility(state, FeatureKind.POINT, z, r)
+    search = jcbb_search(compat, state, 0.95)
+
+    def nn(s: JointState) -> None:
+        nearest_neighbour(compatibility(s, FeatureKind.POINT, z, r), gate, wide)
+
+    def jcbb(s: JointState) -> None:
+        c = compatibility(s, FeatureKind.POINT, z, r)
+        joint_compatibility_branch_and_bound(c, s, 0.95, new_confidence=0.9999)
+
+    row: dict[str, Any] = {
+        "n": n,
+        "m": m,
+        "candidates": float((compat.d2 < gate).sum(axis=1).mean()),
+        "nodes": search.nodes,
+        "paired": len(search.pairs),
+    }
+    row["nn_ms"] = _median_ms(state, nn, repeats)
+    row["jcbb_ms"] = _median_ms(state, jcbb, repeats)
+    row["jcbb_over_nn"] = row["jcbb_ms"] / row["nn_ms"]
+    return row
+
+
+def jcbb_table(sizes: list[int], m: int = 10, repeats: int = 30) -> list[dict[str, Any]]:
+    return [jcbb_row(n, m=m, repeats=repeats) for n in sizes]
+
+
+def format_jcbb_table(rows: list[dict[str, Any]]) -> Any:
+    from rich.table import Table
+
+    table = Table(title="association per step (median ms): NN vs JCBB, m point observations")
+    cols = ["n", "m", "candidates", "nodes", "paired", "nn_ms", "jcbb_ms", "jcbb_over_nn"]
+    heads = ["n", "m", "cand./obs", "JCBB nodes", "paired", "NN", "JCBB", "JCBB/NN"]
+    for h in heads:
+        table.add_column(h, justify="right")
+    for r in rows:
+        table.add_row(*[str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in cols])
+    return table
+
+
+# -- ICP ------------------------------------------------------------------------------------
+
+
+def icp_row(beams: int, repeats: int = 30, seed: int = 0) -> dict[str, Any]:
+    """Median time (ms) to prepare a reference scan and to match the next one, ``beams`` over
+    360° in the simulated room, 0.3 m and 5° apart, seeded 5 cm and 2° off."""
+    from lineslam.frontend.icp import IcpParams, icp, prepare_reference
+    from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
+    from lineslam.sim.robot import NoiseStreams, Sensors, SimConfig
+    from lineslam.sim.world import default_world
+
+    params, extraction = IcpParams(), LineExtractionParams()
+    sensors = Sensors(default_world(), SimConfig(beams=beams), NoiseStreams.from_seed(seed))
+    a = np.array([1.0, 0.5, 0.2])
+    u = np.array([0.3, 0.02, np.deg2rad(5.0)])
+    pts_a = scan_points(sensors.scan(sensors.cast(a), 0.0), extraction)[0]
+    pts_b = scan_points(sensors.scan(sensors.cast(compose(a, u)), 1.0), extraction)[0]
+    seed_u = u + np.array([0.05, -0.03, np.deg2rad(2.0)])
+    ref = prepare_reference(pts_a, params)
+    result = icp(ref, pts_b, seed_u, params)
+
+    def timed(work: Callable[[], object]) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times) * 1e3)
+
+    row: dict[str, Any] = {
+        "beams": beams,
+        "points": int(pts_b.shape[0]),
+        "iterations": result.iterations,
+        "error_mm": float(np.hypot(*(result.delta - u)[:2]) * 1e3),
+    }
+    row["prepare_ms"] = timed(lambda: prepare_reference(pts_a, params))
+    row["icp_ms"] = timed(lambda: icp(ref, pts_b, seed_u, params))
+    row["step_ms"] = row["prepare_ms"] + row["icp_ms"]
+    return row
+
+
+def icp_table(beams: list[int], repeats: int = 30) -> list[dict[str, Any]]:
+    return [icp_row(b, repeats=repeats) for b in beams]
+
+
+def format_icp_table(rows: list[dict[str, Any]]) -> Any:
+    from rich.table import Table
+
+    table = Table(title="ICP odometry per scan (median ms): reference + point-to-line match")
+    cols = ["beams", "points", "iterations", "error_mm", "prepare_ms", "icp_ms", "step_ms"]
+    heads = ["beams", "points", "iterations", "error [mm]", "prepare", "match", "per scan"]
     for h in heads:
         table.add_column(h, justify="right")
     for r in rows:

@@ -116,6 +116,13 @@ def run(
     confidence: ConfidenceOpt = None,
     association: Annotated[str | None, typer.Option(help="nn | jcbb.")] = None,
     motion: Annotated[str | None, typer.Option(help="odometry | icp.")] = None,
+    known_association: Annotated[
+        bool | None,
+        typer.Option(
+            "--known-association/--unknown-association",
+            help="Pair point observations by their ids (barcodes, landmark ids).",
+        ),
+    ] = None,
     seed: SeedOpt = None,
     laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
     sigma_xy: Annotated[
@@ -152,6 +159,7 @@ def run(
                 "association.confidence": confidence,
                 "association.method": association,
                 "motion.model": motion,
+                "association.known": known_association,
                 "motion.sigma_xy_m": sigma_xy,
                 "motion.sigma_theta_deg": sigma_theta,
                 "sim.seed": seed,
@@ -229,10 +237,18 @@ def bench(
         str, typer.Option(help="Comma-separated feature counts n.")
     ] = "50,100,200,400,1000",
 ) -> None:
-    """Per-step cost of predict / associate / augment / update vs a bare rank-10 update."""
+    """Per-step cost of predict / associate / augment / update vs a bare rank-10 update, of
+    JCBB vs nearest neighbour, and of ICP odometry per scan."""
     import json
 
-    from lineslam.bench import filter_step_table, format_filter_table
+    from lineslam.bench import (
+        filter_step_table,
+        format_filter_table,
+        format_icp_table,
+        format_jcbb_table,
+        icp_table,
+        jcbb_table,
+    )
 
     try:
         ns = [int(s) for s in sizes.split(",") if s.strip()]
@@ -240,10 +256,16 @@ def bench(
         fail(f"--sizes {sizes!r}: expected comma-separated integers")
         return
     rows = filter_step_table(ns, repeats=repeats)
+    jcbb_rows = jcbb_table(ns, repeats=repeats)
+    icp_rows = icp_table([180, 360, 720, 1080], repeats=repeats)
     if json_output:
-        sys.stdout.write(json.dumps({"filter_step": rows}, indent=2) + "\n")
+        tables = {"filter_step": rows, "jcbb": jcbb_rows, "icp": icp_rows}
+        sys.stdout.write(json.dumps(tables, indent=2) + "\n")
     else:
-        Console().print(format_filter_table(rows))
+        out = Console()
+        out.print(format_filter_table(rows))
+        out.print(format_jcbb_table(jcbb_rows))
+        out.print(format_icp_table(icp_rows))
 
 
 # -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------

@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from lineslam.errors import ConfigError
+from lineslam.frontend.icp import IcpParams
 from lineslam.frontend.line_extraction import LineExtractionParams
 from lineslam.sim.robot import SimConfig
 from lineslam.sources.base import SourceOptions
@@ -37,6 +38,11 @@ class MotionConfig(_Section):
     theta_per_rad_deg: float = Field(0.0, ge=0.0)
     theta_per_m_deg: float = Field(0.0, ge=0.0)
     model: Literal["odometry", "icp"] = "odometry"
+    #: Scan matching when ``model`` is "icp" (see lineslam.frontend.icp).
+    icp: IcpParams = IcpParams()
+    #: ICP: use the odometry increment and its Q (above) as a prior, not only as the seed, so
+    #: directions the scans leave unconstrained (corridors) follow the odometry.
+    icp_prior: bool = True
 
     def covariance(self, u: np.ndarray) -> np.ndarray:
         """Q for one increment u = (dx, dy, dθ)."""
@@ -62,6 +68,15 @@ class AssociationConfig(_Section):
     method: Literal["nn", "jcbb"] = "nn"
     confidence: float = Field(0.95, gt=0.0, lt=1.0)
     new_feature_confidence: float = Field(0.9999, gt=0.0, lt=1.0)
+    #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
+    jcbb_max_nodes: int = Field(5000, ge=1)
+    #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are
+    #: paired with the feature created from that id, new ids are augmented; observations with
+    #: id −1 still go through ``method``. Lines are always associated by ``method``.
+    known: bool = False
+    #: Known association: reject a pairing whose D² exceeds the χ²(2) quantile of this
+    #: confidence (a misread id or a gross outlier), None: accept every known pairing.
+    known_outlier_confidence: float | None = Field(None, gt=0.0, lt=1.0)
 
 
 class MapConfig(_Section):
@@ -70,13 +85,23 @@ class MapConfig(_Section):
     A new feature is tentative until it has been observed ``min_observations`` times; it is
     then added to the joint state. Tentative features not seen for ``tentative_timeout_steps``
     steps are dropped. ``max_misses`` (None: never) deletes features predicted in view but not
-    observed that many times in a row.
+    observed that many times in a row (a line needs the step's scan to be judged in view: its
+    observed extent within ``view_range_m``, unoccluded; a point within range and field of
+    view).
     """
 
     min_observations: int = Field(1, ge=1)
     tentative_timeout_steps: int = Field(10, ge=1)
     max_misses: int | None = Field(None, ge=1)
     view_range_m: float = Field(8.0, gt=0.0)
+    #: Points: field of view (centred ahead) inside which a point counts as in view.
+    view_fov_deg: float = Field(360.0, gt=0.0, le=360.0)
+    #: Lines: unoccluded length of the observed extent, within range, needed to be "in view"
+    #: (at least the extractor's min_length_m).
+    min_visible_length_m: float = Field(0.5, ge=0.0)
+    #: Lines: a beam reading shorter than the predicted distance by more than this means
+    #: something stands in front of the line (occlusion).
+    occlusion_margin_m: float = Field(0.3, gt=0.0)
 
 
 class EkfConfig(_Section):

@@ -3,8 +3,12 @@
 ``Slam`` is the step-wise engine that the CLI, the viewer and the ROS node share: feed it
 records in time order with ``process``; each observation instant becomes one filter step:
 
-    predict (odometry since the last step) → associate (χ² gate, NN or JCBB) → batched update
-    → tentative features / augmentation → deletion of features that stopped being seen
+    predict (odometry since the last step, or the ICP increment between the last two scans)
+    → associate (χ² gate, NN or JCBB; known ids) → batched update → tentative features /
+    augmentation → deletion of features predicted in view but not seen ``map.max_misses`` times
+
+Several observation records at one instant (e.g. lines and points of the same simulated
+instant) become consecutive steps; the later ones skip the prediction (no time has passed).
 
 ``run(source, config)`` drives a whole source through it and returns a ``Result``.
 """
@@ -12,9 +16,10 @@ records in time order with ``process``; each observation instant becomes one fil
 from __future__ import annotations
 
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -46,6 +51,13 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.state import JointState
+
+if TYPE_CHECKING:
+    from lineslam.frontend.icp import ReferenceScan
+
+#: Deletion: a line counts as in view only with this many times the observer's minimum
+#: length and number of beams visible.
+VIEW_MARGIN = 1.5
 
 TIMING_KEYS = ("predict", "associate", "update", "augment", "step")
 
@@ -91,6 +103,8 @@ class StepOutput:
     nis: float
     nis_dof: int
     timings: dict[str, float]
+    deleted_feature_ids: list[int] = field(default_factory=list)
+    motion_source: str = "odometry"  # "icp" when the step's motion came from scan matching
 
 
 @dataclass
@@ -182,6 +196,10 @@ class Slam:
         self._motion_delta = np.zeros(3)
         self._motion_cov = np.zeros((3, 3))
         self._motion_has_cov = False
+        # Path length and total |rotation| of the increments accumulated since the last step:
+        # the noise of an accumulated motion grows with what was travelled, not with the net
+        # increment (a robot that turned 190° back and forth has a small net rotation).
+        self._motion_travel = np.zeros(2)
         self._saw_motion = False
         self._pending: deque[_Event] = deque()
         self._scan_for_display: ScanRecord | None = None
@@ -191,6 +209,12 @@ class Slam:
         self._last_stamp = -np.inf
         self.counts = AssociationCounts()
         self._observed_truth: set[int] = set()
+        self._icp_reference: ReferenceScan | None = None
+        self._last_scan: ScanRecord | None = None
+        #: ICP outcomes: "icp" for used matches, else the reason of the fallback.
+        self.icp_counts: Counter[str] = Counter()
+        self._landmark_feature: dict[int, int] = {}  # known association: landmark id → feature id
+        self.deleted: list[int] = []  # ids of the features deleted so far
         self.latest: StepOutput | None = None
         # History for the Result.
         self._h_stamps: list[float] = []
@@ -218,6 +242,7 @@ class Slam:
         elif isinstance(record, TruthRecord):
             self._truth.append((record.stamp, np.asarray(record.pose, dtype=float)))
         elif isinstance(record, ScanRecord):
+            self._last_scan = record
             if self.frontend == "scan":
                 self._queue(_Event(record.stamp, self._extract(record), None, record))
             else:
@@ -229,7 +254,11 @@ class Slam:
                     scan = None
                 self._queue(_Event(record.stamp, record, None, scan))
         elif isinstance(record, PointObservations):
-            self._queue(_Event(record.stamp, None, record, None))
+            # A scan of the same instant lets deletion check the points for occlusion.
+            scan = self._last_scan
+            if scan is not None and scan.stamp != record.stamp:
+                scan = None
+            self._queue(_Event(record.stamp, None, record, scan))
         return self.latest if self._step > before else None
 
     def flush(self) -> StepOutput | None:
@@ -247,6 +276,7 @@ class Slam:
         self._saw_motion = True
         delta = np.asarray(record.delta, dtype=float)
         new, j1, j2 = compound(self._motion_delta, delta)
+        self._motion_travel += (float(np.hypot(delta[0], delta[1])), abs(float(delta[2])))
         q = record.covariance
         if q is not None:
             self._motion_has_cov = True
@@ -319,7 +349,12 @@ class Slam:
             u = between(self._odom_at_last_step, odom)
             return u, self.config.motion.covariance(u)
         u = self._motion_delta
-        q = self._motion_cov if self._motion_has_cov else self.config.motion.covariance(u)
+        if self._motion_has_cov:
+            q = self._motion_cov
+        else:
+            travel = np.array([self._motion_travel[0], 0.0, self._motion_travel[1]])
+            q = self.config.motion.covariance(travel)
+        self._motion_travel = np.zeros(2)
         self._motion_delta = np.zeros(3)
         self._motion_cov = np.zeros((3, 3))
         self._motion_has_cov = False
@@ -327,6 +362,10 @@ class Slam:
 
     def _initial_pose(self, stamp: float, odom: FloatArray | None) -> FloatArray:
         truth = self._truth_at(stamp)
+        if truth is None and self._truth and 0.0 <= stamp - self._truth[-1][0] <= 0.1:
+            # Truth at its own rate (MRCLAM's Vicon, 100 Hz) has not yet passed this instant:
+            # start at its latest pose rather than in another frame than the truth map.
+            truth = self._truth[-1][1]
         if truth is not None:
             return truth.copy()
         if odom is not None:
@@ -337,37 +376,41 @@ class Slam:
         t_start = time.perf_counter()
         timings = dict.fromkeys(TIMING_KEYS, 0.0)
         stage = self.config.stage
+        motion_source = "odometry"
         if self.state is None:
             pose0 = self._initial_pose(event.stamp, odom)
             self.state = JointState(pose0)
             self._dead_reckoning = pose0.copy()
             self._motion_delta = np.zeros(3)
             self._motion_cov = np.zeros((3, 3))
-        else:
+            self._motion_travel = np.zeros(2)
+            self._keep_icp_reference(event.scan)
+        elif event.stamp > self._last_stamp:
             t0 = time.perf_counter()
             u, q = self._motion_since_last_step(odom)
+            if self.config.motion.model == "icp":
+                u, q, motion_source = self._icp_motion(event.scan, u, q)
             self.state.predict(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
             timings["predict"] = time.perf_counter() - t0
+        # else: another record of the same instant — no time passed, nothing to predict.
         if odom is not None:
             self._odom_at_last_step = odom
-        state = self.state
         lines = event.lines
         points = event.points
         if lines is not None and lines.truth_ids is not None:
             self._observed_truth.update(int(t) for t in lines.truth_ids if t >= 0)
         pairs_out: list[tuple[int, int]] = []
         new_ids: list[int] = []
+        deleted: list[int] = []
         nis, nis_dof = np.nan, 0
         if stage == "augment":
             t0 = time.perf_counter()
             if lines is not None and len(lines):
                 new_ids += self._add_lines(lines, list(range(len(lines))))
             if points is not None and len(points):
-                new_ids += state.augment(
-                    points.measurements, points.covariances, FeatureKind.POINT, self._step
-                )
+                new_ids += self._add_points(points, list(range(len(points))))
             timings["augment"] = time.perf_counter() - t0
         elif stage == "slam":
             t0 = time.perf_counter()
@@ -381,14 +424,15 @@ class Slam:
             if lines is not None and line_assoc is not None:
                 self._score(lines, line_assoc)
                 new_ids += self._new_lines(lines, line_assoc[0].new)
-            if points is not None and point_assoc is not None and point_assoc[0].new:
-                new = point_assoc[0].new
-                new_ids += state.augment(
-                    points.measurements[new], points.covariances[new], FeatureKind.POINT, self._step
-                )
+            if points is not None and point_assoc is not None:
+                self._score_points(points, point_assoc)
+                if point_assoc[0].new:
+                    new_ids += self._add_points(points, point_assoc[0].new)
             timings["augment"] = time.perf_counter() - t0
+            if self.config.map.max_misses is not None:
+                deleted = self._delete_unseen(event, line_assoc, point_assoc)
         timings["step"] = time.perf_counter() - t_start
-        self._record(event, timings, pairs_out, new_ids, nis, nis_dof)
+        self._record(event, timings, pairs_out, new_ids, nis, nis_dof, deleted, motion_source)
 
     def _associate(
         self, kind: FeatureKind, obs: LineObservations | PointObservations | None
@@ -401,7 +445,312 @@ class Slam:
         compat = compatibility(
             self.state, kind, z, obs.covariances, linearization="first" if fej else "current"
         )
+        if (
+            isinstance(obs, PointObservations)
+            and self.config.association.known
+            and obs.ids is not None
+        ):
+            return self._known_association(compat, obs.ids), compat
         return associate(compat, self.state, self.config.association), compat
+
+    def _known_association(self, compat: Compatibility, ids: np.ndarray) -> Association:
+        """Pair observations with id ≥ 0 with the feature made from that id; new ids are new.
+
+        Observations with id −1 are associated by the configured method among the features
+        no known id claimed. ``known_outlier_confidence`` optionally rejects known pairings
+        with an implausible D² (they are reported ambiguous: neither updated nor augmented).
+        """
+        assert self.state is not None
+        cfg = self.config.association
+        column = {int(j): c for c, j in enumerate(compat.feature_indices)}
+        outlier = (
+            None
+            if cfg.known_outlier_confidence is None
+            else chi2_threshold(cfg.known_outlier_confidence, 2)
+        )
+        result = Association()
+        claimed: set[int] = set()
+        seen_new: set[int] = set()
+        unknown: list[int] = []
+        for i, lid in enumerate(int(v) for v in ids):
+            if lid < 0:
+                unknown.append(i)
+                continue
+            fid = self._landmark_feature.get(lid)
+            if fid is None:
+                # New landmark; a second sighting of it in the same instant waits a step.
+                (result.ambiguous if lid in seen_new else result.new).append(i)
+                seen_new.add(lid)
+                continue
+            col = column[self.state.index_of(fid)]
+            if col in claimed or (outlier is not None and compat.d2[i, col] >= outlier):
+                result.ambiguous.append(i)
+                continue
+            claimed.add(col)
+            result.pairs.append((i, col))
+        if unknown:
+            cols = np.array([c for c in range(compat.shape[1]) if c not in claimed], dtype=int)
+            sub = _sub_compatibility(compat, np.array(unknown, dtype=int), cols)
+            inner = associate(sub, self.state, cfg)
+            result.pairs += [(unknown[i], int(cols[c])) for i, c in inner.pairs]
+            result.new += [unknown[i] for i in inner.new]
+            result.ambiguous += [unknown[i] for i in inner.ambiguous]
+        result.pairs.sort()
+        result.new.sort()
+        result.ambiguous.sort()
+        return result
+
+    def _add_points(self, points: PointObservations, which: list[int]) -> list[int]:
+        """Augment point features; their truth id is the observation's id (when it has one)."""
+        assert self.state is not None
+        if not which:
+            return []
+        ids = None if points.ids is None else [int(points.ids[i]) for i in which]
+        if ids is not None:
+            mapped = {
+                f.truth_id
+                for f in self.state.features
+                if f.kind == FeatureKind.POINT and f.truth_id >= 0
+            }
+            self.counts.duplicates += sum(1 for t in ids if t >= 0 and t in mapped)
+        new = self.state.augment(
+            points.measurements[which],
+            points.covariances[which],
+            FeatureKind.POINT,
+            self._step,
+            None,
+            ids,
+        )
+        if ids is not None:
+            for fid, lid in zip(new, ids, strict=True):
+                if lid >= 0 and lid not in self._landmark_feature:
+                    self._landmark_feature[lid] = fid
+        return new
+
+    def _score_points(
+        self, points: PointObservations, assoc_item: tuple[Association, Compatibility]
+    ) -> None:
+        """Association quality of points against their ids (when the source has them)."""
+        if points.ids is None:
+            return
+        assert self.state is not None
+        assoc, compat = assoc_item
+        mapped = {
+            f.truth_id
+            for f in self.state.features
+            if f.kind == FeatureKind.POINT and f.truth_id >= 0
+        }
+        for i, col in assoc.pairs:
+            if int(points.ids[i]) < 0:
+                continue
+            j = int(compat.feature_indices[col])
+            if self.state.features[j].truth_id == int(points.ids[i]):
+                self.counts.correct += 1
+            else:
+                self.counts.wrong += 1
+        for i in assoc.new + assoc.ambiguous:
+            if int(points.ids[i]) in mapped:
+                self.counts.missed += 1
+
+    # -- scan matching --------------------------------------------------------------------------
+
+    def _keep_icp_reference(self, scan: ScanRecord | None) -> None:
+        """Prepare this step's scan as the next ICP target (None when the step has no scan:
+        the next step then uses odometry, since its scan cannot be matched to this instant)."""
+        if self.config.motion.model != "icp":
+            return
+        if scan is None:
+            self._icp_reference = None
+            return
+        from lineslam.frontend.icp import prepare_reference
+        from lineslam.frontend.line_extraction import scan_points
+
+        points, _ = scan_points(scan, self.config.extraction)
+        self._icp_reference = prepare_reference(points, self.config.motion.icp)
+
+    def _icp_motion(
+        self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray
+    ) -> tuple[FloatArray, FloatArray, str]:
+        """The increment between the previous step's scan and this one by ICP, seeded (and
+        regularized) by the odometry increment; the odometry itself when the match is poor."""
+        from lineslam.frontend.icp import icp
+        from lineslam.frontend.line_extraction import scan_points
+
+        reference = self._icp_reference
+        self._keep_icp_reference(scan)
+        if scan is None or reference is None:
+            self.icp_counts["no scan"] += 1
+            return u_odom, q_odom, "odometry"
+        points, _ = scan_points(scan, self.config.extraction)
+        prior = (
+            q_odom if (self._odom or self._saw_motion) and self.config.motion.icp_prior else None
+        )
+        result = icp(reference, points, u_odom, self.config.motion.icp, prior)
+        if not result.ok:
+            self.icp_counts[result.reason] += 1
+            return u_odom, q_odom, "odometry"
+        self.icp_counts["icp"] += 1
+        return result.delta, result.covariance, "icp"
+
+    # -- deletion ---------------------------------------------------------------------------
+
+    def _delete_unseen(
+        self,
+        event: _Event,
+        line_assoc: tuple[Association, Compatibility] | None,
+        point_assoc: tuple[Association, Compatibility] | None,
+    ) -> list[int]:
+        """Count a miss for every feature predicted in view but not observed; delete those
+        with ``map.max_misses`` misses in a row (their rows and columns leave x and P).
+
+        Only kinds observed at this step are judged (a points-only record says nothing about
+        lines). Conservative: a feature within the wide new-feature gate of any observation
+        may have been seen (ambiguous) and is not missed.
+        """
+        assert self.state is not None
+        state = self.state
+        cfg = self.config.map
+        assert cfg.max_misses is not None
+        wide = chi2_threshold(self.config.association.new_feature_confidence, 2)
+        drop: list[int] = []
+        for item, kind in ((line_assoc, FeatureKind.LINE), (point_assoc, FeatureKind.POINT)):
+            if item is None:
+                continue
+            assoc, compat = item
+            paired = {int(compat.feature_indices[c]) for _, c in assoc.pairs}
+            near = np.zeros(compat.shape[1], dtype=bool)
+            if compat.shape[0]:
+                near = np.asarray((compat.d2 < wide).any(axis=0), dtype=bool)
+            candidates = [
+                int(j)
+                for c, j in enumerate(compat.feature_indices)
+                if int(j) not in paired
+                and not near[c]
+                and state.features[int(j)].created_step < self._step
+            ]
+            if not candidates:
+                continue
+            if kind == FeatureKind.LINE:
+                visible = self._lines_in_view(candidates, event.scan)
+            else:
+                visible = self._points_in_view(candidates, event.scan)
+            for j, vis in zip(candidates, visible, strict=True):
+                if not vis:
+                    continue
+                info = state.features[j]
+                info.misses += 1
+                if info.misses >= cfg.max_misses:
+                    drop.append(j)
+        if not drop:
+            return []
+        ids = [state.features[j].id for j in drop]
+        state.remove(drop)
+        for lid, fid in list(self._landmark_feature.items()):
+            if fid in ids:
+                del self._landmark_feature[lid]
+        self.deleted += ids
+        return ids
+
+    def _points_in_view(self, indices: list[int], scan: ScanRecord | None) -> list[bool]:
+        """Within ``map.view_range_m`` and the sensor's ``map.view_fov_deg`` (centred ahead),
+        with margins (0.5 m, 5°) so a point at the edge of the sensor's reach is not missed;
+        with a scan of the instant, also not occluded (its beam's reading is not shorter than
+        the predicted range by more than ``map.occlusion_margin_m``). Without a scan only
+        range and field of view are known."""
+        assert self.state is not None
+        from lineslam.features.points import POINT_MODEL
+
+        values = self.state.feature_values(indices)
+        pred, _, _ = POINT_MODEL.predict(self.state.pose, values)
+        cfg = self.config.map
+        ok = pred[:, 0] < cfg.view_range_m - 0.5
+        if cfg.view_fov_deg < 360.0:
+            ok &= np.abs(pred[:, 1]) <= 0.5 * np.deg2rad(cfg.view_fov_deg) - np.deg2rad(5.0)
+        if scan is not None and ok.any():
+            laser = compose(self.state.pose, np.asarray(scan.laser_pose, dtype=float))
+            d = values - laser[:2]
+            dist = np.hypot(d[:, 0], d[:, 1])
+            bearing = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2])
+            n_beams = int(np.asarray(scan.ranges).shape[0])
+            beam = np.rint((bearing - scan.angle_min) / scan.angle_increment).astype(int)
+            if abs(scan.angle_increment) * n_beams >= 2.0 * np.pi - 1e-6:
+                beam %= n_beams
+            inside = (beam >= 0) & (beam < n_beams)
+            reading = np.full(len(indices), np.nan)
+            reading[inside] = np.asarray(scan.ranges, dtype=float)[beam[inside]]
+            free = (reading >= dist - cfg.occlusion_margin_m) | (np.isposinf(reading))
+            ok &= inside & free
+        return [bool(v) for v in ok]
+
+    def _lines_in_view(self, indices: list[int], scan: ScanRecord | None) -> list[bool]:
+        """Whether the extractor should have reported each line, judged on its observed extent.
+
+        Needs the step's scan (to know the field of view and occlusions); without one no line
+        counts as in view. The extent is sampled every ≤ 5 cm; a sample is visible when it is
+        within range (``map.view_range_m`` and the scan's range_max), inside the scan's field
+        of view, not seen at grazing incidence (> 75°), and its beam's reading is not shorter
+        than the predicted distance by more than ``map.occlusion_margin_m`` (a return beyond
+        the line, or none, means the line should have been hit). The line is in view when the
+        visible samples span ≥ max(``map.min_visible_length_m``, the extractor's min length)
+        and cover at least the extractor's ``min_points`` beams.
+        """
+        assert self.state is not None
+        if scan is None:
+            return [False] * len(indices)
+        cfg = self.config.map
+        ext = self.config.extraction
+        laser = compose(self.state.pose, np.asarray(scan.laser_pose, dtype=float))
+        ranges = np.asarray(scan.ranges, dtype=float)
+        n_beams = ranges.shape[0]
+        cap = float(scan.range_max)
+        if ext.max_valid_range_m is not None:
+            cap = min(cap, ext.max_valid_range_m)
+        max_range = min(cfg.view_range_m, cap)
+        # The observer's own limits: the simulator's line observer, or the extractor.
+        if self.frontend == "lines":
+            min_len_obs, min_points = self.config.sim.min_length_m, self.config.sim.min_points
+        else:
+            min_len_obs, min_points = ext.min_length_m, ext.min_points
+        # Conservative: well above the observer's limits, so a line at the edge of being
+        # reported (a few beams short) is not counted as missed.
+        min_len = max(cfg.min_visible_length_m, VIEW_MARGIN * min_len_obs)
+        min_beams = int(np.ceil(VIEW_MARGIN * min_points))
+        full_turn = abs(scan.angle_increment) * n_beams >= 2.0 * np.pi - 1e-6
+        out: list[bool] = []
+        for j in indices:
+            info = self.state.features[j]
+            if info.extent is None:
+                out.append(False)
+                continue
+            a, b = np.asarray(info.extent, dtype=float)
+            length = float(np.hypot(*(b - a)))
+            if length < min_len:
+                out.append(False)
+                continue
+            k = max(2, int(np.ceil(length / 0.05)) + 1)
+            t = np.linspace(0.0, 1.0, k)
+            pts = a + t[:, None] * (b - a)
+            d = pts - laser[:2]
+            dist = np.hypot(d[:, 0], d[:, 1])
+            bearing = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2])
+            rel = (bearing - scan.angle_min) / scan.angle_increment
+            beam = np.rint(rel).astype(int)
+            if full_turn:
+                beam %= n_beams
+            inside = (beam >= 0) & (beam < n_beams) & (dist < max_range) & (dist > scan.range_min)
+            direction = (b - a) / length
+            normal = np.array([-direction[1], direction[0]])
+            cos_inc = np.abs(d @ normal) / np.maximum(dist, 1e-9)
+            inside &= cos_inc > np.cos(np.deg2rad(75.0))
+            reading = np.full(k, np.nan)
+            reading[inside] = ranges[beam[inside]]
+            no_return = ~np.isfinite(reading) & ~np.isnan(reading) | (reading >= cap)
+            unoccluded = inside & (no_return | (reading >= dist - cfg.occlusion_margin_m))
+            start, stop = _longest_run(unoccluded)
+            span = float((t[stop - 1] - t[start]) * length) if stop - start >= 2 else 0.0
+            beams = int(np.unique(beam[start:stop]).size)
+            out.append(span >= min_len and beams >= min_beams)
+        return out
 
     def _update(
         self,
@@ -567,6 +916,8 @@ class Slam:
         new_ids: list[int],
         nis: float,
         nis_dof: int,
+        deleted: list[int] | None = None,
+        motion_source: str = "odometry",
     ) -> None:
         assert self.state is not None and self._dead_reckoning is not None
         state = self.state
@@ -598,6 +949,8 @@ class Slam:
             nis=nis,
             nis_dof=nis_dof,
             timings=timings,
+            deleted_feature_ids=list(deleted or []),
+            motion_source=motion_source,
         )
         self._h_stamps.append(event.stamp)
         self._h_poses.append(pose)
@@ -640,6 +993,30 @@ class Slam:
             runtime_s=time.perf_counter() - self._started,
             observed_truth_ids=set(self._observed_truth),
         )
+
+
+def _longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """[start, stop) of the longest run of True in a 1-D mask ((0, 0) when none)."""
+    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    if edges.size == 0:
+        return 0, 0
+    starts, stops = edges[0::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
+
+
+def _sub_compatibility(compat: Compatibility, rows: np.ndarray, cols: np.ndarray) -> Compatibility:
+    """The compatibility of a subset of observations (rows) and candidate features (cols)."""
+    return Compatibility(
+        compat.feature_indices[cols],
+        compat.innovations[np.ix_(rows, cols)],
+        compat.covariances[np.ix_(rows, cols)],
+        compat.observation_covariances[np.ix_(rows, cols)],
+        compat.d2[np.ix_(rows, cols)],
+        compat.h_r[cols],
+        compat.h_f[cols],
+    )
 
 
 def _empty_map() -> MapSnapshot:

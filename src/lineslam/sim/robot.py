@@ -9,6 +9,8 @@ Noise models are chosen so that the lineslam filter's own models are *exact* on 
   squares fit of the wall's laser hits would report (:func:`line_fit_covariance`), then brought
   to ρ ≥ 0, φ ∈ (−π, π]. So ``line_residual(z, h)`` returns exactly ε.
 * Ranges: the true range plus N(0, σr²) on every beam that hits a wall.
+* Points (optional, ``points``): range and bearing of each point landmark in view plus
+  ε ~ N(0, R), R = diag(σ_r², σ_b²) — the filter's point model; ids are the landmark indices.
 
 Each noise source has its own generator (:class:`NoiseStreams`), so e.g. turning on clutter does
 not change the odometry or the line noise of a run.
@@ -39,6 +41,7 @@ from lineslam.geometry import (
 from lineslam.records import (
     LineObservations,
     OdometryRecord,
+    PointObservations,
     Record,
     ScanRecord,
     TruthRecord,
@@ -89,6 +92,27 @@ class SimConfig(BaseModel):
     robot_radius_m: float = Field(default=0.2, ge=0.0, description="driven mode: closest approach")
     scans: bool = Field(default=False, description="also emit raw ScanRecords")
     observations: bool = Field(default=True, description="emit direct LineObservations")
+    points: bool = Field(
+        default=False, description="emit PointObservations of the world's point landmarks"
+    )
+    point_range_sigma_m: float = Field(default=0.05, ge=0.0, description="σ of a point's range")
+    point_bearing_sigma_deg: float = Field(
+        default=1.0, ge=0.0, description="σ of a point's bearing"
+    )
+    point_max_range_m: float | None = Field(
+        default=None, gt=0.0, description="range of the point sensor (None: max_range_m)"
+    )
+    point_fov_deg: float = Field(
+        default=360.0, gt=0.0, le=360.0, description="field of view of the point sensor"
+    )
+    point_occlusion: bool = Field(default=True, description="walls hide point landmarks")
+    vanish_walls: tuple[int, ...] = Field(
+        default=(), description="walls (indices) that are gone from instant vanish_step on"
+    )
+    vanish_points: tuple[int, ...] = Field(
+        default=(), description="point landmarks that are gone from instant vanish_step on"
+    )
+    vanish_step: int = Field(default=0, ge=0, description="first instant without them")
     start_stamp: float = 1000.0
 
     @model_validator(mode="after")
@@ -98,6 +122,11 @@ class SimConfig(BaseModel):
                 f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
             )
         return self
+
+    @property
+    def point_covariance(self) -> FloatArray:
+        """R of one point observation (range, bearing in rad)."""
+        return np.diag([self.point_range_sigma_m**2, np.deg2rad(self.point_bearing_sigma_deg) ** 2])
 
     @property
     def odometry_covariance(self) -> FloatArray:
@@ -222,15 +251,18 @@ class NoiseStreams:
     lines: np.random.Generator
     ranges: np.random.Generator
     clutter: np.random.Generator
+    points: np.random.Generator
 
+    # Spawned children are numbered, so adding a fifth stream left the first four (and every
+    # earlier run's noise) unchanged.
     @classmethod
     def from_seed(cls, seed: int) -> NoiseStreams:
-        children = np.random.SeedSequence(seed).spawn(4)
+        children = np.random.SeedSequence(seed).spawn(5)
         return cls(*(np.random.default_rng(child) for child in children))
 
     @classmethod
     def from_generator(cls, rng: np.random.Generator) -> NoiseStreams:
-        return cls(*rng.spawn(4))
+        return cls(*rng.spawn(5))
 
 
 def line_fit_covariance(along: ArrayLike, sigma: float) -> FloatArray:
@@ -301,12 +333,61 @@ class Sensors:
         u[2] = float(wrap_angle(u[2]))
         return u
 
-    def cast(self, pose: FloatArray) -> Cast:
-        """Where each beam of the laser at robot ``pose`` hits, without noise."""
+    def cast(self, pose: FloatArray, present: NDArray[np.bool_] | None = None) -> Cast:
+        """Where each beam of the laser at robot ``pose`` hits, without noise (``present``
+        masks walls that are gone)."""
         laser = compose(pose, self.laser_pose)
         angles = laser[2] + self.beam_angles
-        ranges, labels = self.world.cast_rays(laser[:2], angles, self.config.max_range_m)
+        ranges, labels = self.world.cast_rays(
+            laser[:2], angles, self.config.max_range_m, present=present
+        )
         return Cast(ranges, labels, laser[:2], angles)
+
+    def points(
+        self,
+        pose: FloatArray,
+        stamp: float,
+        present_walls: NDArray[np.bool_] | None = None,
+        present_points: NDArray[np.bool_] | None = None,
+    ) -> PointObservations:
+        """Range-bearing observations of the point landmarks in view, ids = landmark index.
+
+        A landmark is in view when its range lies in [min_range_m, point range] and its bearing
+        in the point sensor's field of view (centred on the heading), and, with
+        ``point_occlusion``, no wall is closer along the line of sight. z = h(pose, p) + ε,
+        ε ~ N(0, R), R = ``point_covariance`` — the filter's point model exactly.
+        """
+        cfg = self.config
+        pts = self.world.points
+        if present_points is not None:
+            keep = np.flatnonzero(np.asarray(present_points, dtype=bool))
+        else:
+            keep = np.arange(pts.shape[0])
+        delta = pts[keep] - pose[:2]
+        rng = np.hypot(delta[:, 0], delta[:, 1])
+        bearing = wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - pose[2])
+        max_range = cfg.point_max_range_m or cfg.max_range_m
+        ok = (rng >= max(cfg.min_range_m, 1e-6)) & (rng <= max_range)
+        if cfg.point_fov_deg < 360.0:
+            ok &= np.abs(bearing) <= 0.5 * np.deg2rad(cfg.point_fov_deg)
+        if cfg.point_occlusion and ok.any():
+            angles = np.arctan2(delta[ok, 1], delta[ok, 0])
+            hit, _ = self.world.cast_rays(pose[:2], angles, max_range, present=present_walls)
+            visible = np.ones(ok.shape, dtype=bool)
+            visible[ok] = ~(hit < rng[ok] - 1e-9)
+            ok &= visible
+        k = int(ok.sum())
+        r = cfg.point_covariance
+        z = np.column_stack([rng[ok], bearing[ok]])
+        if k:
+            z = z + _sample_gaussian(self.streams.points, np.broadcast_to(r, (k, 2, 2)).copy())
+            z[:, 1] = wrap_angle(z[:, 1])
+        return PointObservations(
+            stamp=stamp,
+            measurements=z.reshape(k, 2),
+            covariances=np.broadcast_to(r, (k, 2, 2)).copy(),
+            ids=keep[ok].astype(np.int64),
+        )
 
     def scan(self, cast: Cast, stamp: float) -> ScanRecord:
         """The raw scan: true ranges plus N(0, σr²) where a wall was hit, inf elsewhere."""

@@ -46,11 +46,16 @@ class World:
     wall index i, the ``truth_id`` the observations carry.
     """
 
-    __slots__ = ("_lines", "_walls", "names")
+    __slots__ = ("_lines", "_points", "_walls", "names")
 
-    def __init__(self, walls: Sequence[Wall]) -> None:
+    def __init__(self, walls: Sequence[Wall], points: ArrayLike | None = None) -> None:
         if not walls:
             raise ValueError("a world needs at least one wall")
+        pts = np.zeros((0, 2)) if points is None else np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"points must be finite (k, 2) coordinates, got shape {pts.shape}")
+        self._points = pts.copy()
+        self._points.setflags(write=False)
         for wall in walls:
             if wall.length <= 1e-9:
                 raise ValueError(f"wall {wall.name or wall!r} has zero length")
@@ -77,20 +82,50 @@ class World:
         """The walls' infinite lines (ρ, φ) in the world frame, shape (n, 2)."""
         return self._lines
 
+    @property
+    def points(self) -> FloatArray:
+        """Point landmarks (k, 2): thin posts that a range-bearing sensor sees and the laser
+        does not (they never occlude a beam). Row i has landmark id i."""
+        return self._points
+
     def __len__(self) -> int:
         return int(self._walls.shape[0])
 
-    def truth_map(self) -> TruthMap:
-        """The ground-truth map in the records' format (copies, so callers may modify them)."""
-        return TruthMap(lines=self._lines.copy(), segments=self._walls.copy())
+    def truth_map(self, points: bool = False) -> TruthMap:
+        """The ground-truth map in the records' format (copies, so callers may modify them).
+
+        ``points``: include the point landmarks (only when the run observes them, so a line
+        run's metrics do not report a point map it never had a chance to build).
+        """
+        if not points or self._points.shape[0] == 0:
+            return TruthMap(lines=self._lines.copy(), segments=self._walls.copy())
+        return TruthMap(
+            lines=self._lines.copy(),
+            segments=self._walls.copy(),
+            points=self._points.copy(),
+            point_ids=np.arange(self._points.shape[0], dtype=np.int64),
+        )
+
+    def with_points(self, points: ArrayLike) -> World:
+        """The same walls with other point landmarks."""
+        walls = [
+            Wall(tuple(w[0]), tuple(w[1]), name)
+            for w, name in zip(self._walls, self.names, strict=True)
+        ]
+        return World(walls, points)
 
     def cast_rays(
-        self, origin: ArrayLike, angles: ArrayLike, max_range: float = np.inf
+        self,
+        origin: ArrayLike,
+        angles: ArrayLike,
+        max_range: float = np.inf,
+        present: NDArray[np.bool_] | None = None,
     ) -> tuple[FloatArray, IntArray]:
         """First wall hit by each ray from ``origin`` (2,) along world ``angles`` (m,).
 
         Returns (ranges (m,), wall_index (m,)); a ray that hits nothing within ``max_range``
         gets range inf and index −1. All rays against all walls at once, O(m·n) numpy.
+        ``present`` (n,) masks out walls that are gone (a door opened, a box moved away).
         """
         o = np.asarray(origin, dtype=float).reshape(2)
         a = np.asarray(angles, dtype=float).reshape(-1)
@@ -107,6 +142,8 @@ class World:
         t = w_x_e[None, :] / safe
         s = w_x_d / safe
         valid = ~parallel & (t > 1e-12) & (s >= 0.0) & (s <= 1.0) & (t <= max_range)
+        if present is not None:
+            valid &= np.asarray(present, dtype=bool)[None, :]
         t = np.where(valid, t, np.inf)
         index = np.argmin(t, axis=1)
         ranges = t[np.arange(a.shape[0]), index]
@@ -198,4 +235,22 @@ def default_world() -> World:
         Wall((6.0, y0), (6.0, -1.4), "shelf_west"),
         Wall((8.6, -1.4), (8.6, y0), "shelf_east"),
     ]
-    return World(walls)
+    return World(walls, DEFAULT_POINTS)
+
+
+#: Point landmarks of the default world (posts in free space, ≥ 0.7 m from the route and from
+#: walls); observed only when ``SimConfig.points`` is on.
+DEFAULT_POINTS = (
+    (-1.5, -1.3),
+    (2.0, -1.0),
+    (4.8, -1.2),
+    (9.3, -0.8),
+    (9.2, 3.0),
+    (7.0, 6.3),
+    (3.0, 6.3),
+    (-1.5, 3.5),
+    (2.5, 4.6),
+    (5.5, 4.5),
+    (6.9, 1.0),
+    (0.6, 1.0),
+)

@@ -3,6 +3,21 @@
 The filter's default odometry noise (0.025 m, 2° per step) is the simulated world's. Real logs
 step at the scan rate with very different distances per step, so their noise grows with the
 distance and rotation travelled instead (issue: "noise scaled by distance and rotation").
+Laser logs (CARMEN, bags) use ICP odometry between consecutive scans as the motion input.
+
+MRCLAM (UTIAS, dataset 6, robot 1, against Vicon): the odometry is the commanded (v, ω) at
+≈ 67 Hz, accumulated between the measurement instants (median 0.24 s, 1.7 cm, 0.4° apart), and
+the pipeline scales the noise of an accumulated motion with the path length and total rotation
+travelled. Per-interval errors against Vicon grow like a random walk (θ σ: 1.6° per interval,
+12° over 64); the values below give an odometry-only ANEES of 3.3 (3 dof, ideal 3). The
+commands lead the Vicon motion by ≈ 0.2 s, which no noise setting can remove. Association is
+unknown by default (``--known-association`` uses the barcodes, rejecting gross outliers).
+
+Victoria Park (GTSAM's preprocessed file): association is known in that file (the landmark ids
+are the tree identities, and the 0.63 m σ of each sighting makes nearest neighbour among
+closely spaced trees hopeless: 457 features for 151 trees), and the increments carry their own
+covariance (mean normalized NIS 0.93 with it). No outlier gate there: after the long loops
+correct pairings have large D², and rejecting them lets the filter drift away.
 """
 
 from __future__ import annotations
@@ -17,15 +32,35 @@ _REAL_ODOMETRY: dict[str, Any] = {
         "xy_per_m": 0.05,
         "theta_per_rad_deg": 5.0,
         "theta_per_m_deg": 1.0,
+        # Scan matching seeded (and weakly regularized) by that odometry: on Intel it takes the
+        # motion input's relation error from 3.3 m / 17° to 0.18 m / 0.6° (lineslam.frontend.icp).
+        "model": "icp",
     },
+}
+
+_MRCLAM: dict[str, Any] = {
+    "motion": {
+        "sigma_xy_m": 0.005,
+        "sigma_theta_deg": 0.5,
+        "xy_per_m": 0.1,
+        "theta_per_rad_deg": 8.0,
+        "theta_per_m_deg": 4.0,
+    },
+    # With --known-association: drop the few sightings far outside their gate (misread
+    # barcodes; 5 of robot 1's 1,519, 12 of robot 3's) — robot 3 diverges without this.
+    "association": {"known_outlier_confidence": 0.9999},
+}
+
+_VICTORIA: dict[str, Any] = {
+    "association": {"known": True},
 }
 
 RECOMMENDED: dict[str, dict[str, Any]] = {
     "sim": {},
     "carmen": _REAL_ODOMETRY,
     "rosbag": _REAL_ODOMETRY,
-    "mrclam": _REAL_ODOMETRY,
-    "victoria": {},
+    "mrclam": _MRCLAM,
+    "victoria": _VICTORIA,
 }
 
 
