@@ -20,8 +20,15 @@ def test_run_writes_the_results_folder(tmp_path: Path) -> None:
     out = tmp_path / "res"
     result = runner.invoke(app, ["run", "--out", str(out), "--laps", "0.5", "--quiet"])
     assert result.exit_code == 0, result.output
-    for name in ("trajectory.tum", "odometry.tum", "truth.tum", "map.json", "config.yaml",
-                 "metrics.json", "map.png"):
+    for name in (
+        "trajectory.tum",
+        "odometry.tum",
+        "truth.tum",
+        "map.json",
+        "config.yaml",
+        "metrics.json",
+        "map.png",
+    ):
         assert (out / name).is_file(), name
     stamps, poses = read_tum(out / "trajectory.tum")
     metrics = json.loads((out / "metrics.json").read_text())
@@ -34,9 +41,20 @@ def test_run_writes_the_results_folder(tmp_path: Path) -> None:
         assert np.linalg.eigvalsh(np.array(f["covariance"])).min() > 0
     config = load_config(out / "config.yaml")
     assert config.sim.laps == 0.5
-    for key in ("steps", "features", "max_features", "truth_features", "ate_rmse_m",
-                "odometry_ate_rmse_m", "map_rmse_rho_m", "map_rmse_phi_deg", "associations",
-                "anees", "runtime_s", "realtime_factor"):
+    for key in (
+        "steps",
+        "features",
+        "max_features",
+        "truth_features",
+        "ate_rmse_m",
+        "odometry_ate_rmse_m",
+        "map_rmse_rho_m",
+        "map_rmse_phi_deg",
+        "associations",
+        "anees",
+        "runtime_s",
+        "realtime_factor",
+    ):
         assert key in metrics, key
 
 

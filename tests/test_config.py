@@ -42,13 +42,13 @@ def test_yaml_file_round_trip(tmp_path: Path) -> None:
 def test_file_errors_name_the_file(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("stage: [unclosed\n")
-    with pytest.raises(ConfigError, match="bad.yaml"):
+    with pytest.raises(ConfigError, match=r"bad\.yaml"):
         load_config(bad)
     wrong = tmp_path / "wrong.yaml"
     wrong.write_text("association:\n  confidence: 2\n")
-    with pytest.raises(ConfigError, match=r"wrong.yaml: association.confidence"):
+    with pytest.raises(ConfigError, match=r"wrong\.yaml: association\.confidence"):
         load_config(wrong)
-    with pytest.raises(ConfigError, match="missing.yaml"):
+    with pytest.raises(ConfigError, match=r"missing\.yaml"):
         load_config(tmp_path / "missing.yaml")
 
 

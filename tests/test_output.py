@@ -28,7 +28,9 @@ def test_map_json_holds_every_feature(short_result) -> None:
     assert len(data["features"]) == len(short_result.map)
     for entry, value in zip(data["features"], short_result.map.values, strict=True):
         assert entry["kind"] == "line"
-        assert entry["rho_m"] == pytest.approx(value[0]) and entry["phi_rad"] == pytest.approx(value[1])
+        assert entry["rho_m"] == pytest.approx(value[0]) and entry["phi_rad"] == pytest.approx(
+            value[1]
+        )
         assert entry["observed"] >= 1
         ext = np.array(entry["extent"])
         # The observed extent lies on the feature's line.

@@ -9,7 +9,7 @@ Everything is vectorized over the m observations and n features.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
 
@@ -398,3 +398,46 @@ def joint_compatibility_branch_and_bound(
         if i not in paired:
             (result.ambiguous if near[i].any() else result.new).append(i)
     return result
+
+
+def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatArray) -> FloatArray:
+    """Distance along each line between observed segments and each feature's observed extent.
+
+    ``endpoints`` (m, 2, 2) are the observed segments in the robot frame. Each is placed in
+    the world with the current pose estimate and projected onto feature j's line; the gap is
+    0 when the two intervals overlap. Features with no extent yet get gap 0. Returns (m, n).
+    """
+    idx = np.asarray(feature_indices, dtype=int)
+    m, n = int(endpoints.shape[0]), int(idx.size)
+    gaps = np.zeros((m, n))
+    if m == 0 or n == 0:
+        return gaps
+    x, y, theta = state.pose
+    c, s = np.cos(theta), np.sin(theta)
+    world = endpoints @ np.array([[c, s], [-s, c]]) + np.array([x, y])  # (m, 2, 2)
+    values = state.feature_values(idx)
+    direction = np.column_stack([-np.sin(values[:, 1]), np.cos(values[:, 1])])  # (n, 2)
+    t_obs = np.einsum("mkd,nd->mnk", world, direction)  # (m, n, 2)
+    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
+    none = np.full((2, 2), np.nan)
+    extents = np.array(
+        [none if (e := state.features[int(j)].extent) is None else e for j in idx]
+    )  # (n, 2, 2)
+    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
+    known = np.isfinite(t_f).all(axis=1)
+    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
+    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
+    return np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs))
+
+
+def gate_by_extent(
+    compat: Compatibility, state: JointState, endpoints: FloatArray, max_gap: float
+) -> Compatibility:
+    """Make pairs whose segment lies farther than ``max_gap`` from the feature's extent
+    incompatible (D² = ∞), so they neither associate nor block a new feature."""
+    if compat.d2.size == 0:
+        return compat
+    far = segment_gaps(state, compat.feature_indices, endpoints) > max_gap
+    if not far.any():
+        return compat
+    return replace(compat, d2=np.where(far, np.inf, compat.d2))

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -147,6 +149,130 @@ def format_filter_table(rows: list[dict[str, Any]]) -> Any:
     for r in rows:
         table.add_row(*[str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in cols])
     return table
+
+
+# -- all sections -------------------------------------------------------------------------
+
+
+@dataclass
+class BenchTable:
+    """One benchmark section: its rows (for --json) and how to print them."""
+
+    title: str
+    columns: list[str]
+    rows: list[dict[str, Any]]
+
+    def render(self) -> Any:
+        from rich.table import Table
+
+        table = Table(title=self.title)
+        for c in self.columns:
+            table.add_column(c, justify="right")
+        for r in self.rows:
+            table.add_row(
+                *[f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in self.columns]
+            )
+        return table
+
+
+SECTIONS = ("filter", "extraction", "realtime", "jcbb", "icp")
+
+
+def realtime_row(path: Path, label: str) -> dict[str, Any]:
+    """End-to-end SLAM on a real log (reading, extraction, filter): data time / wall time."""
+    from lineslam.cli import build_config
+    from lineslam.runner import run_source
+
+    config, kind = build_config(None, path, {})
+    config = config.model_copy(update={"output": config.output.model_copy(update={"plots": False})})
+    t0 = time.perf_counter()
+    result = run_source(path, kind, config)
+    wall = time.perf_counter() - t0
+    return {
+        "dataset": label,
+        "scans": result.steps,
+        "features": len(result.map),
+        "data_s": result.data_duration_s,
+        "wall_s": wall,
+        "realtime_factor": result.data_duration_s / wall if wall > 0 else float("nan"),
+        "ms_per_scan": wall / max(result.steps, 1) * 1e3,
+        "target_ratio": result.data_duration_s / wall / 500.0 if wall > 0 else float("nan"),
+    }
+
+
+def run_benchmarks(
+    sizes: list[int],
+    repeats: int = 30,
+    sections: set[str] | None = None,
+    intel: Path | None = None,
+) -> dict[str, BenchTable]:
+    """Every requested section, measured in this run."""
+    from lineslam.errors import ConfigError
+
+    wanted = set(SECTIONS) if sections is None else sections
+    unknown = wanted - set(SECTIONS)
+    if unknown:
+        raise ConfigError(f"unknown bench section(s): {', '.join(sorted(unknown))}")
+    tables: dict[str, BenchTable] = {}
+    if "filter" in wanted:
+        tables["filter"] = BenchTable(
+            "filter step (median ms); m = 5 observed lines + 1 new; ratio = step / bare P−KSKᵀ",
+            [
+                "n",
+                "N",
+                "predict_ms",
+                "associate_ms",
+                "update_ms",
+                "augment_ms",
+                "step_ms",
+                "bare_rank10_ms",
+                "step_over_bare",
+            ],
+            filter_step_table(sizes, repeats=repeats),
+        )
+    if "extraction" in wanted:
+        from lineslam.frontend.bench import benchmark_line_extraction
+
+        rows: list[dict[str, Any]] = [dict(r) for r in benchmark_line_extraction()]
+        tables["extraction"] = BenchTable(
+            "line extraction (synthetic room scans); ratio to the 5,000 scans/s target",
+            list(rows[0].keys()) if rows else [],
+            rows,
+        )
+    if "realtime" in wanted:
+        import os
+
+        data = Path(os.environ.get("LINESLAM_DATA", Path.cwd().parent / "shared" / "data"))
+        path = intel if intel is not None else data / "intel-lab" / "intel-raw.clf"
+        realtime = [realtime_row(path, "intel")] if path.is_file() else []
+        tables["realtime"] = BenchTable(
+            "SLAM end to end on a real log; target ratio = factor / 500",
+            [
+                "dataset",
+                "scans",
+                "features",
+                "data_s",
+                "wall_s",
+                "realtime_factor",
+                "ms_per_scan",
+                "target_ratio",
+            ],
+            realtime,
+        )
+    if "jcbb" in wanted:
+        tables["jcbb"] = BenchTable(
+            "association per step (median ms): NN vs JCBB, m = 10 point observations, each "
+            "with the shared compatibility",
+            ["n", "m", "candidates", "nodes", "paired", "nn_ms", "jcbb_ms", "jcbb_over_nn"],
+            jcbb_table(sizes, repeats=repeats),
+        )
+    if "icp" in wanted:
+        tables["icp"] = BenchTable(
+            "ICP odometry per scan (median ms): prepare the reference + point-to-line match",
+            ["beams", "points", "iterations", "error_mm", "prepare_ms", "icp_ms", "step_ms"],
+            icp_table([180, 360, 720, 1080], repeats=repeats),
+        )
+    return tables
 
 
 # -- JCBB -----------------------------------------------------------------------------------

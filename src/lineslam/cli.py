@@ -90,12 +90,11 @@ def build_config(
 ) -> tuple[Any, str]:
     """The effective Config for a source: defaults ← the source kind's recommendations ← file ←
     command-line options. Returns (config, source kind)."""
-    from lineslam.config import load_config
+    from lineslam.config import load_config, merge_overrides
     from lineslam.sources import guess_kind
     from lineslam.sources.recommended import recommended_config
 
-    overrides = _overrides(options)
-    overrides.update({k: v for k, v in _overrides(_parse_set(sets)).items()})
+    overrides = merge_overrides(_overrides(_parse_set(sets)), _overrides(options))
     kind = overrides.get("source", {}).get("kind", "auto")
     if kind == "auto":
         kind = guess_kind(source_path)
@@ -147,6 +146,24 @@ def run(
     sets: SetOpt = None,
     plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    view: Annotated[
+        bool,
+        typer.Option(help="Live view: a window, or OUT/view.png when there is no display."),
+    ] = False,
+    video: Annotated[
+        Path | None, typer.Option(help="Write a video of the run (.mp4; GIF without ffmpeg).")
+    ] = None,
+    video_every: Annotated[int, typer.Option(help="Video: keep every K-th step.")] = 1,
+    video_fps: Annotated[float, typer.Option(help="Video: frames per second.")] = 20.0,
+    rerun: Annotated[
+        Path | None, typer.Option("--rerun", help="Write a Rerun recording (.rrd).")
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Play at R× data time (view, video and recording).")
+    ] = None,
+    pause: Annotated[
+        bool, typer.Option(help="Start paused: n / → one step, space run/pause, q stop.")
+    ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
     try:
@@ -169,6 +186,8 @@ def run(
                 "source.odom_topic": odom_topic,
                 "source.robot": robot,
                 "source.max_scans": max_scans,
+                # The simulator's scans are only drawn (the filter uses its line observations).
+                "sim.scans": True if source is None and (view or video or rerun) else None,
             },
             sets,
         )
@@ -177,17 +196,98 @@ def run(
                 update={"output": config.output.model_copy(update={"plots": False})}
             )
         from lineslam.runner import run_and_write
+        from lineslam.viz.observers import ObserverOptions, observing
 
-        summary = run_and_write(
-            source,
-            kind,
-            config,
-            out,
-            reference=reference,
-            relations=relations,
-            progress=not quiet,
-            console=console,
+        watch = ObserverOptions(
+            view=view,
+            video=video,
+            video_every=video_every,
+            video_fps=video_fps,
+            rerun=rerun,
+            rate=rate,
+            pause=pause,
         )
+        with observing(watch, source, config, out) as observers:
+            summary = run_and_write(
+                source,
+                kind,
+                config,
+                out,
+                reference=reference,
+                relations=relations,
+                progress=not quiet,
+                console=console,
+                on_step=observers,
+            )
+    except LineslamError as err:
+        fail(str(err))
+        return
+    console.print(summary, highlight=False)
+    for name, written, note in observers.reports if observers is not None else []:
+        console.print(f"{name}: {written or ''} ({note})", highlight=False)
+    if summary.interrupted:
+        raise typer.Exit(EXIT_INTERRUPTED)
+
+
+@app.command()
+def stages(
+    source: Annotated[
+        Path | None,
+        typer.Argument(help="Log, bag or dataset folder. None: the built-in simulated world."),
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the videos.")] = Path(
+        "results/stages"
+    ),
+    config_file: ConfigOpt = None,
+    seed: SeedOpt = None,
+    laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
+    max_scans: Annotated[int | None, typer.Option(help="Stop after this many scans.")] = None,
+    every: Annotated[int, typer.Option(help="Keep every K-th step as a frame.")] = 1,
+    fps: Annotated[float, typer.Option(help="Frames per second of the videos.")] = 20.0,
+    min_observations: Annotated[
+        int, typer.Option("--min-observations", help="Optional part: compared with 1.")
+    ] = 3,
+    clutter_rate: Annotated[
+        float, typer.Option(help="Optional part, simulator: spurious lines per scan.")
+    ] = 1.0,
+    augment_max_scans: Annotated[
+        int, typer.Option(help="Real logs: cut the augmentation run at this many scans.")
+    ] = 300,
+    only: Annotated[
+        str | None, typer.Option(help="Comma-separated subset, e.g. prediction,slam.")
+    ] = None,
+    results: Annotated[bool, typer.Option(help="Also write each run's results folder.")] = True,
+    reference: Annotated[
+        Path | None, typer.Option(help="Reference poses (TUM) for an aligned ATE per run.")
+    ] = None,
+    sets: SetOpt = None,
+) -> None:
+    """The lab's four stages on SOURCE as videos: prediction, state_augmentation, slam,
+    slam_with_optional_part (min_observations 1 vs M side by side)."""
+    from lineslam.stages import STAGE_VIDEOS, StagesOptions, run_stages
+
+    chosen = tuple(s.strip() for s in only.split(",") if s.strip()) if only else STAGE_VIDEOS
+    unknown = [s for s in chosen if s not in STAGE_VIDEOS]
+    if unknown:
+        fail(f"--only: unknown {', '.join(unknown)}; expected some of {', '.join(STAGE_VIDEOS)}")
+    if every < 1 or not fps > 0 or min_observations < 2 or clutter_rate < 0:
+        fail("--every ≥ 1, --fps > 0, --min-observations ≥ 2 and --clutter-rate ≥ 0 please")
+    try:
+        config, kind = build_config(
+            config_file,
+            source,
+            {"sim.seed": seed, "sim.laps": laps, "source.max_scans": max_scans},
+            sets,
+        )
+        options = StagesOptions(
+            every=every,
+            fps=fps,
+            min_observations=min_observations,
+            clutter_rate=clutter_rate,
+            augment_max_scans=augment_max_scans,
+            results=results,
+        )
+        summary = run_stages(source, kind, config, out, options, only=chosen, reference=reference)
     except LineslamError as err:
         fail(str(err))
         return
@@ -236,36 +336,84 @@ def bench(
     sizes: Annotated[
         str, typer.Option(help="Comma-separated feature counts n.")
     ] = "50,100,200,400,1000",
+    only: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated sections: filter, extraction, realtime, jcbb, icp."),
+    ] = None,
+    intel: Annotated[
+        Path | None,
+        typer.Option(help="Intel CARMEN log for the real-time factor (default: shared data)."),
+    ] = None,
 ) -> None:
-    """Per-step cost of predict / associate / augment / update vs a bare rank-10 update, of
-    JCBB vs nearest neighbour, and of ICP odometry per scan."""
+    """Speed: per-step filter cost vs a bare rank-10 update, line extraction rate, the
+    real-time factor of SLAM on Intel, JCBB vs NN and ICP per scan, each measured in this run."""
     import json
 
-    from lineslam.bench import (
-        filter_step_table,
-        format_filter_table,
-        format_icp_table,
-        format_jcbb_table,
-        icp_table,
-        jcbb_table,
-    )
+    from lineslam.bench import run_benchmarks
 
     try:
         ns = [int(s) for s in sizes.split(",") if s.strip()]
     except ValueError:
         fail(f"--sizes {sizes!r}: expected comma-separated integers")
         return
-    rows = filter_step_table(ns, repeats=repeats)
-    jcbb_rows = jcbb_table(ns, repeats=repeats)
-    icp_rows = icp_table([180, 360, 720, 1080], repeats=repeats)
+    sections = None if only is None else {s.strip() for s in only.split(",") if s.strip()}
+    try:
+        tables = run_benchmarks(ns, repeats=repeats, sections=sections, intel=intel)
+    except LineslamError as err:
+        fail(str(err))
+        return
     if json_output:
-        tables = {"filter_step": rows, "jcbb": jcbb_rows, "icp": icp_rows}
-        sys.stdout.write(json.dumps(tables, indent=2) + "\n")
-    else:
-        out = Console()
-        out.print(format_filter_table(rows))
-        out.print(format_jcbb_table(jcbb_rows))
-        out.print(format_icp_table(icp_rows))
+        sys.stdout.write(json.dumps({k: v.rows for k, v in tables.items()}, indent=2) + "\n")
+        return
+    out = Console()
+    for table in tables.values():
+        out.print(table.render())
+
+
+@app.command("export-bag")
+def export_bag(
+    source: Annotated[
+        Path | None,
+        typer.Argument(help="Log or dataset to convert. None: the simulated world with scans."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The ROS 1 bag to write.")] = None,
+    lab_datasets: Annotated[
+        bool,
+        typer.Option(
+            "--lab-datasets",
+            help="Write the launch file's dataset1 (Intel) and dataset3 (simulated) bags "
+            "into --cache (default $LINESLAM_CACHE or ~/.cache/lineslam).",
+        ),
+    ] = False,
+    cache: Annotated[Path | None, typer.Option(help="Folder for --lab-datasets.")] = None,
+    data: Annotated[
+        Path | None, typer.Option(help="Shared data folder (default $LINESLAM_DATA).")
+    ] = None,
+    config_file: ConfigOpt = None,
+    seed: SeedOpt = None,
+    laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
+    sets: SetOpt = None,
+) -> None:
+    """Write a ROS 1 bag (/scan, /odom, /tf, /tf_static, ground truth on /lineslam/truth)."""
+    from lineslam.export import default_cache_dir, default_data_dir, export_lab_datasets
+    from lineslam.export import export_bag as export
+
+    try:
+        config, kind = build_config(config_file, source, {"sim.seed": seed, "sim.laps": laps}, sets)
+        if lab_datasets:
+            written = export_lab_datasets(
+                cache or default_cache_dir(), data or default_data_dir(), config
+            )
+        else:
+            if out is None:
+                fail("give --out FILE.bag (or --lab-datasets)")
+                return
+            written = [export(source, kind, config, out)]
+    except LineslamError as err:
+        fail(str(err))
+        return
+    for path in written:
+        console.print(f"wrote {path}", highlight=False)
 
 
 # -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------

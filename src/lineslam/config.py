@@ -68,6 +68,11 @@ class AssociationConfig(_Section):
     method: Literal["nn", "jcbb"] = "nn"
     confidence: float = Field(0.95, gt=0.0, lt=1.0)
     new_feature_confidence: float = Field(0.9999, gt=0.0, lt=1.0)
+    #: Lines: an observed segment may pair with a line feature only if, placed on that line,
+    #: it lies within this distance of the feature's observed extent (None: infinite lines,
+    #: as in the lab). Distinct collinear walls (pillars in a row, the two sides of a corridor
+    #: seen far apart) otherwise merge into one feature whose extent spans the building.
+    max_segment_gap_m: float | None = Field(1.0, gt=0.0)
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are
@@ -151,6 +156,11 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
         else:
             out[key] = value
     return out
+
+
+def merge_overrides(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """Nested dicts merged key by key; ``extra`` wins."""
+    return _merge(base, extra)
 
 
 def _describe(err: ValidationError, origin: str) -> str:

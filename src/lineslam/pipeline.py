@@ -29,6 +29,7 @@ from lineslam.association import (
     associate,
     chi2_threshold,
     compatibility,
+    gate_by_extent,
 )
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind, FloatArray
@@ -37,6 +38,7 @@ from lineslam.geometry import (
     compose,
     compound,
     line_direction,
+    project_onto_line,
     transform_points,
     wrap_angle,
 )
@@ -445,6 +447,9 @@ class Slam:
         compat = compatibility(
             self.state, kind, z, obs.covariances, linearization="first" if fej else "current"
         )
+        max_gap = self.config.association.max_segment_gap_m
+        if isinstance(obs, LineObservations) and max_gap is not None:
+            compat = gate_by_extent(compat, self.state, obs.endpoints, max_gap)
         if (
             isinstance(obs, PointObservations)
             and self.config.association.known
@@ -887,14 +892,16 @@ class Slam:
         assert self.state is not None
         state = self.state
         n = state.n_features
+        values = state.feature_values()
         extents = np.full((n, 2, 2), np.nan)
         for i, f in enumerate(state.features):
             if f.extent is not None:
-                extents[i] = f.extent
+                # The line estimate moves after the extent was last grown: keep it on the line.
+                extents[i] = project_onto_line(f.extent, values[i])
         return MapSnapshot(
             ids=np.array([f.id for f in state.features], dtype=int),
             kinds=np.array([int(f.kind) for f in state.features], dtype=int),
-            values=state.feature_values(),
+            values=values,
             covariances=state.feature_covariances(),
             extents=extents,
             observed=np.array([f.observed for f in state.features], dtype=int),

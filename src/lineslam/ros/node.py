@@ -53,10 +53,10 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 
 from lineslam.config import Config, load_config
 from lineslam.pipeline import Slam, StepOutput, resolve_frontend
-from lineslam.sources.recommended import recommended_config
 from lineslam.records import FloatArray, OdometryRecord, Record, ScanRecord
 from lineslam.ros import convert
 from lineslam.ros.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
+from lineslam.sources.recommended import recommended_config
 
 ODOM = "odom"
 SCAN = "scan"

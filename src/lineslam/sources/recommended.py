@@ -36,6 +36,13 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # motion input's relation error from 3.3 m / 17° to 0.18 m / 0.6° (lineslam.frontend.icp).
         "model": "icp",
     },
+    # Real scans hold clutter (people, chairs, glass): a line must be seen three times before it
+    # enters the map, and lines predicted in view but missed three times in a row are deleted.
+    # On Intel this takes the map from 811 to 254 features at the same relation error.
+    "map": {"min_observations": 3, "max_misses": 3},
+    # Walls are not perfect planes and SICK ranges are quantized: 4 cm per beam, not 2 cm,
+    # makes the fitted line covariances match the innovations (median NIS/dof ≈ 1).
+    "extraction": {"range_sigma_m": 0.04},
 }
 
 _MRCLAM: dict[str, Any] = {

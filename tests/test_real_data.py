@@ -1,0 +1,77 @@
+"""End-to-end SLAM on the shared real logs with the configuration `lineslam run` uses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lineslam.cli import build_config
+from lineslam.evaluate import run_metrics
+from lineslam.runner import reference_metrics, run_source
+from tests.conftest import dataset
+
+
+def run_real(path: Path):
+    config, kind = build_config(None, path, {})
+    result = run_source(path, kind, config)
+    return config, result
+
+
+def test_intel_relation_error_far_below_raw_odometry(data_dir: Path) -> None:
+    log = dataset(data_dir, "intel-lab/intel-raw.clf")
+    _, result = run_real(log)
+    metrics = reference_metrics(
+        result,
+        dataset(data_dir, "intel-lab/intel-reference.tum"),
+        dataset(data_dir, "intel-lab/intel.relations"),
+    )
+    slam, raw = metrics["relations"], metrics["odometry_relations"]
+    assert slam["count"] == raw["count"] == 90
+    # Kümmerle's raw odometry error on these 90 relations is 3.3 ± 7.4 m (the data README);
+    # the filter's motion input here is scan matching seeded with that odometry.
+    assert slam["trans_mean_m"] <= 0.1
+    assert slam["rot_mean_deg"] <= 1.0
+    assert slam["trans_mean_m"] < 0.5 * raw["trans_mean_m"]
+    assert metrics["reference_ate_rmse_m"] < metrics["odometry_reference_ate_rmse_m"]
+    assert result.steps == 910
+    assert len(result.map) < 600
+    # The map's lines are confident and canonical.
+    assert np.all(result.map.values[:, 0] >= 0)
+    assert np.all(np.linalg.eigvalsh(result.map.covariances)[:, 0] > 0)
+
+
+@pytest.mark.parametrize(
+    ("relative", "scans"), [("mrpt-sena/sena.bag", 225), ("mines/exp1.bag", 756)]
+)
+def test_bags_run_to_the_end_with_a_bounded_map(data_dir: Path, relative: str, scans: int) -> None:
+    path = dataset(data_dir, relative)
+    config, kind = build_config(None, path, {})
+    observed = []
+    result = run_source(
+        path, kind, config, on_step=lambda s: observed.append(len(s.observations or ()))
+    )
+    metrics = run_metrics(result)
+    assert metrics["steps"] == scans
+    # Bounded: a small fraction of the lines observed become features, with no late blow-up.
+    assert metrics["features"] < 0.1 * sum(observed)
+    growth = result.n_features[-1] - result.n_features[len(result.n_features) // 2]
+    assert growth < 0.6 * result.n_features[-1]
+    assert np.all(np.isfinite(result.poses))
+    for cov in result.covariances[1:]:
+        assert np.linalg.eigvalsh(cov).min() > 0
+
+
+def test_freiburg_corrected_log_with_added_odometry_noise(data_dir: Path) -> None:
+    """The corrected log's odometry is the reference: SLAM on noisy odometry stays close to it."""
+    log = dataset(data_dir, "freiburg-079/freiburg-079-corrected.log.gz")
+    noise = {"sigma_xy_m": 0.02, "sigma_theta_deg": 1.0, "seed": 0}
+    config, kind = build_config(
+        None, log, {"source.max_scans": 800, "source.add_odometry_noise": noise}
+    )
+    result = run_source(log, kind, config)
+    metrics = run_metrics(result)
+    assert metrics["steps"] == 800
+    assert metrics["ate_rmse_m"] < 0.5 * metrics["odometry_ate_rmse_m"]
+    assert metrics["features"] < 0.5 * metrics["steps"]
