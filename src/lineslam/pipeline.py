@@ -53,13 +53,10 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.state import JointState
+from lineslam.visibility import lines_in_view, points_in_view
 
 if TYPE_CHECKING:
     from lineslam.frontend.icp import ReferenceScan
-
-#: Deletion: a line counts as in view only with this many times the observer's minimum
-#: length and number of beams visible.
-VIEW_MARGIN = 1.5
 
 TIMING_KEYS = ("predict", "associate", "update", "augment", "step")
 
@@ -657,105 +654,29 @@ class Slam:
         return ids
 
     def _points_in_view(self, indices: list[int], scan: ScanRecord | None) -> list[bool]:
-        """Within ``map.view_range_m`` and the sensor's ``map.view_fov_deg`` (centred ahead),
-        with margins (0.5 m, 5°) so a point at the edge of the sensor's reach is not missed;
-        with a scan of the instant, also not occluded (its beam's reading is not shorter than
-        the predicted range by more than ``map.occlusion_margin_m``). Without a scan only
-        range and field of view are known."""
         assert self.state is not None
-        from lineslam.features.points import POINT_MODEL
-
-        values = self.state.feature_values(indices)
-        pred, _, _ = POINT_MODEL.predict(self.state.pose, values)
-        cfg = self.config.map
-        ok = pred[:, 0] < cfg.view_range_m - 0.5
-        if cfg.view_fov_deg < 360.0:
-            ok &= np.abs(pred[:, 1]) <= 0.5 * np.deg2rad(cfg.view_fov_deg) - np.deg2rad(5.0)
-        if scan is not None and ok.any():
-            laser = compose(self.state.pose, np.asarray(scan.laser_pose, dtype=float))
-            d = values - laser[:2]
-            dist = np.hypot(d[:, 0], d[:, 1])
-            bearing = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2])
-            n_beams = int(np.asarray(scan.ranges).shape[0])
-            beam = np.rint((bearing - scan.angle_min) / scan.angle_increment).astype(int)
-            if abs(scan.angle_increment) * n_beams >= 2.0 * np.pi - 1e-6:
-                beam %= n_beams
-            inside = (beam >= 0) & (beam < n_beams)
-            reading = np.full(len(indices), np.nan)
-            reading[inside] = np.asarray(scan.ranges, dtype=float)[beam[inside]]
-            free = (reading >= dist - cfg.occlusion_margin_m) | (np.isposinf(reading))
-            ok &= inside & free
-        return [bool(v) for v in ok]
+        return points_in_view(
+            self.state.pose, self.state.feature_values(indices), scan, self.config.map
+        )
 
     def _lines_in_view(self, indices: list[int], scan: ScanRecord | None) -> list[bool]:
-        """Whether the extractor should have reported each line, judged on its observed extent.
-
-        Needs the step's scan (to know the field of view and occlusions); without one no line
-        counts as in view. The extent is sampled every ≤ 5 cm; a sample is visible when it is
-        within range (``map.view_range_m`` and the scan's range_max), inside the scan's field
-        of view, not seen at grazing incidence (> 75°), and its beam's reading is not shorter
-        than the predicted distance by more than ``map.occlusion_margin_m`` (a return beyond
-        the line, or none, means the line should have been hit). The line is in view when the
-        visible samples span ≥ max(``map.min_visible_length_m``, the extractor's min length)
-        and cover at least the extractor's ``min_points`` beams.
-        """
         assert self.state is not None
-        if scan is None:
-            return [False] * len(indices)
-        cfg = self.config.map
-        ext = self.config.extraction
-        laser = compose(self.state.pose, np.asarray(scan.laser_pose, dtype=float))
-        ranges = np.asarray(scan.ranges, dtype=float)
-        n_beams = ranges.shape[0]
-        cap = float(scan.range_max)
-        if ext.max_valid_range_m is not None:
-            cap = min(cap, ext.max_valid_range_m)
-        max_range = min(cfg.view_range_m, cap)
-        # The observer's own limits: the simulator's line observer, or the extractor.
-        if self.frontend == "lines":
-            min_len_obs, min_points = self.config.sim.min_length_m, self.config.sim.min_points
+        if (
+            self.frontend == "lines"
+        ):  # the observer's own limits: the simulator's, or the extractor's
+            min_length, min_points = self.config.sim.min_length_m, self.config.sim.min_points
         else:
-            min_len_obs, min_points = ext.min_length_m, ext.min_points
-        # Conservative: well above the observer's limits, so a line at the edge of being
-        # reported (a few beams short) is not counted as missed.
-        min_len = max(cfg.min_visible_length_m, VIEW_MARGIN * min_len_obs)
-        min_beams = int(np.ceil(VIEW_MARGIN * min_points))
-        full_turn = abs(scan.angle_increment) * n_beams >= 2.0 * np.pi - 1e-6
-        out: list[bool] = []
-        for j in indices:
-            info = self.state.features[j]
-            if info.extent is None:
-                out.append(False)
-                continue
-            a, b = np.asarray(info.extent, dtype=float)
-            length = float(np.hypot(*(b - a)))
-            if length < min_len:
-                out.append(False)
-                continue
-            k = max(2, int(np.ceil(length / 0.05)) + 1)
-            t = np.linspace(0.0, 1.0, k)
-            pts = a + t[:, None] * (b - a)
-            d = pts - laser[:2]
-            dist = np.hypot(d[:, 0], d[:, 1])
-            bearing = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2])
-            rel = (bearing - scan.angle_min) / scan.angle_increment
-            beam = np.rint(rel).astype(int)
-            if full_turn:
-                beam %= n_beams
-            inside = (beam >= 0) & (beam < n_beams) & (dist < max_range) & (dist > scan.range_min)
-            direction = (b - a) / length
-            normal = np.array([-direction[1], direction[0]])
-            cos_inc = np.abs(d @ normal) / np.maximum(dist, 1e-9)
-            inside &= cos_inc > np.cos(np.deg2rad(75.0))
-            reading = np.full(k, np.nan)
-            reading[inside] = ranges[beam[inside]]
-            no_return = ~np.isfinite(reading) & ~np.isnan(reading) | (reading >= cap)
-            unoccluded = inside & (no_return | (reading >= dist - cfg.occlusion_margin_m))
-            start, stop = _longest_run(unoccluded)
-            span = float((t[stop - 1] - t[start]) * length) if stop - start >= 2 else 0.0
-            beams = int(np.unique(beam[start:stop]).size)
-            out.append(span >= min_len and beams >= min_beams)
-        return out
+            min_length = self.config.extraction.min_length_m
+            min_points = self.config.extraction.min_points
+        return lines_in_view(
+            self.state.pose,
+            [self.state.features[j].extent for j in indices],
+            scan,
+            self.config.map,
+            observer_min_length_m=min_length,
+            observer_min_points=min_points,
+            max_valid_range_m=self.config.extraction.max_valid_range_m,
+        )
 
     def _update(
         self,
@@ -1000,17 +921,6 @@ class Slam:
             runtime_s=time.perf_counter() - self._started,
             observed_truth_ids=set(self._observed_truth),
         )
-
-
-def _longest_run(mask: np.ndarray) -> tuple[int, int]:
-    """[start, stop) of the longest run of True in a 1-D mask ((0, 0) when none)."""
-    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    if edges.size == 0:
-        return 0, 0
-    starts, stops = edges[0::2], edges[1::2]
-    k = int(np.argmax(stops - starts))
-    return int(starts[k]), int(stops[k])
 
 
 def _sub_compatibility(compat: Compatibility, rows: np.ndarray, cols: np.ndarray) -> Compatibility:

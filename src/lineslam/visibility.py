@@ -1,0 +1,137 @@
+"""Which map features the sensor should have seen at a step: the basis of feature deletion.
+
+A feature is missed when it is predicted in view but not observed; ``map.max_misses`` misses
+in a row delete it (see ``pipeline.Slam._delete_unseen``). Both tests are conservative: a
+feature at the edge of the sensor's reach, or of being reported at all, is not in view.
+Pure functions of the pose estimate, the features and the step's scan.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from lineslam.config import MapConfig
+from lineslam.features.base import FloatArray
+from lineslam.geometry import compose, wrap_angle
+from lineslam.records import ScanRecord
+
+#: A line counts as in view only with this many times the observer's minimum length and
+#: number of beams visible.
+VIEW_MARGIN = 1.5
+#: Points: margins on range and field of view.
+POINT_RANGE_MARGIN_M = 0.5
+POINT_FOV_MARGIN_DEG = 5.0
+#: Lines: samples along the extent, and the most grazing incidence still counted as seen.
+LINE_SAMPLE_STEP_M = 0.05
+MAX_INCIDENCE_DEG = 75.0
+
+
+def _beams(scan: ScanRecord, bearing: FloatArray) -> tuple[np.ndarray, np.ndarray]:
+    """Beam index of each bearing (laser frame) and whether it lies inside the scan."""
+    n_beams = int(np.asarray(scan.ranges).shape[0])
+    beam = np.rint((bearing - scan.angle_min) / scan.angle_increment).astype(int)
+    if abs(scan.angle_increment) * n_beams >= 2.0 * np.pi - 1e-6:  # a full turn wraps
+        beam %= n_beams
+    return beam, (beam >= 0) & (beam < n_beams)
+
+
+def points_in_view(
+    pose: FloatArray, points: FloatArray, scan: ScanRecord | None, config: MapConfig
+) -> list[bool]:
+    """Points (n, 2) within ``view_range_m`` and ``view_fov_deg`` (centred ahead), with margins;
+    with a scan of the instant also not occluded: the beam toward the point does not return
+    shorter than the point by more than ``occlusion_margin_m``. Without a scan only range and
+    field of view are known."""
+    from lineslam.features.points import POINT_MODEL
+
+    values = np.asarray(points, dtype=float).reshape(-1, 2)
+    pred, _, _ = POINT_MODEL.predict(pose, values)
+    ok = pred[:, 0] < config.view_range_m - POINT_RANGE_MARGIN_M
+    if config.view_fov_deg < 360.0:
+        half = 0.5 * np.deg2rad(config.view_fov_deg) - np.deg2rad(POINT_FOV_MARGIN_DEG)
+        ok &= np.abs(pred[:, 1]) <= half
+    if scan is not None and ok.any():
+        laser = compose(pose, np.asarray(scan.laser_pose, dtype=float))
+        d = values - laser[:2]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
+        reading = np.full(values.shape[0], np.nan)
+        reading[inside] = np.asarray(scan.ranges, dtype=float)[beam[inside]]
+        free = (reading >= dist - config.occlusion_margin_m) | np.isposinf(reading)
+        ok &= inside & free
+    return [bool(v) for v in ok]
+
+
+def lines_in_view(
+    pose: FloatArray,
+    extents: Sequence[FloatArray | None],
+    scan: ScanRecord | None,
+    config: MapConfig,
+    *,
+    observer_min_length_m: float,
+    observer_min_points: int,
+    max_valid_range_m: float | None = None,
+) -> list[bool]:
+    """Whether the line observer should have reported each line, judged on its observed extent.
+
+    Needs the step's scan (its field of view and occlusions); without one no line counts as in
+    view. The extent is sampled every ≤ 5 cm; a sample is visible when it is within range
+    (``view_range_m`` and the scan's range_max), inside the scan's field of view, not seen at
+    grazing incidence (> 75°), and its beam does not return shorter than the sample by more
+    than ``occlusion_margin_m`` (a return beyond the line, or none, means it should have been
+    hit). A line is in view when its longest visible run spans at least
+    max(``min_visible_length_m``, 1.5 × the observer's minimum length) and covers 1.5 × the
+    observer's minimum number of beams.
+    """
+    if scan is None:
+        return [False] * len(extents)
+    laser = compose(pose, np.asarray(scan.laser_pose, dtype=float))
+    ranges = np.asarray(scan.ranges, dtype=float)
+    cap = float(scan.range_max)
+    if max_valid_range_m is not None:
+        cap = min(cap, max_valid_range_m)
+    max_range = min(config.view_range_m, cap)
+    min_len = max(config.min_visible_length_m, VIEW_MARGIN * observer_min_length_m)
+    min_beams = int(np.ceil(VIEW_MARGIN * observer_min_points))
+    cos_grazing = np.cos(np.deg2rad(MAX_INCIDENCE_DEG))
+    out: list[bool] = []
+    for extent in extents:
+        if extent is None:
+            out.append(False)
+            continue
+        a, b = np.asarray(extent, dtype=float)
+        length = float(np.hypot(*(b - a)))
+        if length < min_len:
+            out.append(False)
+            continue
+        k = max(2, int(np.ceil(length / LINE_SAMPLE_STEP_M)) + 1)
+        t = np.linspace(0.0, 1.0, k)
+        d = a + t[:, None] * (b - a) - laser[:2]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
+        inside &= (dist < max_range) & (dist > scan.range_min)
+        direction = (b - a) / length
+        normal = np.array([-direction[1], direction[0]])
+        inside &= np.abs(d @ normal) / np.maximum(dist, 1e-9) > cos_grazing
+        reading = np.full(k, np.nan)
+        reading[inside] = ranges[beam[inside]]
+        no_return = np.isinf(reading) | (reading >= cap)
+        unoccluded = inside & (no_return | (reading >= dist - config.occlusion_margin_m))
+        start, stop = longest_run(unoccluded)
+        span = float((t[stop - 1] - t[start]) * length) if stop - start >= 2 else 0.0
+        beams = int(np.unique(beam[start:stop]).size)
+        out.append(span >= min_len and beams >= min_beams)
+    return out
+
+
+def longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """[start, stop) of the longest run of True in a 1-D mask ((0, 0) when none)."""
+    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    if edges.size == 0:
+        return 0, 0
+    starts, stops = edges[0::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
