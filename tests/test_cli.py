@@ -94,7 +94,7 @@ def test_config_command_prints_the_effective_config() -> None:
     data = yaml.safe_load(result.stdout)
     assert data["map"]["min_observations"] == 4
     assert data["sim"]["laps"] == 2
-    assert data["association"]["confidence"] == 0.95
+    assert data["association"]["confidence"] == 0.999
 
 
 def test_options_and_set_values_merge_section_by_section() -> None:

@@ -66,7 +66,11 @@ class AssociationConfig(_Section):
     """
 
     method: Literal["nn", "jcbb"] = "nn"
-    confidence: float = Field(0.95, gt=0.0, lt=1.0)
+    #: 0.999 for the simulated world, whose observations are exactly Gaussian: at 0.95 one
+    #: heading error of ~2.5σ pushes every line out of its gate at once and a run can lose
+    #: track (50 seeded 1-lap runs: ANEES 4.97 at 0.95, 3.14 at 0.999). Real logs, with
+    #: outliers, use 0.95 (sources/recommended.py).
+    confidence: float = Field(0.999, gt=0.0, lt=1.0)
     new_feature_confidence: float = Field(0.9999, gt=0.0, lt=1.0)
     #: Lines: an observed segment may pair with a line feature only if, placed on that line,
     #: it lies within this distance of the feature's observed extent (None: infinite lines,

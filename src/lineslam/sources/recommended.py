@@ -43,6 +43,9 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # Walls are not perfect planes and SICK ranges are quantized: 4 cm per beam, not 2 cm,
     # makes the fitted line covariances match the innovations (median NIS/dof ≈ 1).
     "extraction": {"range_sigma_m": 0.04},
+    # Real lines have outliers the simulator's do not: the tighter 95% gate (Intel: relation
+    # error 0.039 m at 0.95, 0.060 m at 0.999).
+    "association": {"confidence": 0.95},
 }
 
 _MRCLAM: dict[str, Any] = {
@@ -55,7 +58,7 @@ _MRCLAM: dict[str, Any] = {
     },
     # With --known-association: drop the few sightings far outside their gate (misread
     # barcodes; 5 of robot 1's 1,519, 12 of robot 3's) — robot 3 diverges without this.
-    "association": {"known_outlier_confidence": 0.9999},
+    "association": {"confidence": 0.95, "known_outlier_confidence": 0.9999},
 }
 
 _VICTORIA: dict[str, Any] = {
