@@ -25,6 +25,10 @@ from lineslam.geometry import compose
 from lineslam.state import JointState
 
 STAGES = ("predict", "associate", "update", "augment", "step")
+FILTER_COLUMNS = [
+    "n", "N", "predict_ms", "associate_ms", "update_ms", "augment_ms", "step_ms",
+    "bare_rank10_ms", "step_over_bare",
+]  # fmt: skip
 
 
 def _random_map(n: int, rng: np.random.Generator) -> JointState:
@@ -118,39 +122,6 @@ def filter_step_table(sizes: list[int], repeats: int = 30) -> list[dict[str, Any
     return [filter_step_row(n, repeats=repeats) for n in sizes]
 
 
-def format_filter_table(rows: list[dict[str, Any]]) -> Any:
-    from rich.table import Table
-
-    table = Table(title="filter step cost (median ms); m = 5 observed lines + 1 new")
-    cols = [
-        "n",
-        "N",
-        "predict_ms",
-        "associate_ms",
-        "update_ms",
-        "augment_ms",
-        "step_ms",
-        "bare_rank10_ms",
-        "step_over_bare",
-    ]
-    heads = [
-        "n",
-        "N",
-        "predict",
-        "associate",
-        "update",
-        "augment",
-        "step",
-        "bare P−KSKᵀ",
-        "step/bare",
-    ]
-    for h in heads:
-        table.add_column(h, justify="right")
-    for r in rows:
-        table.add_row(*[str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in cols])
-    return table
-
-
 # -- all sections -------------------------------------------------------------------------
 
 
@@ -217,17 +188,7 @@ def run_benchmarks(
     if "filter" in wanted:
         tables["filter"] = BenchTable(
             "filter step (median ms); m = 5 observed lines + 1 new; ratio = step / bare P−KSKᵀ",
-            [
-                "n",
-                "N",
-                "predict_ms",
-                "associate_ms",
-                "update_ms",
-                "augment_ms",
-                "step_ms",
-                "bare_rank10_ms",
-                "step_over_bare",
-            ],
+            FILTER_COLUMNS,
             filter_step_table(sizes, repeats=repeats),
         )
     if "extraction" in wanted:

@@ -14,12 +14,10 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from types import TracebackType
-from typing import Self
 
 from lineslam.errors import SourceError
-from lineslam.records import Record, TruthMap
-from lineslam.sources.base import FileSource, Source, SourceOptions, windowed
+from lineslam.records import Record
+from lineslam.sources.base import FileSource, Source, SourceOptions, SourceWrapper, windowed
 from lineslam.sources.carmen import CarmenSource
 from lineslam.sources.mrclam import MrclamSource
 from lineslam.sources.rosbag import RosbagSource, write_bag
@@ -100,28 +98,13 @@ SOURCE_KINDS: dict[str, SourceFactory] = {
 }
 
 
-class WindowedSource:
+class WindowedSource(SourceWrapper):
     """A source seen through the options' time window and ``max_scans`` (used for the simulator;
     the file readers apply the window themselves). ``inner`` is the wrapped source."""
 
     def __init__(self, inner: Source, options: SourceOptions) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.options = options
-        self.name: str = inner.name
-        self.path: Path | None = inner.path
-        self.truth_map: TruthMap | None = inner.truth_map
-
-    def __enter__(self) -> Self:
-        self.inner.__enter__()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.inner.__exit__(exc_type, exc, tb)
 
     def __iter__(self) -> Iterator[Record]:
         return windowed(iter(self.inner), self.options)

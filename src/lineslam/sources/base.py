@@ -182,6 +182,35 @@ class FileSource:
         return f"{type(self).__name__}({str(self.path)!r})"
 
 
+class SourceWrapper:
+    """A source seen through a transformation of its records (a window, added noise).
+
+    Subclasses implement ``__iter__`` over ``self.inner``; name, path, truth map and the
+    context-manager behaviour are the inner source's.
+    """
+
+    def __init__(self, inner: Source) -> None:
+        self.inner = inner
+        self.name: str = inner.name
+        self.path: Path | None = inner.path
+        self.truth_map: TruthMap | None = inner.truth_map
+
+    def __enter__(self) -> Self:
+        self.inner.__enter__()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.inner.__exit__(exc_type, exc, tb)
+
+    def __iter__(self) -> Iterator[Record]:
+        return iter(self.inner)
+
+
 def require_file(path: Path, what: str) -> None:
     """Fail early, with one line, when ``path`` is not a readable regular file."""
     if not path.exists():

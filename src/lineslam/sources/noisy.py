@@ -9,38 +9,20 @@ per increment, u' = u + w, w ~ N(0, diag(σxy², σxy², σθ²)) — the filter
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 
 from lineslam.geometry import between, compose
-from lineslam.records import OdometryRecord, Record, TruthMap, TruthRecord
-from lineslam.sources.base import OdometryNoise, Source
+from lineslam.records import OdometryRecord, Record, TruthRecord
+from lineslam.sources.base import OdometryNoise, Source, SourceWrapper
 
 
-class NoisyOdometrySource:
+class NoisyOdometrySource(SourceWrapper):
     """``inner`` with its odometry corrupted and its original odometry as truth."""
 
     def __init__(self, inner: Source, noise: OdometryNoise) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.noise = noise
-        self.name: str = inner.name
-        self.path: Path | None = inner.path
-        self.truth_map: TruthMap | None = inner.truth_map
-
-    def __enter__(self) -> Self:
-        self.inner.__enter__()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.inner.__exit__(exc_type, exc, tb)
 
     def __iter__(self) -> Iterator[Record]:
         rng = np.random.default_rng(self.noise.seed)  # the same noise on every pass
