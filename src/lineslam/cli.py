@@ -8,6 +8,8 @@ anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -445,10 +447,13 @@ def _table_console() -> Console:
     return Console() if sys.stdout.isatty() else Console(width=160)
 
 
-def _progress(total: int, what: str, quiet: bool) -> tuple[Any, Any]:
-    """A progress bar on stderr and its on_done(n) callback (no bar with --quiet)."""
+@contextmanager
+def _progress(total: int, what: str, quiet: bool) -> Iterator[Any]:
+    """A progress bar on stderr while the block runs; yields its on_done(n) callback (None with
+    --quiet)."""
     if quiet:
-        return None, None
+        yield None
+        return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     bar = Progress(
@@ -460,7 +465,8 @@ def _progress(total: int, what: str, quiet: bool) -> tuple[Any, Any]:
         transient=True,
     )
     task = bar.add_task(what, total=total)
-    return bar, lambda n: bar.update(task, completed=n)
+    with bar:
+        yield lambda n: bar.update(task, completed=n)
 
 
 @app.command("eval")
@@ -495,10 +501,7 @@ def evaluate(
     try:
         config = _sim_config(config_file, laps, sets)
         seeds = seed_range(runs, first_seed)
-        bar, on_done = _progress(runs * len(variants), "Monte Carlo runs", quiet or json_output)
-        if bar is not None:
-            bar.start()
-        try:
+        with _progress(runs * len(variants), "Monte Carlo runs", quiet or json_output) as on_done:
             report = run_eval(
                 config,
                 seeds,
@@ -508,9 +511,6 @@ def evaluate(
                 plots=plots,
                 on_done=on_done,
             )
-        finally:
-            if bar is not None:
-                bar.stop()
     except LineslamError as err:
         fail(str(err))
         return
@@ -557,10 +557,7 @@ def sweep(
         total = runs
         for values in grid.values():
             total *= len(values)
-        bar, on_done = _progress(total, "sweep runs", quiet)
-        if bar is not None:
-            bar.start()
-        try:
+        with _progress(total, "sweep runs", quiet) as on_done:
             report = run_sweep_job(
                 config,
                 seeds,
@@ -570,9 +567,6 @@ def sweep(
                 plots=plots,
                 on_done=on_done,
             )
-        finally:
-            if bar is not None:
-                bar.stop()
     except LineslamError as err:
         fail(str(err))
         return
