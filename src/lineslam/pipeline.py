@@ -38,7 +38,6 @@ from lineslam.geometry import (
     compose,
     compound,
     line_direction,
-    project_onto_line,
     transform_points,
     wrap_angle,
 )
@@ -814,11 +813,14 @@ class Slam:
         state = self.state
         n = state.n_features
         values = state.feature_values()
-        extents = np.full((n, 2, 2), np.nan)
-        for i, f in enumerate(state.features):
-            if f.extent is not None:
-                # The line estimate moves after the extent was last grown: keep it on the line.
-                extents[i] = project_onto_line(f.extent, values[i])
+        extents = np.array(
+            [np.full((2, 2), np.nan) if f.extent is None else f.extent for f in state.features]
+        ).reshape(n, 2, 2)
+        # The line estimate moves after the extent was last grown: keep it on the line.
+        normals = np.column_stack([np.cos(values[:, 1]), np.sin(values[:, 1])])
+        offset = np.einsum("nkd,nd->nk", extents, normals) - values[:, :1]  # (n, 2)
+        is_line = (np.array([int(f.kind) for f in state.features]) == FeatureKind.LINE)[:, None]
+        extents = extents - np.where(is_line, offset, 0.0)[:, :, None] * normals[:, None, :]
         return MapSnapshot(
             ids=np.array([f.id for f in state.features], dtype=int),
             kinds=np.array([int(f.kind) for f in state.features], dtype=int),

@@ -96,9 +96,10 @@ def lines_in_view(
     min_len = max(config.min_visible_length_m, VIEW_MARGIN * observer_min_length_m)
     min_beams = int(np.ceil(VIEW_MARGIN * observer_min_points))
     cos_grazing = np.cos(np.deg2rad(MAX_INCIDENCE_DEG))
+    near = _segments_within(laser[:2], extents, max_range)
     out: list[bool] = []
-    for extent in extents:
-        if extent is None:
+    for extent, close in zip(extents, near, strict=True):
+        if extent is None or not close:
             out.append(False)
             continue
         a, b = np.asarray(extent, dtype=float)
@@ -124,6 +125,23 @@ def lines_in_view(
         beams = int(np.unique(beam[start:stop]).size)
         out.append(span >= min_len and beams >= min_beams)
     return out
+
+
+def _segments_within(
+    origin: FloatArray, extents: Sequence[FloatArray | None], max_range: float
+) -> np.ndarray:
+    """Whether any point of each segment lies within ``max_range`` of ``origin`` (vectorized
+    pre-filter: most of a large map is out of range, and sampling it would dominate a step)."""
+    segs = np.array([np.full((2, 2), np.nan) if e is None else e for e in extents]).reshape(
+        -1, 2, 2
+    )
+    a, b = segs[:, 0], segs[:, 1]
+    ab = b - a
+    length2 = np.einsum("nd,nd->n", ab, ab)
+    t = np.einsum("nd,nd->n", origin - a, ab) / np.where(length2 > 0, length2, 1.0)
+    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    dist = np.hypot(*(closest - origin).T)
+    return np.asarray(dist < max_range)
 
 
 def longest_run(mask: np.ndarray) -> tuple[int, int]:
