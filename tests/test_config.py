@@ -50,6 +50,10 @@ def test_file_errors_name_the_file(tmp_path: Path) -> None:
         load_config(wrong)
     with pytest.raises(ConfigError, match=r"missing\.yaml"):
         load_config(tmp_path / "missing.yaml")
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(ConfigError, match=r"binary\.yaml: not a text"):
+        load_config(binary)
 
 
 def test_options_override_file(tmp_path: Path) -> None:

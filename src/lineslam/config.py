@@ -191,6 +191,8 @@ def load_config(
             loaded = yaml.safe_load(Path(path).read_text()) or {}
         except OSError as err:
             raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{path}: not a text (YAML) file") from err
         except yaml.YAMLError as err:
             raise ConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from err
         if not isinstance(loaded, dict):
