@@ -106,3 +106,12 @@ def test_options_and_set_values_merge_section_by_section() -> None:
     assert kind == "sim"
     assert config.source.max_scans == 7 and config.source.robot == 2
     assert config.map.min_observations == 2
+
+
+def test_a_bad_reference_fails_before_the_run(tmp_path: Path) -> None:
+    bad = tmp_path / "ref.tum"
+    bad.write_text("1 2 3\n")
+    out = tmp_path / "o"
+    result = runner.invoke(app, ["run", "--out", str(out), "--reference", str(bad), "-q"])
+    assert result.exit_code == 2 and "ref.tum" in result.output
+    assert not out.exists()

@@ -10,8 +10,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from lineslam.config import Config
 from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
+from lineslam.features.base import FloatArray
 from lineslam.output import write_results
 from lineslam.pipeline import Result, StepOutput, run
 from lineslam.sources import open_source
@@ -69,26 +72,45 @@ class RunSummary:
         return table
 
 
+@dataclass(frozen=True)
+class References:
+    """A reference trajectory and/or relations, read before a run so a bad file fails fast."""
+
+    stamps: FloatArray | None = None
+    poses: FloatArray | None = None
+    relations: FloatArray | None = None  # (k, 5): t1, t2, dx, dy, dθ
+
+    @classmethod
+    def load(cls, reference: Path | None, relations: Path | None) -> References:
+        from lineslam.sources.tum import read_relations, read_tum
+
+        stamps = poses = table = None
+        if reference is not None:
+            stamps, poses = read_tum(reference)
+        if relations is not None:
+            rel = read_relations(relations)
+            table = np.column_stack([rel.t1, rel.t2, rel.delta])
+        return cls(stamps, poses, table)
+
+    def metrics(self, result: Result) -> dict[str, Any]:
+        """Aligned ATE against the reference and Kümmerle's relation errors."""
+        out: dict[str, Any] = {}
+        if self.stamps is not None and self.poses is not None:
+            ref = interpolate_poses(self.stamps, self.poses, result.stamps, max_gap_s=1.0)
+            out["reference_ate_rmse_m"] = ate_rmse_aligned(result.poses, ref)
+            out["odometry_reference_ate_rmse_m"] = ate_rmse_aligned(result.odometry_poses, ref)
+        if self.relations is not None:
+            rel = self.relations
+            out["relations"] = relation_errors(result.stamps, result.poses, rel)
+            out["odometry_relations"] = relation_errors(result.stamps, result.odometry_poses, rel)
+        return out
+
+
 def reference_metrics(
     result: Result, reference: Path | None, relations: Path | None
 ) -> dict[str, Any]:
-    """Metrics against a reference trajectory (aligned ATE) and a relations file."""
-    from lineslam.sources.tum import read_relations, read_tum
-
-    out: dict[str, Any] = {}
-    if reference is not None:
-        ref_t, ref_p = read_tum(reference)
-        ref = interpolate_poses(ref_t, ref_p, result.stamps, max_gap_s=1.0)
-        out["reference_ate_rmse_m"] = ate_rmse_aligned(result.poses, ref)
-        out["odometry_reference_ate_rmse_m"] = ate_rmse_aligned(result.odometry_poses, ref)
-    if relations is not None:
-        rel = read_relations(relations)
-        import numpy as np
-
-        table = np.column_stack([rel.t1, rel.t2, rel.delta])
-        out["relations"] = relation_errors(result.stamps, result.poses, table)
-        out["odometry_relations"] = relation_errors(result.stamps, result.odometry_poses, table)
-    return out
+    """Metrics against a reference trajectory file (aligned ATE) and a relations file."""
+    return References.load(reference, relations).metrics(result)
 
 
 def run_source(
@@ -120,7 +142,11 @@ def run_and_write(
     console: Console | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
 ) -> RunSummary:
-    """Run and write the results folder. Ctrl-C stops the run and still writes what it has."""
+    """Run and write the results folder. Ctrl-C stops the run and still writes what it has.
+
+    The reference and relations files are read first: a bad one fails before the run.
+    """
+    references = References.load(reference, relations)
     callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
     bar = None
     if progress:
@@ -155,7 +181,7 @@ def run_and_write(
             bar.stop()
     interrupted = result.interrupted
     metrics = run_metrics(result)
-    metrics.update(reference_metrics(result, reference, relations))
+    metrics.update(references.metrics(result))
     files = write_results(result, out_dir, metrics, plots=config.output.plots)
     return RunSummary(out_dir, metrics, files, interrupted)
 
