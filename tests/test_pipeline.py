@@ -131,3 +131,33 @@ def test_runs_are_deterministic() -> None:
     np.testing.assert_array_equal(a.poses, b.poses)
     c, _ = simulate({"sim": {"laps": 0.5, "seed": 4}})
     assert not np.array_equal(a.poses, c.poses)
+
+
+def test_tentative_lines_keep_the_map_anchored() -> None:
+    """min_observations > 1 must not cost accuracy on clean data: tentative lines enter x and P
+    at their first sighting (keeping its correlation with the robot) but stay out of the map."""
+    _, base = simulate({"sim": {"laps": 1}})
+    _, tent = simulate({"sim": {"laps": 1}, "map": {"min_observations": 3}})
+    assert tent["ate_rmse_m"] < 3 * base["ate_rmse_m"] + 0.005
+    assert tent["anees"] < 6.0
+    assert tent["associations"]["wrong"] == 0
+
+
+def test_tentative_features_are_in_the_state_but_not_the_map() -> None:
+    config = load_config(None, {"sim": {"laps": 0.3}, "map": {"min_observations": 4}})
+    slam = Slam(config, frontend="lines")
+    seen_tentative = False
+    for record in SimulatedSource(config.sim):
+        out = slam.process(record)
+        if out is None or slam.state is None:
+            continue
+        confirmed = [f for f in slam.state.features if f.confirmed]
+        tentative = [f for f in slam.state.features if not f.confirmed]
+        assert len(out.map) == len(confirmed)
+        assert len(out.map.tentative) == len(tentative)
+        assert all(f.observed >= 4 for f in confirmed)
+        # Only confirmed features are paired with observations.
+        confirmed_ids = {f.id for f in confirmed}
+        assert set(out.associations[:, 1].tolist()) <= confirmed_ids
+        seen_tentative |= bool(tentative)
+    assert seen_tentative

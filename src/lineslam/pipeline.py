@@ -30,6 +30,7 @@ from lineslam.association import (
     chi2_threshold,
     compatibility,
     gate_by_extent,
+    nearest_neighbour,
 )
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind, FloatArray
@@ -149,16 +150,6 @@ class Result:
         return float(self.stamps[-1] - self.stamps[0]) if self.steps > 1 else 0.0
 
 
-@dataclass(eq=False)
-class _Tentative:
-    """A candidate line seen too few times to enter the state (kept outside x and P)."""
-
-    value: FloatArray
-    covariance: FloatArray
-    count: int
-    last_seen: int
-
-
 @dataclass
 class _Event:
     """An observation instant waiting for the odometry that brackets it."""
@@ -202,7 +193,6 @@ class Slam:
         self._pending: deque[_Event] = deque()
         self._scan_for_display: ScanRecord | None = None
         self._truth: list[tuple[float, FloatArray]] = []
-        self._tentative: list[_Tentative] = []
         self._step = 0
         self._last_stamp = -np.inf
         self.counts = AssociationCounts()
@@ -429,6 +419,7 @@ class Slam:
             timings["augment"] = time.perf_counter() - t0
             if self.config.map.max_misses is not None:
                 deleted = self._delete_unseen(event, line_assoc, point_assoc)
+            self._drop_stale_tentatives()
         timings["step"] = time.perf_counter() - t_start
         self._record(event, timings, pairs_out, new_ids, nis, nis_dof, deleted, motion_source)
 
@@ -441,7 +432,12 @@ class Slam:
         z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
         fej = self.config.ekf.jacobians == "fej"
         compat = compatibility(
-            self.state, kind, z, obs.covariances, linearization="first" if fej else "current"
+            self.state,
+            kind,
+            z,
+            obs.covariances,
+            feature_indices=self.state.indices_of_kind(kind, confirmed=True),
+            linearization="first" if fej else "current",
         )
         max_gap = self.config.association.max_segment_gap_m
         if isinstance(obs, LineObservations) and max_gap is not None:
@@ -725,7 +721,7 @@ class Slam:
             return
         assert self.state is not None
         assoc, compat = assoc_item
-        mapped = {f.truth_id for f in self.state.features if f.truth_id >= 0}
+        mapped = self._mapped_truth()
         for i, col in assoc.pairs:
             j = int(compat.feature_indices[col])
             if self.state.features[j].truth_id == int(lines.truth_ids[i]):
@@ -753,57 +749,103 @@ class Slam:
         t = pts @ d
         info.extent = np.array([rho * n + t.min() * d, rho * n + t.max() * d])
 
-    def _add_lines(self, lines: LineObservations, which: list[int]) -> list[int]:
+    def _add_lines(
+        self, lines: LineObservations, which: list[int], confirmed: bool = True
+    ) -> list[int]:
         assert self.state is not None
         if not which:
             return []
         truth = None if lines.truth_ids is None else [int(lines.truth_ids[i]) for i in which]
-        if truth is not None:
-            mapped = {f.truth_id for f in self.state.features if f.truth_id >= 0}
-            self.counts.duplicates += sum(1 for t in truth if t >= 0 and t in mapped)
+        if truth is not None and confirmed:
+            self.counts.duplicates += sum(1 for t in truth if t >= 0 and t in self._mapped_truth())
         ids = self.state.augment(
-            lines.lines[which], lines.covariances[which], FeatureKind.LINE, self._step, None, truth
+            lines.lines[which],
+            lines.covariances[which],
+            FeatureKind.LINE,
+            self._step,
+            None,
+            truth,
+            confirmed=confirmed,
         )
         for fid, i in zip(ids, which, strict=True):
             self._grow_extent(self.state.index_of(fid), self._world_endpoints(lines.endpoints[i]))
         return ids
 
-    def _new_lines(self, lines: LineObservations, new: list[int]) -> list[int]:
-        """Observations matched by no feature: augment now, or count them as tentative."""
+    def _mapped_truth(self) -> set[int]:
         assert self.state is not None
+        return {f.truth_id for f in self.state.features if f.truth_id >= 0 and f.confirmed}
+
+    def _new_lines(self, lines: LineObservations, new: list[int]) -> list[int]:
+        """Observations matched by no confirmed feature: new features, tentative or not.
+
+        With ``map.min_observations`` = 1 they are augmented as confirmed features. Otherwise
+        each is compared (χ² gate, extent gate) with the tentative lines: a match counts one
+        sighting, and at the k-th the tentative line is confirmed; the rest are augmented as
+        new tentative lines. A tentative line is augmented at its first sighting — so it keeps
+        that instant's correlation with the robot (deferring the augmentation instead loses the
+        map's anchoring: 20 runs with min_observations 3 had ANEES 6.3) — but its later
+        sightings only count; it is not updated, drawn or counted until confirmed. Returns the
+        ids of the features that entered the map at this step.
+        """
+        assert self.state is not None
+        state = self.state
         min_obs = self.config.map.min_observations
         if min_obs <= 1:
             return self._add_lines(lines, new)
-        from lineslam.features.lines import LINE_MODEL
+        confirmed_now: list[int] = []
+        fresh = list(new)
+        tentative = state.indices_of_kind(FeatureKind.LINE, confirmed=False)
+        if fresh and tentative.size:
+            rows = np.asarray(fresh)
+            compat = compatibility(
+                state,
+                FeatureKind.LINE,
+                lines.lines[rows],
+                lines.covariances[rows],
+                feature_indices=tentative,
+            )
+            max_gap = self.config.association.max_segment_gap_m
+            if max_gap is not None:
+                compat = gate_by_extent(compat, state, lines.endpoints[rows], max_gap)
+            assoc = nearest_neighbour(compat, self._gate, self._gate)
+            confirming: list[tuple[int, int]] = []
+            for r, col in assoc.pairs:
+                j = int(compat.feature_indices[col])
+                info = state.features[j]
+                info.observed += 1
+                info.last_seen_step = self._step
+                self._grow_extent(j, self._world_endpoints(lines.endpoints[fresh[r]]))
+                if info.observed >= min_obs:
+                    info.confirmed = True
+                    confirmed_now.append(info.id)
+                    confirming.append((r, col))
+            if confirming:
+                # The confirming sighting is the feature's first update (the earlier ones only
+                # counted): a second, small batch after the scan's main update.
+                obs = [r for r, _ in confirming]
+                cols = [c for _, c in confirming]
+                state.update(
+                    compat.feature_indices[cols],
+                    compat.innovations[obs, cols],
+                    compat.h_r[cols],
+                    compat.h_f[cols],
+                    compat.observation_covariances[obs, cols],
+                )
+            fresh = [fresh[r] for r in assoc.new]
+        self._add_lines(lines, fresh, confirmed=False)
+        return confirmed_now
 
-        promote: list[int] = []
-        p_rr = self.state.pose_covariance
-        pose = self.state.pose
-        for i in new:
-            value, g_r, g_z = LINE_MODEL.initialize(pose, lines.lines[i])
-            cov = g_r @ p_rr @ g_r.T + g_z @ lines.covariances[i] @ g_z.T
-            best, best_d2 = None, self._gate
-            for cand in self._tentative:
-                dv = value - cand.value
-                dv[1] = wrap_angle(dv[1])
-                s = cov + cand.covariance
-                d2 = float(dv @ np.linalg.solve(s, dv))
-                if d2 < best_d2:
-                    best, best_d2 = cand, d2
-            if best is None:
-                self._tentative.append(_Tentative(value, cov, 1, self._step))
-                continue
-            best.count += 1
-            best.value, best.covariance, best.last_seen = value, cov, self._step
-            if best.count >= min_obs:
-                self._tentative.remove(best)
-                promote.append(i)
-        self._tentative = [
-            c
-            for c in self._tentative
-            if self._step - c.last_seen < self.config.map.tentative_timeout_steps
+    def _drop_stale_tentatives(self) -> None:
+        """Tentative lines unseen for ``map.tentative_timeout_steps`` leave x and P (run last in
+        a step: removal renumbers the features the step's associations refer to)."""
+        assert self.state is not None
+        timeout = self.config.map.tentative_timeout_steps
+        stale = [
+            i
+            for i, f in enumerate(self.state.features)
+            if not f.confirmed and self._step - f.last_seen_step >= timeout
         ]
-        return self._add_lines(lines, promote)
+        self.state.remove(stale)
 
     # -- output -------------------------------------------------------------------------------
 
@@ -811,25 +853,29 @@ class Slam:
         """The confirmed map now."""
         assert self.state is not None
         state = self.state
-        n = state.n_features
-        values = state.feature_values()
+        keep = [i for i, f in enumerate(state.features) if f.confirmed]
+        tentative = [i for i, f in enumerate(state.features) if not f.confirmed]
+        features = [state.features[i] for i in keep]
+        n = len(keep)
+        values = state.feature_values(keep).reshape(n, 2)
         extents = np.array(
-            [np.full((2, 2), np.nan) if f.extent is None else f.extent for f in state.features]
+            [np.full((2, 2), np.nan) if f.extent is None else f.extent for f in features]
         ).reshape(n, 2, 2)
         # The line estimate moves after the extent was last grown: keep it on the line.
         normals = np.column_stack([np.cos(values[:, 1]), np.sin(values[:, 1])])
         offset = np.einsum("nkd,nd->nk", extents, normals) - values[:, :1]  # (n, 2)
-        is_line = (np.array([int(f.kind) for f in state.features]) == FeatureKind.LINE)[:, None]
+        kinds = np.array([int(f.kind) for f in features], dtype=int)
+        is_line = (kinds == FeatureKind.LINE)[:, None]
         extents = extents - np.where(is_line, offset, 0.0)[:, :, None] * normals[:, None, :]
         return MapSnapshot(
-            ids=np.array([f.id for f in state.features], dtype=int),
-            kinds=np.array([int(f.kind) for f in state.features], dtype=int),
+            ids=np.array([f.id for f in features], dtype=int),
+            kinds=kinds,
             values=values,
-            covariances=state.feature_covariances(),
+            covariances=state.feature_covariances(keep).reshape(n, 2, 2),
             extents=extents,
-            observed=np.array([f.observed for f in state.features], dtype=int),
-            truth_ids=np.array([f.truth_id for f in state.features], dtype=int),
-            tentative=np.array([c.value for c in self._tentative]).reshape(-1, 2),
+            observed=np.array([f.observed for f in features], dtype=int),
+            truth_ids=np.array([f.truth_id for f in features], dtype=int),
+            tentative=state.feature_values(tentative).reshape(-1, 2),
         )
 
     def map_to_odom(self) -> FloatArray:
@@ -887,7 +933,7 @@ class Slam:
         self._h_cov.append(cov)
         self._h_odom.append(out.odometry_pose)
         self._h_truth.append(np.full(3, np.nan) if truth is None else truth.copy())
-        self._h_nfeat.append(state.n_features)
+        self._h_nfeat.append(sum(1 for f in state.features if f.confirmed))
         self._h_nees.append(nees)
         self._h_nis.append(nis)
         self._h_nis_dof.append(nis_dof)

@@ -41,6 +41,10 @@ class FeatureInfo:
     first_estimate: FloatArray = field(default_factory=lambda: np.zeros(FEATURE_DIM))
     extent: FloatArray | None = None  # (2, 2) world endpoints of the observed part (lines)
     truth_id: int = -1  # the true landmark it was created from, when the source knows it
+    #: False while the feature is tentative (map.min_observations): it is in x and P from its
+    #: first sighting, so its correlation with the robot at that instant is kept, but it is
+    #: not associated for updates, drawn or counted until it is confirmed.
+    confirmed: bool = True
 
 
 @dataclass(frozen=True)
@@ -134,8 +138,12 @@ class JointState:
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
 
-    def indices_of_kind(self, kind: FeatureKind) -> NDArray[np.intp]:
-        return np.flatnonzero(self._kinds == int(kind))
+    def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
+        """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
+        idx = np.flatnonzero(self._kinds == int(kind))
+        if confirmed is None:
+            return idx
+        return idx[[self.features[int(i)].confirmed == confirmed for i in idx]].astype(np.intp)
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
@@ -179,6 +187,7 @@ class JointState:
         step: int = 0,
         extents: Sequence[FloatArray | None] | None = None,
         truth_ids: Sequence[int] | None = None,
+        confirmed: bool = True,
     ) -> list[int]:
         """Add k features observed as z (k, 2) with covariances r (k, 2, 2), in one equation.
 
@@ -228,6 +237,7 @@ class JointState:
                     first_estimate=values[i].copy(),
                     extent=None if extents is None else extents[i],
                     truth_id=-1 if truth_ids is None else int(truth_ids[i]),
+                    confirmed=confirmed,
                 )
             )
             ids.append(fid)
