@@ -60,7 +60,17 @@ def test_master_is_private_and_everything_stops(ros: RosSession) -> None:  # noq
 def test_stop_reaches_children_in_their_own_session(ros: RosSession) -> None:  # noqa: F811
     """Like roslaunch's nodes: a child that left the process group is still stopped by PID."""
     parent = ros.start("spawner", ["bash", "-c", "setsid sleep 600 & wait"])
-    wait_until(lambda: bool(descendants(parent.pid)), 10.0, what="the child to start")
+
+    def child_left_the_group() -> bool:
+        # The forked subshell is in the parent's group until it has exec'd setsid: wait for
+        # the child to be in its own session (this raced once in CI).
+        kids = descendants(parent.pid)
+        try:
+            return len(kids) == 1 and os.getpgid(next(iter(kids))) != parent.pid
+        except ProcessLookupError:
+            return False
+
+    wait_until(child_left_the_group, 10.0, what="the child to start in its own session")
     (child,) = descendants(parent.pid)
     assert os.getpgid(child) != parent.pid
     ros.stop(parent)
