@@ -11,11 +11,11 @@ import pytest
 from pydantic import ValidationError
 from scipy import stats
 
+from lineslam.features.lines import LINE_MODEL
 from lineslam.geometry import (
     between,
     line_residual,
     observe_line,
-    observe_lines,
     transform_points,
     wrap_angle,
 )
@@ -228,7 +228,7 @@ def test_robot_crosses_the_infinite_line_of_an_observed_wall(
     world = default_world()
     truth = _of_type(default_records, TruthRecord)
     observations = _of_type(default_records, LineObservations)
-    signed = np.array([observe_lines(t.pose, world.lines)[0][:, 0] for t in truth])  # (k, n)
+    signed = np.array([LINE_MODEL.predict(t.pose, world.lines)[0][:, 0] for t in truth])  # (k, n)
     crossed = [
         wall
         for wall in range(len(world))

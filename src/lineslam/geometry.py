@@ -62,18 +62,6 @@ def between(a: ArrayLike, b: ArrayLike) -> FloatArray:
     return compose(inverse(a)[0], b)
 
 
-def compose_many(poses: ArrayLike, b: ArrayLike) -> FloatArray:
-    """Each pose of an (n, 3) array ⊕ b."""
-    p = np.atleast_2d(np.asarray(poses, dtype=float))
-    xb, yb, tb = np.asarray(b, dtype=float)
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-    out = np.empty_like(p)
-    out[:, 0] = p[:, 0] + c * xb - s * yb
-    out[:, 1] = p[:, 1] + s * xb + c * yb
-    out[:, 2] = wrap_angle(p[:, 2] + tb)
-    return out
-
-
 def transform_points(pose: ArrayLike, points: ArrayLike) -> FloatArray:
     """Points (n, 2) given in frame ``pose`` expressed in the parent frame."""
     x, y, t = np.asarray(pose, dtype=float)
@@ -137,21 +125,6 @@ def observe_line(
         h_r[0] *= -1.0
         h_f[0] *= -1.0
     return np.array([rho, float(wrap_angle(phi))]), h_r, h_f
-
-
-def observe_lines(pose: ArrayLike, lines_world: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Vectorized h for many world lines (n, 2), *without* the ρ ≥ 0 flip.
-
-    Returns signed predictions (n, 2) and the shared ∂/∂φ_w lever (n,) so callers can align
-    each observation to the prediction's sign (see :func:`align_line_observations`).
-    """
-    x, y, t = np.asarray(pose, dtype=float)
-    lines = np.asarray(lines_world, dtype=float).reshape(-1, 2)
-    c, s = np.cos(lines[:, 1]), np.sin(lines[:, 1])
-    pred = np.empty_like(lines)
-    pred[:, 0] = lines[:, 0] - x * c - y * s
-    pred[:, 1] = wrap_angle(lines[:, 1] - t)
-    return pred, x * s - y * c
 
 
 def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float]:
