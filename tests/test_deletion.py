@@ -13,6 +13,7 @@ import pytest
 from lineslam.config import load_config
 from lineslam.evaluate import run_metrics
 from lineslam.features.base import FeatureKind
+from lineslam.jobs.runner import observer_limits
 from lineslam.sim import SimulatedSource
 from lineslam.slam.state import JointState
 from lineslam.slam.step import Slam
@@ -40,7 +41,13 @@ def _run(
     def on_step(step: StepOutput) -> None:
         deletions.extend((step.index, fid) for fid in step.deleted_feature_ids)
 
-    slam = Slam(config, source.truth_map, "lines", on_step=on_step)
+    slam = Slam(
+        config,
+        source.truth_map,
+        "lines",
+        on_step=on_step,
+        observer=observer_limits(config, "lines"),
+    )
     info: dict[int, tuple[int, int]] = {}
     for record in source:
         slam.process(record)

@@ -225,8 +225,8 @@ def test_relation_errors_of_a_heading_bias() -> None:
 
 def test_step_nees_agrees_with_the_filters_own_nees() -> None:
     from lineslam.config import Config
+    from lineslam.jobs.runner import run
     from lineslam.sim import SimConfig, SimulatedSource
-    from lineslam.slam.step import run
 
     sim = SimConfig(seed=4, laps=0.2)
     result = run(SimulatedSource(sim), Config(sim=sim))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lineslam.features.base import FeatureKind, model_for
+from lineslam.features import FeatureKind, model_for
 from lineslam.features.lines import LINE_MODEL
 from lineslam.features.points import POINT_MODEL, PointModel
 from lineslam.slam.associate import compatibility
@@ -203,8 +203,8 @@ def test_mixed_line_and_point_world_maps_both_without_wrong_associations() -> No
     and the robot at least as well localized as with lines alone."""
     from lineslam.config import load_config
     from lineslam.evaluate import run_metrics
+    from lineslam.jobs.runner import run
     from lineslam.sim import SimulatedSource
-    from lineslam.slam.step import run
 
     metrics = {}
     for points in (False, True):

@@ -65,8 +65,8 @@ def test_fej_uses_the_first_estimate_in_the_current_representation() -> None:
 
 
 def test_fej_is_a_config_option_that_changes_the_run() -> None:
+    from lineslam.jobs.runner import run
     from lineslam.sim import SimConfig, SimulatedSource
-    from lineslam.slam.step import run
 
     sim = SimConfig(seed=3, laps=0.3)
     standard = run(SimulatedSource(sim), Config(sim=sim))

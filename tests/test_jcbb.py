@@ -11,6 +11,7 @@ from lineslam.evaluate import run_metrics
 from lineslam.features.base import FeatureKind
 from lineslam.features.points import POINT_MODEL
 from lineslam.geometry import compose
+from lineslam.jobs.runner import run
 from lineslam.sim import SimulatedSource, default_world
 from lineslam.slam.associate import (
     Association,
@@ -22,7 +23,6 @@ from lineslam.slam.associate import (
     nearest_neighbour,
 )
 from lineslam.slam.state import JointState
-from lineslam.slam.step import run
 
 R_POINT = np.diag([0.01**2, np.deg2rad(0.3) ** 2])
 

@@ -12,9 +12,9 @@ from lineslam.config import load_config
 from lineslam.errors import OutputError
 from lineslam.evaluate import run_metrics
 from lineslam.files import atomic_write, prepare_folder
+from lineslam.jobs.runner import run
 from lineslam.output import map_to_json, write_results
 from lineslam.sim.source import SimulatedSource
-from lineslam.slam.step import run
 
 
 @pytest.fixture(scope="module")

@@ -79,7 +79,7 @@ def settle(probe: Probe, topic: str, quiet: float = 2.5, timeout: float = 60.0) 
 
 def test_node_matches_lineslam_run_on_a_real_bag(ros: RosSession, data_dir: Path) -> None:  # noqa: F811
     from lineslam.configure import build_config
-    from lineslam.slam.step import run
+    from lineslam.jobs.runner import run
     from lineslam.sources import open_source
 
     bag = dataset(data_dir, "mrpt-sena/sena.bag")

@@ -127,7 +127,7 @@ def test_final_error_matches_the_noise_model(half_lap: tuple) -> None:
 
 def test_isam2_agrees_with_batch() -> None:
     cfg = short_world(0.25, seed=2)
-    from lineslam.slam.step import run
+    from lineslam.jobs.runner import run
 
     recorder = InputRecorder(cfg.motion)
     result = run(SimulatedSource(cfg.sim), cfg, on_step=recorder)
@@ -139,7 +139,7 @@ def test_isam2_agrees_with_batch() -> None:
 
 def test_mismatched_inputs_are_rejected() -> None:
     cfg = short_world(0.1)
-    from lineslam.slam.step import run
+    from lineslam.jobs.runner import run
 
     result = run(SimulatedSource(cfg.sim), cfg)
     with pytest.raises(ValueError, match="InputRecorder"):

@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 from lineslam.cli import app
 from lineslam.config import Config
 from lineslam.errors import ConfigError
+from lineslam.jobs.runner import run
 from lineslam.sim.source import SimulatedSource
-from lineslam.slam.step import run
 from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.observers import ObserverOptions, build_observers, observing
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from lineslam.config import Config
+from lineslam.jobs.runner import run
 from lineslam.records import TruthMap
 from lineslam.sim.source import SimulatedSource
-from lineslam.slam.step import run
 from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.scene import ComparisonFrame, Frame
 

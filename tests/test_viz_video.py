@@ -11,8 +11,8 @@ import pytest
 
 from lineslam.config import Config
 from lineslam.errors import OutputError
+from lineslam.jobs.runner import run
 from lineslam.sim.source import SimulatedSource
-from lineslam.slam.step import run
 from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.video import FramePicker, VideoRecorder, VideoWriter, ffmpeg_available
 

@@ -11,7 +11,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -32,9 +32,18 @@ EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
-def fail(message: str) -> None:
+def fail(message: str) -> NoReturn:
     console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(EXIT_USER_ERROR)
+
+
+@contextmanager
+def known_errors() -> Iterator[None]:
+    """A known error (LineslamError) in the block becomes one line on stderr and exit code 2."""
+    try:
+        yield
+    except LineslamError as err:
+        fail(str(err))
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
@@ -117,7 +126,7 @@ def run(
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -170,9 +179,6 @@ def run(
                 console=console,
                 on_step=observers,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     console.print(summary, highlight=False)
     for name, written, note in observers.reports if observers is not None else []:
         console.print(f"{name}: {written or ''} ({note})", highlight=False)
@@ -223,7 +229,7 @@ def stages(
         fail(f"--only: unknown {', '.join(unknown)}; expected some of {', '.join(STAGE_VIDEOS)}")
     if every < 1 or not fps > 0 or min_observations < 2 or clutter_rate < 0:
         fail("--every ≥ 1, --fps > 0, --min-observations ≥ 2 and --clutter-rate ≥ 0 please")
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -239,9 +245,6 @@ def stages(
             results=results,
         )
         summary = run_stages(source, kind, config, out, options, only=chosen, reference=reference)
-    except LineslamError as err:
-        fail(str(err))
-        return
     console.print(summary, highlight=False)
     if summary.interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -260,7 +263,7 @@ def show_config(
     """Print the effective config (YAML) for SOURCE and the given options."""
     from lineslam.config import dump_config
 
-    try:
+    with known_errors():
         config, _ = build_config(
             config_file,
             source,
@@ -272,9 +275,6 @@ def show_config(
             },
             sets,
         )
-    except LineslamError as err:
-        fail(str(err))
-        return
     sys.stdout.write(dump_config(config))
 
 
@@ -308,11 +308,8 @@ def bench(
         fail(f"--sizes {sizes!r}: expected comma-separated integers")
         return
     sections = None if only is None else {s.strip() for s in only.split(",") if s.strip()}
-    try:
+    with known_errors():
         tables = run_benchmarks(ns, repeats=repeats, sections=sections, intel=intel)
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps({k: v.rows for k, v in tables.items()}, indent=2) + "\n")
         return
@@ -349,7 +346,7 @@ def export_bag(
     from lineslam.jobs.export import default_cache_dir, default_data_dir, export_lab_datasets
     from lineslam.jobs.export import export_bag as export
 
-    try:
+    with known_errors():
         config, kind = build_config(config_file, source, {"sim.seed": seed, "sim.laps": laps}, sets)
         if lab_datasets:
             written = export_lab_datasets(
@@ -360,9 +357,6 @@ def export_bag(
                 fail("give --out FILE.bag (or --lab-datasets)")
                 return
             written = [export(source, kind, config, out)]
-    except LineslamError as err:
-        fail(str(err))
-        return
     for path in written:
         console.print(f"wrote {path}", highlight=False)
 
@@ -447,7 +441,7 @@ def evaluate(
     from lineslam.jobs.studies import executor_spec, run_eval, seed_range
 
     variants = [j.strip() for j in jacobians.split(",") if j.strip()]
-    try:
+    with known_errors():
         config = _sim_config(config_file, laps, sets)
         seeds = seed_range(runs, first_seed)
         with _progress(runs * len(variants), "Monte Carlo runs", quiet or json_output) as on_done:
@@ -460,9 +454,6 @@ def evaluate(
                 plots=plots,
                 on_done=on_done,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
     else:
@@ -499,7 +490,7 @@ def sweep(
     """
     from lineslam.jobs.studies import executor_spec, parse_grid, run_sweep_job, seed_range
 
-    try:
+    with known_errors():
         config = _sim_config(config_file, laps, None)
         grid = parse_grid(sets)
         seeds = seed_range(runs, first_seed)
@@ -516,9 +507,6 @@ def sweep(
                 plots=plots,
                 on_done=on_done,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     _table_console().print(report)
 
 
@@ -551,7 +539,7 @@ def smooth(
 
     if method not in ("lm", "isam2"):
         fail(f"--method {method!r}: expected lm or isam2")
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -567,9 +555,6 @@ def smooth(
             method="isam2" if method == "isam2" else "lm",
             out_dir=out,
         )
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
     else:

@@ -5,6 +5,7 @@ Angles are given in degrees here (the edge) and converted to radians where they 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -91,9 +92,12 @@ class AssociationConfig(_Section):
 class MapConfig(_Section):
     """Tentative features and deletion.
 
-    A new feature is tentative until it has been observed ``min_observations`` times; it is
-    then added to the joint state. Tentative features not seen for ``tentative_timeout_steps``
-    steps are dropped. ``max_misses`` (None: never) deletes features predicted in view but not
+    Lines only: a new line enters the joint state (x and P) at its first sighting, as a
+    *tentative* feature — neither associated for updates, drawn nor counted — and is confirmed
+    at its ``min_observations``-th sighting, which is also its first update. Tentative lines not
+    seen for ``tentative_timeout_steps`` steps leave x and P (lineslam.slam.map). Points always
+    enter confirmed (their sources label them or hardly clutter them); 1 turns the tentative
+    stage off. ``max_misses`` (None: never) deletes features predicted in view but not
     observed that many times in a row (a line needs the step's scan to be judged in view: its
     observed extent within ``view_range_m``, unoccluded; a point within range and field of
     view).
@@ -152,19 +156,25 @@ class Config(_Section):
         return self
 
 
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def merge_overrides(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """Nested dicts merged key by key; ``extra`` wins."""
     out = dict(base)
     for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = merge_overrides(out[key], value)
         else:
             out[key] = value
     return out
 
 
-def merge_overrides(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    """Nested dicts merged key by key; ``extra`` wins."""
-    return _merge(base, extra)
+def set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
+    """Set ``section.key`` (any depth) in a nested dict; returns the dict."""
+    node = tree
+    *parents, leaf = dotted.split(".")
+    for key in parents:
+        node = node.setdefault(key, {})
+    node[leaf] = value
+    return tree
 
 
 def _describe(err: ValidationError, origin: str) -> str:
@@ -197,9 +207,9 @@ def load_config(
             raise ConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from err
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: a config file must hold a mapping of sections")
-        data = _merge(data, loaded)
+        data = merge_overrides(data, loaded)
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_overrides(data, overrides)
         origin = origin if path is not None else "option"
     try:
         return Config.model_validate(data)

@@ -17,20 +17,14 @@ if TYPE_CHECKING:
     from lineslam.config import Config
 
 
-def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    node = tree
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        node = node.setdefault(key, {})
-    node[leaf] = value
-
-
 def dotted_overrides(pairs: dict[str, Any]) -> dict[str, Any]:
     """``{"map.min_observations": 3}`` → ``{"map": {"min_observations": 3}}`` (None: unset)."""
+    from lineslam.config import set_dotted
+
     tree: dict[str, Any] = {}
     for key, value in pairs.items():
         if value is not None:
-            _set(tree, key, value)
+            set_dotted(tree, key, value)
     return tree
 
 

@@ -12,6 +12,7 @@ from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import between, wrap_angle
+from lineslam.slam.telemetry import nees, pose_errors
 
 if TYPE_CHECKING:
     from lineslam.records import TruthMap
@@ -130,21 +131,7 @@ def relation_errors(
     }
 
 
-# -- consistency ----------------------------------------------------------------------------
-
-
-def nees(error: FloatArray, covariance: FloatArray) -> FloatArray:
-    """Normalized estimation error squared eᵀ P⁻¹ e for stacks of errors (…, d) and (…, d, d)."""
-    e = np.asarray(error, dtype=float)
-    p = np.asarray(covariance, dtype=float)
-    sol = np.linalg.solve(p, e[..., None])[..., 0]
-    return np.asarray(np.sum(e * sol, axis=-1))
-
-
-def pose_errors(estimate: FloatArray, truth: FloatArray) -> FloatArray:
-    e = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
-    e[..., 2] = wrap_angle(e[..., 2])
-    return e
+# -- consistency (NEES and pose errors: lineslam.slam.telemetry, shared with the filter) -------
 
 
 def chi2_band(dof: int, runs: int = 1, confidence: float = 0.95) -> tuple[float, float]:

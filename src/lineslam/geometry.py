@@ -9,9 +9,9 @@ When a transform makes ρ negative (the frame origin crossed the line) the line 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+from lineslam.arrays import FloatArray
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
@@ -171,10 +171,11 @@ def project_onto_line(points: ArrayLike, line: ArrayLike) -> FloatArray:
 
 
 def line_distance(segment: ArrayLike, line: ArrayLike) -> float:
-    """The lab's lineDist: how far an observed segment lies from a map line.
+    """How far a segment lies *across* a line: the mean absolute distance of its two endpoints.
 
-    The mean absolute distance of the segment's two endpoints to the line; zero when the
-    segment lies on the line. Used to reject far-away lines and to test drawing.
+    Zero when the segment lies on the line. The filter does not use it: across the line it
+    gates with the χ² test on (ρ, φ) (slam/associate.py); along the line with
+    :func:`segment_gaps`, the lab's lineDist. Used to test drawing.
     """
     d = point_line_distance(np.asarray(segment, dtype=float).reshape(2, 2), line)
     return float(np.mean(np.abs(d)))
@@ -184,3 +185,22 @@ def line_direction(line: ArrayLike) -> FloatArray:
     """Unit direction vector along the line (the normal rotated by +90°)."""
     phi = float(np.asarray(line, dtype=float)[1])
     return np.array([-np.sin(phi), np.cos(phi)])
+
+
+def segment_gaps(segments: FloatArray, lines: FloatArray, extents: FloatArray) -> FloatArray:
+    """The lab's lineDist, as the extent gate uses it: the gap *along* each line between
+    observed segments and each line's observed extent.
+
+    ``segments`` (m, 2, 2) and ``extents`` (n, 2, 2) are world endpoints (an extent of NaNs:
+    none known yet, gap 0); ``lines`` (n, 2) the lines (ρ, φ). Each segment and each extent
+    is projected onto the line's direction; the gap is 0 when the two intervals overlap.
+    Returns (m, n). Across the line, the χ² gate on (ρ, φ) judges the pair.
+    """
+    direction = np.column_stack([-np.sin(lines[:, 1]), np.cos(lines[:, 1])])  # (n, 2)
+    t_obs = np.einsum("mkd,nd->mnk", segments, direction)  # (m, n, 2)
+    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
+    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
+    known = np.isfinite(t_f).all(axis=1)
+    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
+    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
+    return np.asarray(np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs)))

@@ -5,7 +5,8 @@ from ``lineslam.slam.step`` (Slam, run, resolve_frontend) and ``lineslam.slam.te
 (StepOutput, MapSnapshot, Result).
 """
 
-from lineslam.slam.step import Slam, resolve_frontend, run
+from lineslam.jobs.runner import resolve_frontend, run
+from lineslam.slam.step import Slam
 from lineslam.slam.telemetry import AssociationCounts, MapSnapshot, Result, StepOutput
 
 __all__ = [

@@ -8,7 +8,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from lineslam.arrays import FloatArray
 
 FEATURE_DIM = 2
 
@@ -54,14 +54,3 @@ class FeatureModel(Protocol):
         """Vectorized ``normalize`` for (n, 2) features, whose D is a diagonal of ±1: the
         canonical values and which components changed sign (n, 2)."""
         ...
-
-
-def model_for(kind: FeatureKind) -> FeatureModel:
-    """The model of a feature kind (imported lazily: points are optional for line maps)."""
-    if kind == FeatureKind.LINE:
-        from lineslam.features.lines import LINE_MODEL
-
-        return LINE_MODEL
-    from lineslam.features.points import POINT_MODEL
-
-    return POINT_MODEL

@@ -12,12 +12,10 @@ import time
 from typing import TypedDict
 
 import numpy as np
-from numpy.typing import NDArray
 
+from lineslam.arrays import FloatArray
 from lineslam.frontend.line_extraction import LineExtractionParams, extract_lines
 from lineslam.records import ScanRecord
-
-FloatArray = NDArray[np.float64]
 
 #: The front end must sustain this many scans per second at 361 beams (SICK LMS, 0.5°).
 TARGET_SCANS_PER_S = 5000.0

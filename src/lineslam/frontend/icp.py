@@ -36,13 +36,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from lineslam.arrays import FloatArray
 from lineslam.geometry import wrap_angle
-
-FloatArray = NDArray[np.float64]
 
 
 class IcpParams(BaseModel):

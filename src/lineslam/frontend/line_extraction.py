@@ -43,11 +43,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import wrap_angle
 from lineslam.records import LineObservations, ScanRecord
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 #: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
 #: a point almost along the wall, so the model would trust it without bound; real beams get a

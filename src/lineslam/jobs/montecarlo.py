@@ -55,8 +55,8 @@ def with_seed(config: Config, seed: int) -> Config:
 
 def trace_run(task: tuple[Config, int]) -> RunTrace:
     """Run the filter on the simulated world with one seed (module level: picklable)."""
+    from lineslam.jobs.runner import run
     from lineslam.sim import SimulatedSource
-    from lineslam.slam.step import run
 
     config, seed = task
     cfg = with_seed(config, seed)

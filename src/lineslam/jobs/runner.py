@@ -1,7 +1,10 @@
 """Run a source end to end and write its results folder: the job behind `lineslam run`.
 
-Kept apart from pipeline.py so the core stays free of files and terminals; the CLI, the
-`stages` command and the sweeps all call ``run_and_write``.
+``run`` drives every record of a source through the filter (lineslam.slam.step.Slam) and
+returns its Result; it decides what the filter is told about the source (front end, the line
+observer's limits), so the filter itself never reads the simulator's settings. Kept apart from
+the filter so the core stays free of files and terminals; the CLI, the `stages` command and the
+sweeps all call ``run_and_write``.
 """
 
 from __future__ import annotations
@@ -16,14 +19,81 @@ from lineslam.config import Config
 from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
 from lineslam.features.base import FloatArray
 from lineslam.output import write_results
-from lineslam.slam.step import run
+from lineslam.records import Record, TruthMap
+from lineslam.slam.map import ObserverLimits
+from lineslam.slam.step import Slam
 from lineslam.slam.telemetry import Result, StepOutput
 from lineslam.sources import open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterable
 
     from rich.console import Console
+
+
+def resolve_frontend(config: Config, source_kind: str) -> str:
+    """'auto' means: the simulator's direct line observations, else lines extracted from scans."""
+    if config.frontend != "auto":
+        return config.frontend
+    if source_kind == "sim" and config.sim.observations:
+        return "lines"
+    return "scan"
+
+
+def observer_limits(config: Config, frontend: str) -> ObserverLimits:
+    """The line observer's own limits: the simulator's ("lines"), or the extractor's."""
+    if frontend == "lines":
+        return ObserverLimits(config.sim.min_length_m, config.sim.min_points)
+    return ObserverLimits(config.extraction.min_length_m, config.extraction.min_points)
+
+
+def slam_for(
+    config: Config,
+    source_kind: str,
+    truth_map: TruthMap | None = None,
+    on_step: Callable[[StepOutput], None] | None = None,
+) -> Slam:
+    """The filter set up for a kind of source: its front end and its line observer's limits."""
+    frontend = resolve_frontend(config, source_kind)
+    return Slam(
+        config,
+        truth_map=truth_map,
+        frontend=frontend,
+        on_step=on_step,
+        observer=observer_limits(config, frontend),
+    )
+
+
+def run(
+    source: Iterable[Record],
+    config: Config,
+    *,
+    source_kind: str = "sim",
+    truth_map: TruthMap | None = None,
+    on_step: Callable[[StepOutput], None] | None = None,
+    source_name: str = "",
+) -> Result:
+    """Run the filter over every record of ``source`` and return the Result.
+
+    ``on_step`` is called after every filter step (progress bars, viewers, recorders). If it
+    raises KeyboardInterrupt the run stops and the Result of the steps so far is returned.
+    """
+    slam = slam_for(
+        config,
+        source_kind,
+        truth_map=truth_map if truth_map is not None else getattr(source, "truth_map", None),
+        on_step=on_step,
+    )
+    interrupted = False
+    try:
+        for record in source:
+            slam.process(record)
+        slam.flush()
+    except KeyboardInterrupt:
+        interrupted = True
+    result = slam.result(source_name or getattr(source, "name", ""))
+    result.interrupted = interrupted
+    return result
 
 
 @dataclass

@@ -34,9 +34,10 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from lineslam.arrays import FloatArray
 from lineslam.errors import require
 from lineslam.evaluate import ate_rmse, truth_at_steps
-from lineslam.features.base import FeatureKind, FloatArray, model_for
+from lineslam.features import FeatureKind, model_for
 from lineslam.features.lines import LINE_MODEL
 from lineslam.geometry import between, wrap_angle
 
@@ -424,7 +425,7 @@ def run_and_smooth(
     method: Method = "lm",
 ) -> tuple[Result, SmoothingResult]:
     """Run the filter on ``source`` while recording its inputs, then smooth the same problem."""
-    from lineslam.slam.step import run
+    from lineslam.jobs.runner import run
 
     recorder = InputRecorder(config.motion)
     result = run(source, config, source_kind=source_kind, on_step=recorder)

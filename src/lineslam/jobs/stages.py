@@ -238,7 +238,7 @@ def _comparison(
     reference: Path | None,
 ) -> tuple[StageVideo, bool]:
     """Two filters on the same records in lockstep, drawn side by side."""
-    from lineslam.slam.step import Slam, resolve_frontend
+    from lineslam.jobs.runner import slam_for
     from lineslam.sources import open_source
     from lineslam.viz.scene import ComparisonFrame
     from lineslam.viz.video import FramePicker, VideoWriter
@@ -260,7 +260,7 @@ def _comparison(
     picker = FramePicker(options.every, options.fps)
     queues: tuple[list[StepOutput], list[StepOutput]] = ([], [])
     slams = [
-        Slam(cfg, truth_map=truth_map, frontend=resolve_frontend(cfg, kind), on_step=q.append)
+        slam_for(cfg, kind, truth_map=truth_map, on_step=q.append)
         for cfg, q in zip(configs, queues, strict=True)
     ]
     last: tuple[StepOutput, StepOutput] | None = None

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lineslam.config import Config, load_config
+from lineslam.config import Config, load_config, merge_overrides, set_dotted
 from lineslam.errors import ConfigError
 from lineslam.jobs.parallel import ExecutorSpec, map_tasks
 
@@ -42,26 +42,6 @@ class SweepTask:
     config: Config
 
 
-def _nested(dotted: str, value: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    node = out
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        node = node.setdefault(key, {})
-    node[leaf] = value
-    return out
-
-
-def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def configure(base: Config, params: Mapping[str, Any], seed: int) -> Config:
     """``base`` with dotted ``params`` (e.g. ``motion.sigma_xy_m``) and ``sim.seed`` set.
 
@@ -69,8 +49,8 @@ def configure(base: Config, params: Mapping[str, Any], seed: int) -> Config:
     """
     overrides: dict[str, Any] = {}
     for key, value in params.items():
-        overrides = _merge(overrides, _nested(key, value))
-    overrides = _merge(overrides, {"sim": {"seed": int(seed)}})
+        overrides = merge_overrides(overrides, set_dotted({}, key, value))
+    overrides = merge_overrides(overrides, {"sim": {"seed": int(seed)}})
     return load_config(None, overrides, base=base.model_dump(mode="json"))
 
 
@@ -117,8 +97,8 @@ def run_task(task: SweepTask) -> Row:
     import time
 
     from lineslam.evaluate import run_metrics
+    from lineslam.jobs.runner import run
     from lineslam.sim import SimulatedSource
-    from lineslam.slam.step import run
 
     t0 = time.perf_counter()
     result = run(SimulatedSource(task.config.sim), task.config, source_kind="sim")

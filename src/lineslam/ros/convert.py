@@ -39,6 +39,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 
 from lineslam.geometry import transform_points
 from lineslam.records import FloatArray, OdometryRecord, ScanRecord
+from lineslam.sources.rosbag import laser_scan_fields, scan_from_message
 
 #: Indices of x, y and yaw in a ROS 6×6 covariance (x, y, z, roll, pitch, yaw), row-major.
 PLANAR_INDICES = (0, 1, 5)
@@ -92,21 +93,8 @@ def odometry_record(msg: Odometry) -> OdometryRecord:
 
 
 def scan_record(msg: LaserScan, laser_pose: FloatArray) -> ScanRecord:
-    """A LaserScan as a ScanRecord; invalid readings (NaN, inf, out of range) are kept as is.
-
-    Ranges travel as float32 in the message, exactly as a bag stores them; they are widened to
-    float64 without rounding, so the node and a bag reader see the same numbers.
-    """
-    ranges = np.asarray(msg.ranges, dtype=np.float32).astype(np.float64)
-    return ScanRecord(
-        stamp=stamp_seconds(msg.header),
-        angle_min=float(np.float32(msg.angle_min)),
-        angle_increment=float(np.float32(msg.angle_increment)),
-        ranges=ranges,
-        range_min=float(np.float32(msg.range_min)),
-        range_max=float(np.float32(msg.range_max)),
-        laser_pose=np.asarray(laser_pose, dtype=float).reshape(3).copy(),
-    )
+    """A LaserScan as a ScanRecord, exactly as the bag reader converts it."""
+    return scan_from_message(msg, stamp_seconds(msg.header), laser_pose)
 
 
 def pose_from_transform(transform: Any) -> FloatArray:
@@ -172,16 +160,9 @@ def odometry_msg(pose: FloatArray, hdr: Header, child: str, v: float, omega: flo
 
 def laser_scan_msg(record: ScanRecord, hdr: Header) -> LaserScan:
     """A ScanRecord as sensor_msgs/LaserScan (bearing i = angle_min + i · angle_increment)."""
-    n = int(record.ranges.shape[0])
     return LaserScan(
         header=hdr,
-        angle_min=float(record.angle_min),
-        angle_max=float(record.angle_min + record.angle_increment * max(n - 1, 0)),
-        angle_increment=float(record.angle_increment),
-        time_increment=0.0,
-        scan_time=0.0,
-        range_min=float(record.range_min),
-        range_max=float(record.range_max),
+        **laser_scan_fields(record),
         ranges=[float(r) for r in record.ranges],
         intensities=[],
     )

@@ -53,10 +53,11 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 
 from lineslam.config import Config
 from lineslam.configure import layered_config
+from lineslam.jobs.runner import slam_for
 from lineslam.records import FloatArray, OdometryRecord, Record, ScanRecord
 from lineslam.ros import convert
 from lineslam.ros.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
-from lineslam.slam.step import Slam, resolve_frontend
+from lineslam.slam.step import Slam
 from lineslam.slam.telemetry import StepOutput
 
 ODOM = "odom"
@@ -141,9 +142,7 @@ class LineslamNode:
         self.params = params
         self.config = config
         # A node gets raw scans, so "auto" means lines extracted from scans, as for a bag.
-        self.slam = (
-            slam if slam is not None else Slam(config, frontend=resolve_frontend(config, "rosbag"))
-        )
+        self.slam = slam if slam is not None else slam_for(config, "rosbag")
         self._max_valid_range = config.source.max_valid_range_m
 
         self._lock = threading.Condition()

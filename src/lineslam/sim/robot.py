@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import (
     between,
     compose,
@@ -47,9 +48,6 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.sim.world import World
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 class SimConfig(BaseModel):

@@ -13,11 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import line_from_points
 from lineslam.records import TruthMap
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 # Two walls count as "on one line" when their normals agree within this angle and their
 # offsets within this distance; default_world keeps all pairs well outside both.

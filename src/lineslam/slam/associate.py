@@ -17,7 +17,9 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from scipy.stats import chi2
 
-from lineslam.features.base import FeatureKind, FloatArray, model_for
+from lineslam.arrays import FloatArray
+from lineslam.features import FeatureKind, model_for
+from lineslam.geometry import segment_gaps as line_segment_gaps
 from lineslam.geometry import wrap_angle
 from lineslam.records import LineObservations, PointObservations
 from lineslam.slam.state import JointState
@@ -281,21 +283,56 @@ def jcbb_search(
     if not levels:
         return JcbbSearch([], 0.0, 0, False)
     cand_cols = np.flatnonzero(ok.any(axis=0))
-    c_full = joint_predicted_covariance(state, compat, cand_cols)
-    block_of = {int(c): b for b, c in enumerate(cand_cols)}
     options: list[list[int]] = []
     for i in levels:
         cols = np.flatnonzero(ok[i])
         options.append([int(c) for c in cols[np.argsort(compat.d2[i, cols], kind="stable")]])
-    thresholds = [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)]
-    n_levels = len(levels)
+    tree = _InterpretationTree(
+        compat,
+        joint_predicted_covariance(state, compat, cand_cols),
+        {int(c): b for b, c in enumerate(cand_cols)},
+        levels,
+        options,
+        [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)],
+        gate if conditional else None,
+        max_nodes,
+    )
+    tree.recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
+    best = tree.best_pairs
+    return JcbbSearch(
+        sorted(best), float(tree.best_d2) if best else 0.0, tree.nodes, tree.exhausted
+    )
 
-    best_pairs: list[tuple[int, int]] = []
-    best_d2 = np.inf
-    nodes = 0
-    exhausted = False
+
+class _InterpretationTree:
+    """The depth-first search of :func:`jcbb_search`, with its best hypothesis so far."""
+
+    def __init__(
+        self,
+        compat: Compatibility,
+        c_full: FloatArray,
+        block_of: dict[int, int],
+        levels: list[int],
+        options: list[list[int]],
+        thresholds: list[float],
+        conditional_gate: float | None,
+        max_nodes: int,
+    ) -> None:
+        self.compat = compat
+        self.c_full = c_full  # H P Hᵀ of the candidate features, cross blocks included
+        self.block_of = block_of  # column → its block in c_full
+        self.levels = levels  # the observations with an individually compatible feature
+        self.options = options  # per level: its compatible columns in increasing D²
+        self.thresholds = thresholds  # joint gate for 1, 2, … pairings
+        self.conditional_gate = conditional_gate
+        self.max_nodes = max_nodes
+        self.best_pairs: list[tuple[int, int]] = []
+        self.best_d2 = np.inf
+        self.nodes = 0
+        self.exhausted = False
 
     def recurse(
+        self,
         level: int,
         pairs: list[tuple[int, int]],
         rows: list[int],
@@ -304,67 +341,74 @@ def jcbb_search(
         white: FloatArray,
         d2: float,
     ) -> None:
-        nonlocal best_pairs, best_d2, nodes, exhausted
         s = len(pairs)
-        if exhausted or s + (n_levels - level) < len(best_pairs):
+        n_levels = len(self.levels)
+        if self.exhausted or s + (n_levels - level) < len(self.best_pairs):
             return
         if level == n_levels:
-            if s > len(best_pairs) or (s == len(best_pairs) and d2 < best_d2):
-                best_pairs, best_d2 = list(pairs), d2
+            if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
+                self.best_pairs, self.best_d2 = list(pairs), d2
             return
-        i = levels[level]
-        for col in options[level]:
+        for col in self.options[level]:
             if col in used:
                 continue
-            nodes += 1
-            if nodes > max_nodes:
-                exhausted = True
+            self.nodes += 1
+            if self.nodes > self.max_nodes:
+                self.exhausted = True
                 return
-            b = 2 * block_of[col]
-            d_blk = c_full[b : b + 2, b : b + 2] + compat.observation_covariances[i, col]
-            v = compat.innovations[i, col]
-            if s:
-                cb = l_inv @ c_full[rows, b : b + 2]  # L⁻¹ B, (2s, 2)
-                l22_inv = _chol2_inverse(d_blk - cb.T @ cb)
-                if l22_inv is None:
-                    continue
-                w_new = l22_inv @ (v - cb.T @ white)
-            else:
-                l22_inv = _chol2_inverse(d_blk)
-                if l22_inv is None:
-                    continue
-                cb = np.zeros((0, 2))
-                w_new = l22_inv @ v
-            step_d2 = float(w_new @ w_new)
-            d2_new = d2 + step_d2
-            if d2_new >= thresholds[s] or (conditional and step_d2 >= gate):
-                continue
-            # [[L, 0], [Cᵀ, L22]]⁻¹ = [[L⁻¹, 0], [−L22⁻¹ Cᵀ L⁻¹, L22⁻¹]]
-            inv_new = np.zeros((2 * s + 2, 2 * s + 2))
-            inv_new[: 2 * s, : 2 * s] = l_inv
-            inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
-            inv_new[2 * s :, 2 * s :] = l22_inv
-            pairs.append((i, col))
-            used.add(col)
-            recurse(
-                level + 1,
-                pairs,
-                [*rows, b, b + 1],
-                used,
-                inv_new,
-                np.concatenate([white, w_new]),
-                d2_new,
-            )
-            pairs.pop()
-            used.discard(col)
-            if exhausted:
+            self._pair(level, col, pairs, rows, used, l_inv, white, d2)
+            if self.exhausted:
                 return
         # The unpaired branch, only if it can still beat the best hypothesis.
-        if s + (n_levels - level - 1) > len(best_pairs):
-            recurse(level + 1, pairs, rows, used, l_inv, white, d2)
+        if s + (n_levels - level - 1) > len(self.best_pairs):
+            self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
-    recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
-    return JcbbSearch(sorted(best_pairs), float(best_d2) if best_pairs else 0.0, nodes, exhausted)
+    def _pair(
+        self,
+        level: int,
+        col: int,
+        pairs: list[tuple[int, int]],
+        rows: list[int],
+        used: set[int],
+        l_inv: FloatArray,
+        white: FloatArray,
+        d2: float,
+    ) -> None:
+        """The branch pairing this level's observation with column ``col``, if jointly (and
+        conditionally) compatible with the pairings so far."""
+        i = self.levels[level]
+        s = len(pairs)
+        b = 2 * self.block_of[col]
+        d_blk = self.c_full[b : b + 2, b : b + 2] + self.compat.observation_covariances[i, col]
+        v = self.compat.innovations[i, col]
+        if s:
+            cb = l_inv @ self.c_full[rows, b : b + 2]  # L⁻¹ B, (2s, 2)
+            l22_inv = _chol2_inverse(d_blk - cb.T @ cb)
+            if l22_inv is None:
+                return
+            w_new = l22_inv @ (v - cb.T @ white)
+        else:
+            l22_inv = _chol2_inverse(d_blk)
+            if l22_inv is None:
+                return
+            cb = np.zeros((0, 2))
+            w_new = l22_inv @ v
+        step_d2 = float(w_new @ w_new)
+        d2_new = d2 + step_d2
+        gate = self.conditional_gate
+        if d2_new >= self.thresholds[s] or (gate is not None and step_d2 >= gate):
+            return
+        # [[L, 0], [Cᵀ, L22]]⁻¹ = [[L⁻¹, 0], [−L22⁻¹ Cᵀ L⁻¹, L22⁻¹]]
+        inv_new = np.zeros((2 * s + 2, 2 * s + 2))
+        inv_new[: 2 * s, : 2 * s] = l_inv
+        inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
+        inv_new[2 * s :, 2 * s :] = l22_inv
+        pairs.append((i, col))
+        used.add(col)
+        white_new = np.concatenate([white, w_new])
+        self.recurse(level + 1, pairs, [*rows, b, b + 1], used, inv_new, white_new, d2_new)
+        pairs.pop()
+        used.discard(col)
 
 
 def joint_compatibility_branch_and_bound(
@@ -405,30 +449,22 @@ def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatA
     """Distance along each line between observed segments and each feature's observed extent.
 
     ``endpoints`` (m, 2, 2) are the observed segments in the robot frame. Each is placed in
-    the world with the current pose estimate and projected onto feature j's line; the gap is
-    0 when the two intervals overlap. Features with no extent yet get gap 0. Returns (m, n).
+    the world with the current pose estimate and measured against feature j's extent by
+    :func:`lineslam.geometry.segment_gaps` (the lab's lineDist). Features with no extent yet
+    get gap 0. Returns (m, n).
     """
     idx = np.asarray(feature_indices, dtype=int)
     m, n = int(endpoints.shape[0]), int(idx.size)
-    gaps = np.zeros((m, n))
     if m == 0 or n == 0:
-        return gaps
+        return np.zeros((m, n))
     x, y, theta = state.pose
     c, s = np.cos(theta), np.sin(theta)
     world = endpoints @ np.array([[c, s], [-s, c]]) + np.array([x, y])  # (m, 2, 2)
-    values = state.feature_values(idx)
-    direction = np.column_stack([-np.sin(values[:, 1]), np.cos(values[:, 1])])  # (n, 2)
-    t_obs = np.einsum("mkd,nd->mnk", world, direction)  # (m, n, 2)
-    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
     none = np.full((2, 2), np.nan)
     extents = np.array(
         [none if (e := state.features[int(j)].extent) is None else e for j in idx]
     )  # (n, 2, 2)
-    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
-    known = np.isfinite(t_f).all(axis=1)
-    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
-    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
-    return np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs))
+    return line_segment_gaps(world, state.feature_values(idx), extents)
 
 
 def gate_by_extent(

@@ -58,7 +58,7 @@ def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None
     if info.extent is not None:
         pts = np.vstack([pts, info.extent])
     t = pts @ d
-    state.set_extent(index, np.array([rho * n + t.min() * d, rho * n + t.max() * d]))
+    info.extent = np.array([rho * n + t.min() * d, rho * n + t.max() * d])
 
 
 def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:
@@ -80,6 +80,21 @@ class MapKeeper:
         self.deleted: list[int] = []  # ids of the features deleted so far
 
     # -- augmentation -------------------------------------------------------------------------
+
+    def augment_all(
+        self,
+        state: JointState,
+        lines: LineObservations | None,
+        points: PointObservations | None,
+        step: int,
+    ) -> list[int]:
+        """The lab's augment stage: every observation becomes a new feature."""
+        new_ids: list[int] = []
+        if lines is not None and len(lines):
+            new_ids += self.add_lines(state, lines, list(range(len(lines))), step)
+        if points is not None and len(points):
+            new_ids += self.add_points(state, points, list(range(len(points))), step)
+        return new_ids
 
     def add_lines(
         self,
@@ -171,11 +186,12 @@ class MapKeeper:
             confirming: list[tuple[int, int]] = []
             for r, col in assoc.pairs:
                 j = int(compat.feature_indices[col])
-                sightings = state.count_sighting(j, step)
+                info = state.features[j]
+                sightings = info.sighted(step)
                 grow_extents(state, lines, [(fresh[r], j)])
                 if sightings >= min_obs:
-                    state.confirm(j)
-                    confirmed_now.append(state.features[j].id)
+                    info.confirmed = True
+                    confirmed_now.append(info.id)
                     confirming.append((r, col))
             # The confirming sighting is the feature's first update (the earlier ones only
             # counted): a second, small batch after the scan's main update.
@@ -235,7 +251,7 @@ class MapKeeper:
                 continue
             visible = self._in_view(state, kind, candidates, scan)
             for j, vis in zip(candidates, visible, strict=True):
-                if vis and state.count_miss(j) >= max_misses:
+                if vis and state.features[j].missed() >= max_misses:
                     drop.append(j)
         if not drop:
             return []

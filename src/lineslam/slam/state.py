@@ -20,7 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_factor, solve_triangular
 
-from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
+from lineslam.arrays import FloatArray
+from lineslam.features import FEATURE_DIM, FeatureKind, model_for
 from lineslam.geometry import compound, wrap_angle
 
 POSE_DIM = 3
@@ -45,6 +46,25 @@ class FeatureInfo:
     #: first sighting, so its correlation with the robot at that instant is kept, but it is
     #: not associated for updates, drawn or counted until it is confirmed.
     confirmed: bool = True
+
+    # The life cycle (the only places these counters change):
+
+    def seen(self, step: int) -> None:
+        """Updated at ``step``: one more observation, no misses in a row."""
+        self.observed += 1
+        self.misses = 0
+        self.last_seen_step = step
+
+    def sighted(self, step: int) -> int:
+        """A tentative feature seen again (counted, not updated): its sightings so far."""
+        self.observed += 1
+        self.last_seen_step = step
+        return self.observed
+
+    def missed(self) -> int:
+        """Predicted in view but not seen: its misses in a row."""
+        self.misses += 1
+        return self.misses
 
 
 @dataclass(frozen=True)
@@ -158,36 +178,6 @@ class JointState:
             ]
         ).astype(int)
         return self._P[np.ix_(rows, rows)]
-
-    # -- feature life cycle -------------------------------------------------------------------
-
-    def mark_seen(self, indices: Indices, step: int) -> None:
-        """Features updated at ``step``: one more observation, no misses in a row."""
-        for j in indices:
-            info = self.features[int(j)]
-            info.observed += 1
-            info.misses = 0
-            info.last_seen_step = step
-
-    def count_sighting(self, index: int, step: int) -> int:
-        """A tentative feature seen again (not updated): returns its sightings so far."""
-        info = self.features[index]
-        info.observed += 1
-        info.last_seen_step = step
-        return info.observed
-
-    def confirm(self, index: int) -> None:
-        self.features[index].confirmed = True
-
-    def count_miss(self, index: int) -> int:
-        """A feature predicted in view but not seen: returns its misses in a row."""
-        info = self.features[index]
-        info.misses += 1
-        return info.misses
-
-    def set_extent(self, index: int, extent: FloatArray) -> None:
-        """The world endpoints (2, 2) of a line's observed part."""
-        self.features[index].extent = extent
 
     # -- prediction -------------------------------------------------------------------------
 

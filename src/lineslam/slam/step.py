@@ -11,14 +11,14 @@ records in time order with ``process``; each observation instant becomes one fil
 Several observation records at one instant (e.g. lines and points of the same simulated
 instant) become consecutive steps; the later ones skip the prediction (no time has passed).
 
-``run(source, config)`` drives a whole source through it and returns a ``Result``.
+``lineslam.jobs.runner.run(source, config)`` drives a whole source through it.
 """
 
 from __future__ import annotations
 
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,13 +49,12 @@ from lineslam.slam.telemetry import (
     StepOutput,
     TruthTrack,
     empty_map,
+    feature_pairs,
     mapped_truth,
     pose_nees,
     snapshot,
 )
-from lineslam.slam.update import update_with_pairs
-
-__all__ = ["MapSnapshot", "Result", "Slam", "StepOutput", "resolve_frontend", "run"]
+from lineslam.slam.update import update_seen
 
 
 @dataclass
@@ -88,7 +87,12 @@ class Slam:
         truth_map: TruthMap | None = None,
         frontend: str = "lines",
         on_step: Callable[[StepOutput], None] | None = None,
+        observer: ObserverLimits | None = None,
     ) -> None:
+        """``frontend``: "lines" (line observations arrive as records, e.g. the simulator's)
+        or "scan" (extracted here from scans). ``observer``: what that line observer can see,
+        for deletion's visibility test; default: the extractor's limits with "scan", none
+        (every line in view counts) with "lines" — pass the simulator's limits for it."""
         if frontend not in ("lines", "scan"):
             raise ValueError(f"frontend must be 'lines' or 'scan', got {frontend!r}")
         self.config = config
@@ -98,7 +102,13 @@ class Slam:
         self.state: JointState | None = None
         self.motion = MotionInput(config.motion, config.extraction)
         self.counts = AssociationCounts()
-        self.mapper = MapKeeper(config, _observer_limits(config, frontend), self.counts)
+        if observer is None:
+            observer = (
+                ObserverLimits(config.extraction.min_length_m, config.extraction.min_points)
+                if frontend == "scan"
+                else ObserverLimits(0.0, 0)
+            )
+        self.mapper = MapKeeper(config, observer, self.counts)
         self.latest: StepOutput | None = None
         self._dead_reckoning: FloatArray | None = None
         self._pending: deque[_Event] = deque()
@@ -183,24 +193,12 @@ class Slam:
 
     # -- the filter step ----------------------------------------------------------------------
 
-    def _initial_pose(self, stamp: float, odom: FloatArray | None) -> FloatArray:
-        truth = self._truth.at(stamp)
-        if truth is None and self._truth and 0.0 <= stamp - self._truth.latest[0] <= 0.1:
-            # Truth at its own rate (MRCLAM's Vicon, 100 Hz) has not yet passed this instant:
-            # start at its latest pose rather than in another frame than the truth map.
-            truth = self._truth.latest[1]
-        if truth is not None:
-            return truth.copy()
-        if odom is not None:
-            return odom.copy()
-        return np.zeros(3)
-
     def _filter_step(self, event: _Event, odom: FloatArray | None) -> None:
         t_start = time.perf_counter()
         timings = dict.fromkeys(TIMING_KEYS, 0.0)
         motion_source = "odometry"
         if self.state is None:
-            pose0 = self._initial_pose(event.stamp, odom)
+            pose0 = _initial_pose(self._truth, event.stamp, odom)
             self.state = JointState(pose0)
             self._dead_reckoning = pose0.copy()
             self.motion.start(event.scan)
@@ -217,7 +215,9 @@ class Slam:
             self._observed_truth.update(int(t) for t in event.lines.truth_ids if t >= 0)
         if self.config.stage == "augment":
             t0 = time.perf_counter()
-            step = _StepResult([], self._augment_all(event), [])
+            step = _StepResult(
+                [], self.mapper.augment_all(self.state, event.lines, event.points, self._step), []
+            )
             timings["augment"] = time.perf_counter() - t0
         elif self.config.stage == "slam":
             step = self._slam_step(event, timings)
@@ -225,20 +225,6 @@ class Slam:
             step = _StepResult([], [], [])
         timings["step"] = time.perf_counter() - t_start
         self._record(event, timings, step, motion_source)
-
-    def _augment_all(self, event: _Event) -> list[int]:
-        """The lab's augment stage: every observation becomes a new feature."""
-        assert self.state is not None
-        new_ids: list[int] = []
-        if event.lines is not None and len(event.lines):
-            new_ids += self.mapper.add_lines(
-                self.state, event.lines, list(range(len(event.lines))), self._step
-            )
-        if event.points is not None and len(event.points):
-            new_ids += self.mapper.add_points(
-                self.state, event.points, list(range(len(event.points))), self._step
-            )
-        return new_ids
 
     def _slam_step(self, event: _Event, timings: dict[str, float]) -> _StepResult:
         """associate → one batched update → new features → deletion."""
@@ -284,27 +270,18 @@ class Slam:
         point_assoc: AssociationItem | None,
         lines: LineObservations | None,
     ) -> _StepResult:
-        """The instant's pairs of both kinds in one update; pairs as (observation, feature id)
-        with observations numbered lines first, then points."""
+        """The instant's pairs of both kinds in one update, and the updated lines' extents."""
         assert self.state is not None
-        state = self.state
-        groups = [item for item in (line_assoc, point_assoc) if item is not None]
-        feat, report = update_with_pairs(state, [(compat, assoc.pairs) for assoc, compat in groups])
-        offset = 0
-        pairs: list[tuple[int, int]] = []
-        for assoc, compat in groups:
-            pairs += [
-                (offset + i, state.features[int(compat.feature_indices[c])].id)
-                for i, c in assoc.pairs
-            ]
-            offset += compat.shape[0]
+        items = [item for item in (line_assoc, point_assoc) if item is not None]
+        groups = [(compat, assoc.pairs) for assoc, compat in items]
+        pairs = feature_pairs(self.state, groups)
+        report = update_seen(self.state, groups, self._step)
         if report is None:
             return _StepResult(pairs, [], [])
-        state.mark_seen(feat, self._step)
         if lines is not None and line_assoc is not None:
             assoc, compat = line_assoc
             grow_extents(
-                state, lines, [(i, int(compat.feature_indices[c])) for i, c in assoc.pairs]
+                self.state, lines, [(i, compat.feature_indices[c]) for i, c in assoc.pairs]
             )
         return _StepResult(pairs, [], [], report.nis, report.dof)
 
@@ -370,53 +347,20 @@ class Slam:
         )
 
 
+def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> FloatArray:
+    """Where the filter starts: at the truth (so the map is in the truth's frame), else at the
+    odometry, else at the origin."""
+    pose = truth.at(stamp)
+    if pose is None and truth and 0.0 <= stamp - truth.latest[0] <= 0.1:
+        # Truth at its own rate (MRCLAM's Vicon, 100 Hz) has not yet passed this instant:
+        # start at its latest pose rather than in another frame than the truth map.
+        pose = truth.latest[1]
+    if pose is not None:
+        return pose.copy()
+    if odom is not None:
+        return odom.copy()
+    return np.zeros(3)
+
+
 def _same_instant(scan: ScanRecord | None, stamp: float) -> ScanRecord | None:
     return scan if scan is not None and scan.stamp == stamp else None
-
-
-def _observer_limits(config: Config, frontend: str) -> ObserverLimits:
-    """The line observer's own limits: the simulator's, or the extractor's."""
-    if frontend == "lines":
-        return ObserverLimits(config.sim.min_length_m, config.sim.min_points)
-    return ObserverLimits(config.extraction.min_length_m, config.extraction.min_points)
-
-
-def resolve_frontend(config: Config, source_kind: str) -> str:
-    """'auto' means: the simulator's direct line observations, else lines extracted from scans."""
-    if config.frontend != "auto":
-        return config.frontend
-    if source_kind == "sim" and config.sim.observations:
-        return "lines"
-    return "scan"
-
-
-def run(
-    source: Iterable[Record],
-    config: Config,
-    *,
-    source_kind: str = "sim",
-    truth_map: TruthMap | None = None,
-    on_step: Callable[[StepOutput], None] | None = None,
-    source_name: str = "",
-) -> Result:
-    """Run the filter over every record of ``source`` and return the Result.
-
-    ``on_step`` is called after every filter step (progress bars, viewers, recorders). If it
-    raises KeyboardInterrupt the run stops and the Result of the steps so far is returned.
-    """
-    slam = Slam(
-        config,
-        truth_map=truth_map if truth_map is not None else getattr(source, "truth_map", None),
-        frontend=resolve_frontend(config, source_kind),
-        on_step=on_step,
-    )
-    interrupted = False
-    try:
-        for record in source:
-            slam.process(record)
-        slam.flush()
-    except KeyboardInterrupt:
-        interrupted = True
-    result = slam.result(source_name or getattr(source, "name", ""))
-    result.interrupted = interrupted
-    return result

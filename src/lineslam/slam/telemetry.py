@@ -7,7 +7,7 @@ Nothing here changes x or P; it reads the joint state through :class:`JointState
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -238,12 +238,25 @@ class TruthTrack:
         )
 
 
+def nees(error: FloatArray, covariance: FloatArray) -> FloatArray:
+    """Normalized estimation error squared eᵀ P⁻¹ e for stacks of errors (…, d) and (…, d, d)."""
+    e = np.asarray(error, dtype=float)
+    p = np.asarray(covariance, dtype=float)
+    sol = np.linalg.solve(p, e[..., None])[..., 0]
+    return np.asarray(np.sum(e * sol, axis=-1))
+
+
+def pose_errors(estimate: FloatArray, truth: FloatArray) -> FloatArray:
+    """x̂ − x for poses (…, 3), heading wrapped."""
+    e = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
 def pose_nees(pose: FloatArray, covariance: FloatArray, truth: FloatArray) -> float:
-    """eᵀ P⁻¹ e of the pose error e = x̂ − x (heading wrapped); NaN for a singular P."""
-    e = pose - truth
-    e[2] = wrap_angle(e[2])
+    """The robot pose's NEES (3 dof); NaN for a singular P."""
     try:
-        return float(e @ np.linalg.solve(covariance, e))
+        return float(nees(pose_errors(pose, truth), covariance))
     except np.linalg.LinAlgError:
         return np.nan
 
@@ -262,6 +275,19 @@ def mapped_truth(
         and (kind is None or f.kind == kind)
         and (f.confirmed or not confirmed_only)
     }
+
+
+def feature_pairs(
+    state: JointState, groups: Sequence[tuple[Compatibility, Sequence[tuple[int, int]]]]
+) -> list[tuple[int, int]]:
+    """(observation, feature id) of each pair, observations numbered across the groups (the
+    kinds of one instant: lines, then points) as a StepOutput reports them."""
+    offset = 0
+    out: list[tuple[int, int]] = []
+    for compat, pairs in groups:
+        out += [(offset + i, state.features[int(compat.feature_indices[c])].id) for i, c in pairs]
+        offset += compat.shape[0]
+    return out
 
 
 # -- the run's history ----------------------------------------------------------------------

@@ -37,3 +37,13 @@ def update_with_pairs(
         return feat, None
     report = state.update(feat, np.array(v), np.array(h_r), np.array(h_f), np.array(r))
     return feat, report
+
+
+def update_seen(
+    state: JointState, groups: Sequence[tuple[Compatibility, Pairs]], step: int
+) -> UpdateReport | None:
+    """:func:`update_with_pairs`, then every updated feature counts as seen at ``step``."""
+    feat, report = update_with_pairs(state, groups)
+    for j in feat:
+        state.features[j].seen(step)
+    return report

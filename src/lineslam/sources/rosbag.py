@@ -102,6 +102,44 @@ def header_stamp(header: Any) -> float:
     return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
 
 
+def scan_from_message(
+    msg: Any, stamp: float, laser_pose: FloatArray, max_valid_range_m: float | None = None
+) -> ScanRecord:
+    """A sensor_msgs/LaserScan (ROS 1 or 2; from a bag or a live node) as a ScanRecord.
+
+    Invalid readings (NaN, inf, out of range) are kept as is. The message's fields are float32,
+    as a bag stores them; they are widened to float64 without rounding, so a node and a bag
+    reader see the same numbers. ``max_valid_range_m`` caps range_max (unreliable far returns).
+    """
+    range_max = float(np.float32(msg.range_max))
+    if max_valid_range_m is not None:
+        range_max = min(range_max, max_valid_range_m)
+    return ScanRecord(
+        stamp=stamp,
+        angle_min=float(np.float32(msg.angle_min)),
+        angle_increment=float(np.float32(msg.angle_increment)),
+        ranges=np.asarray(msg.ranges, dtype=np.float32).astype(np.float64),
+        range_min=float(np.float32(msg.range_min)),
+        range_max=range_max,
+        laser_pose=np.asarray(laser_pose, dtype=float).reshape(3).copy(),
+    )
+
+
+def laser_scan_fields(record: ScanRecord) -> dict[str, float]:
+    """The scalar fields of the sensor_msgs/LaserScan of a ScanRecord (bearing i = angle_min +
+    i · angle_increment); the caller adds header, ranges and intensities in its own types."""
+    n = int(record.ranges.shape[0])
+    return {
+        "angle_min": float(record.angle_min),
+        "angle_max": float(record.angle_min + record.angle_increment * max(n - 1, 0)),
+        "angle_increment": float(record.angle_increment),
+        "time_increment": 0.0,
+        "scan_time": 0.0,
+        "range_min": float(record.range_min),
+        "range_max": float(record.range_max),
+    }
+
+
 def _frame(name: str) -> str:
     return name.lstrip("/")
 
@@ -264,18 +302,8 @@ class RosbagSource(FileSource):
     def _convert(self, topic: str, msgtype: str, msg: Any) -> Record:
         stamp = header_stamp(msg.header)
         if topic == self.options.scan_topic:
-            range_max = float(msg.range_max)
-            if self.options.max_valid_range_m is not None:
-                range_max = min(range_max, self.options.max_valid_range_m)
-            return ScanRecord(
-                stamp=stamp,
-                angle_min=float(msg.angle_min),
-                angle_increment=float(msg.angle_increment),
-                ranges=np.asarray(msg.ranges, dtype=np.float64),
-                range_min=float(msg.range_min),
-                range_max=range_max,
-                laser_pose=self._laser_pose_of(str(msg.header.frame_id)).copy(),
-            )
+            laser_pose = self._laser_pose_of(str(msg.header.frame_id))
+            return scan_from_message(msg, stamp, laser_pose, self.options.max_valid_range_m)
         pose_msg = msg.pose if msgtype == "geometry_msgs/msg/PoseStamped" else msg.pose.pose
         p, q = pose_msg.position, pose_msg.orientation
         pose = np.array([p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w)], dtype=np.float64)
@@ -390,16 +418,9 @@ class _Ros1Messages:
         )
 
     def scan(self, topic: str, record: ScanRecord, frame: str) -> Any:
-        n = record.ranges.shape[0]
         return self.types[SCAN_TYPE](
             header=self.header(topic, record.stamp, frame),
-            angle_min=float(record.angle_min),
-            angle_max=float(record.angle_min + record.angle_increment * max(n - 1, 0)),
-            angle_increment=float(record.angle_increment),
-            time_increment=0.0,
-            scan_time=0.0,
-            range_min=float(record.range_min),
-            range_max=float(record.range_max),
+            **laser_scan_fields(record),
             ranges=np.asarray(record.ranges, dtype=np.float32),
             intensities=np.zeros(0, dtype=np.float32),
         )

@@ -24,7 +24,6 @@ import numpy as np
 
 from lineslam.errors import OutputError, require
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import transform_points
 from lineslam.viz.shapes import (
     association_links,
     band_segments,
@@ -33,6 +32,7 @@ from lineslam.viz.shapes import (
     ellipse_polylines,
     feature_segments,
     position_sigma,
+    scan_in_world,
     tentative_segments,
     world_segments,
 )
@@ -137,16 +137,20 @@ class RerunRecorder:
             self._rec.set_time("data_time", duration=step.stamp)
 
     def on_step(self, step: StepOutput) -> None:
-        rr, rec = self._rr, self._rec
         self._set_time(step)
         self.steps += 1
-        pose, cov = step.pose, step.pose_covariance
-        m = step.map
         obs = step.observations
         if obs is not None and obs.truth_ids is not None:
             self._labelled = True
+        self._log_robot(step)
+        drawn, spurious = self._log_map(step)
+        self._log_observations(step, drawn)
+        self._log_paths(step)
+        self._log_scalars(step, spurious)
 
-        # Robot.
+    def _log_robot(self, step: StepOutput) -> None:
+        rr, rec = self._rr, self._rec
+        pose, cov = step.pose, step.pose_covariance
         rec.log("world/robot/position", rr.Points2D([pose[:2]], colors=RGB_ESTIMATE, radii=0.06))
         heading = 0.4 * np.array([np.cos(pose[2]), np.sin(pose[2])])
         rec.log(
@@ -158,7 +162,11 @@ class RerunRecorder:
             rr.LineStrips2D([ellipse_polyline(pose[:2], cov[:2, :2])], colors=RGB_ESTIMATE),
         )
 
-        # Map.
+    def _log_map(self, step: StepOutput) -> tuple[FloatArray, np.ndarray]:
+        """The map's lines, bands, tentative lines and points; returns the drawn segments of
+        every feature and which lines are spurious."""
+        rr, rec = self._rr, self._rec
+        pose, m = step.pose, step.map
         lines = m.kinds == FeatureKind.LINE
         drawn = feature_segments(m.kinds, m.values, m.extents)
         line_segs = drawn[lines]
@@ -200,8 +208,11 @@ class RerunRecorder:
                 "world/map/point_ellipses",
                 rr.LineStrips2D(list(ellipse_polylines(m.values[pts], m.covariances[pts]))),
             )
+        return drawn, spurious
 
-        # Observations and associations.
+    def _log_observations(self, step: StepOutput, drawn: FloatArray) -> None:
+        rr, rec = self._rr, self._rec
+        pose, m, obs = step.pose, step.map, step.observations
         n_lines = 0 if obs is None else len(obs)
         obs_world = np.zeros((0, 2, 2)) if obs is None else world_segments(pose, obs.endpoints)
         line_assoc = step.associations[step.associations[:, 0] < n_lines]
@@ -223,7 +234,9 @@ class RerunRecorder:
         )
         rec.log("world/scan", rr.Points2D(self._scan_world(step), colors=RGB_SCAN, radii=0.02))
 
-        # Paths.
+    def _log_paths(self, step: StepOutput) -> None:
+        rr, rec = self._rr, self._rec
+        pose = step.pose
         self._paths["estimate"].append(pose[:2].copy())
         self._paths["odometry"].append(step.odometry_pose[:2].copy())
         if step.truth_pose is not None:
@@ -244,7 +257,9 @@ class RerunRecorder:
                     ),
                 )
 
-        # Scalars.
+    def _log_scalars(self, step: StepOutput, spurious: np.ndarray) -> None:
+        rr, rec = self._rr, self._rec
+        pose, cov, m = step.pose, step.pose_covariance, step.map
         rec.log("metrics/position_3sigma_m", rr.Scalars(3.0 * position_sigma(cov)))
         rec.log("metrics/features", rr.Scalars(float(len(m))))
         rec.log("metrics/tentative", rr.Scalars(float(len(m.tentative))))
@@ -261,14 +276,7 @@ class RerunRecorder:
             rec.log(f"timings/{key}", rr.Scalars(1e3 * seconds))
 
     def _scan_world(self, step: StepOutput) -> FloatArray:
-        if step.scan is None:
-            return np.zeros((0, 2))
-        from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
-
-        if self.scan_params is None:
-            self.scan_params = LineExtractionParams()
-        pts, _ = scan_points(step.scan, self.scan_params)
-        return transform_points(step.pose, pts) if len(pts) else np.zeros((0, 2))
+        return scan_in_world(step.scan, step.pose, self.scan_params)
 
     def close(self) -> Path | None:
         """Flush, close the file and move it into place."""

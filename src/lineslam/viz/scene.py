@@ -37,6 +37,7 @@ from lineslam.viz.shapes import (
     feature_segments,
     position_sigma,
     robot_triangle,
+    scan_in_world,
     tentative_segments,
     world_segments,
 )
@@ -360,14 +361,7 @@ class MapScene:
         return out
 
     def _scan_world(self, step: StepOutput) -> FloatArray:
-        if step.scan is None:
-            return np.zeros((0, 2))
-        from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
-
-        if self.scan_params is None:
-            self.scan_params = LineExtractionParams()
-        pts, _ = scan_points(step.scan, self.scan_params)
-        return transform_points(step.pose, pts) if len(pts) else np.zeros((0, 2))
+        return scan_in_world(step.scan, step.pose, self.scan_params)
 
     @staticmethod
     def _describe(step: StepOutput, is_matched: np.ndarray, t0: float | None) -> str:

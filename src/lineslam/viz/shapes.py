@@ -7,10 +7,16 @@ Every function is vectorised over features, because a state-augmentation run hol
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import transform_points
+
+if TYPE_CHECKING:
+    from lineslam.frontend.line_extraction import LineExtractionParams
+    from lineslam.records import ScanRecord
 
 # 95% of a 2-D Gaussian lies inside √χ²₂(0.95) = 2.4477 standard ellipses.
 CHI2_2_95_SQRT = 2.447746830680816
@@ -169,3 +175,15 @@ def position_sigma(covariance: FloatArray) -> float:
     """√ of the largest eigenvalue of the position block: the 1σ length of the pose ellipse."""
     p = covariance[:2, :2]
     return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (p + p.T))[-1], 0.0)))
+
+
+def scan_in_world(
+    scan: ScanRecord | None, pose: FloatArray, params: LineExtractionParams | None = None
+) -> FloatArray:
+    """The scan's valid points (k, 2) placed in the world at ``pose`` (none without a scan)."""
+    if scan is None:
+        return np.zeros((0, 2))
+    from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
+
+    pts, _ = scan_points(scan, params if params is not None else LineExtractionParams())
+    return transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
