@@ -3,7 +3,7 @@
 What is checked:
 
 * on the SENA bag (real scans and odometry, laser 0.78 m ahead of the base), the node's path
-  and final pose on /lineslam/pose equal ``lineslam.slam.step.run`` over the same bag read by
+  and final pose on /lineslam/pose equal ``lineslam.jobs.runner.run`` over the same bag read by
   ``lineslam.sources`` — to 1e-6 m and 1e-6 rad (the node feeds the filter the identical record
   sequence, so equality is expected; any lost, reordered or misconverted message would show) —
   while markers, path and map→odom keep flowing during playback;

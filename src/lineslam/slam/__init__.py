@@ -5,6 +5,6 @@ motion.py     predict's inputs: odometry interpolation, accumulated motion, Q, I
 associate.py  compatibility, χ² and extent gates, nearest neighbour, JCBB, known association
 update.py     pairs → one batched update
 map.py        augmentation, tentative lines (min_observations), deletion, line extents
-step.py       Slam: one step predict → associate → update → map; run() over a source
+step.py       Slam: records in; one step predict → associate → update → map
 telemetry.py  step outputs, map snapshots, history, Result, NEES, scoring against truth
 """
