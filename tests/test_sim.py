@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 from typing import TypeVar
 
@@ -120,13 +119,11 @@ def test_flags_select_record_kinds() -> None:
     assert {type(r) for r in records} == {TruthRecord, OdometryRecord}
 
 
-def test_default_run_is_a_few_hundred_steps_and_fast() -> None:
-    start = time.perf_counter()
+def test_default_run_is_a_few_hundred_steps() -> None:
+    # How fast it is belongs in benchmarks/ (no timed tests: these machines are noisy).
     records = list(SimulatedSource())
-    elapsed = time.perf_counter() - start
     steps = len(_of_type(records, TruthRecord)) - 1
     assert 300 <= steps <= 900
-    assert elapsed < 3.0
 
 
 # ---------------------------------------------------------------------------------------------
