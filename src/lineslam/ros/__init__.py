@@ -8,7 +8,7 @@ that need it fail with an install hint when they are run.
 - :mod:`lineslam.ros.node` — odometry + scans in; map, pose, path and map→odom out.
 - :mod:`lineslam.ros.sim_node` — :class:`lineslam.sim.robot.SimulatedRobot` driven by /cmd_vel.
 - :mod:`lineslam.ros.teleop` — keyboard teleop publishing /cmd_vel.
-- :mod:`lineslam.ros.merge` — the time-ordering buffer (plain Python, no ROS).
+- :mod:`lineslam.ros_common` — what the ROS 1 and ROS 2 nodes share (no ROS import).
 - ``package/lineslam_ros`` — the ROS package: package.xml, launch/ekf_slam.launch, rviz config.
 """
 

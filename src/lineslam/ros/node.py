@@ -5,7 +5,7 @@ A thin shell around :class:`lineslam.pipeline.Slam`, the same filter ``lineslam 
 * subscribes to nav_msgs/Odometry (``~odom_topic``, default /odom) and sensor_msgs/LaserScan
   (``~scan_topic``, default /scan);
 * puts the two streams back into one time order with a short buffer
-  (:class:`~lineslam.ros.merge.TimeOrderedMerger`) and feeds them to the filter, dropping late,
+  (:class:`~lineslam.ros_common.merge.TimeOrderedMerger`) and feeds them to the filter, dropping late,
   repeated and out-of-order messages with a rate-limited warning instead of stopping;
 * publishes the map as visualization_msgs/MarkerArray on /lineslam/map (segments, their 2σ
   bands, ids and this step's observed segments), the pose as
@@ -24,15 +24,11 @@ and processes records in exactly the order the merger releases them.
 
 from __future__ import annotations
 
-import math
 import sys
-import threading
 import time
 import traceback
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,7 +39,7 @@ from lineslam.ros import ROS_HINT
 try:
     import rospy
     import tf2_ros
-    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
     from sensor_msgs.msg import LaserScan
@@ -51,15 +47,23 @@ try:
 except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS_HINT}") from err
 
-from lineslam.config import Config, load_config
-from lineslam.pipeline import Slam, StepOutput, resolve_frontend
-from lineslam.records import FloatArray, OdometryRecord, Record, ScanRecord
+from lineslam.config import Config
+from lineslam.pipeline import Slam, StepOutput
+from lineslam.records import FloatArray
 from lineslam.ros import convert
-from lineslam.ros.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
-from lineslam.sources.recommended import recommended_config
-
-ODOM = "odom"
-SCAN = "scan"
+from lineslam.ros_common.core import (
+    ODOM,
+    SCAN,
+    CoreSettings,
+    Frames,
+    NodeCore,
+    OutputPublisher,
+    Sinks,
+    Stamps,
+)
+from lineslam.ros_common.merge import DropCounts
+from lineslam.ros_common.messages import split_stamp
+from lineslam.ros_common.profiles import node_config as _node_config
 
 
 @dataclass(frozen=True)
@@ -119,50 +123,57 @@ def _pose3(value: Any) -> tuple[float, float, float]:
 
 
 def node_config() -> Config:
-    """The filter's config: the defaults of ``~profile`` ("rosbag": a real robot, as
-    `lineslam run` uses for bags; "sim": lineslam's simulated world), then ``~config`` (YAML
-    path, optional), then ``~overrides`` (dict)."""
-    profile = str(rospy.get_param("~profile", "rosbag") or "rosbag")
-    if profile not in ("rosbag", "sim"):
-        raise LineslamError(f"~profile must be 'rosbag' or 'sim', got {profile!r}")
-    path = str(rospy.get_param("~config", "") or "")
-    overrides = rospy.get_param("~overrides", {}) or {}
-    if not isinstance(overrides, dict):
-        raise LineslamError(f"~overrides must be a dict of config sections, got {overrides!r}")
-    base = recommended_config(profile)
-    base.pop("source", None)  # the node reads ROS topics, not a file source
-    return load_config(Path(path) if path else None, dict(overrides), base=base)
+    """The filter's config from ``~profile``, ``~config`` and ``~overrides`` (see
+    :func:`lineslam.ros_common.profiles.node_config`)."""
+    return _node_config(
+        str(rospy.get_param("~profile", "rosbag") or "rosbag"),
+        str(rospy.get_param("~config", "") or ""),
+        rospy.get_param("~overrides", {}),
+    )
+
+
+class _RospyLog:
+    """rospy's log functions as the engine's NodeLog."""
+
+    def info(self, text: str) -> None:
+        rospy.loginfo(text)
+
+    def warning(self, text: str) -> None:
+        rospy.logwarn(text)
+
+    def error(self, text: str) -> None:
+        rospy.logerr(text)
+
+
+def _time_from_seconds(stamp: float) -> Any:
+    return rospy.Time(*split_stamp(stamp))
+
+
+STAMPS = Stamps(
+    to_seconds=lambda t: float(t.secs) + 1e-9 * float(t.nsecs), from_seconds=_time_from_seconds
+)
 
 
 class LineslamNode:
-    """Subscriptions, the merger, the filter and the publishers of one running node."""
+    """Subscriptions and publishers of one running node around the shared engine (NodeCore)."""
 
     def __init__(self, params: NodeParams, config: Config, slam: Slam | None = None) -> None:
         self.params = params
         self.config = config
-        # A node gets raw scans, so "auto" means lines extracted from scans, as for a bag.
-        self.slam = (
-            slam if slam is not None else Slam(config, frontend=resolve_frontend(config, "rosbag"))
-        )
-        self._max_valid_range = config.source.max_valid_range_m
-
-        self._lock = threading.Condition()
-        self._merger: TimeOrderedMerger[Any] = TimeOrderedMerger(
-            streams=(ODOM, SCAN), max_wait=params.max_wait
-        )
-        self._drop_warning = RateLimiter(period=5.0)
-        self._error_warning = RateLimiter(period=5.0)
         self._laser_poses: dict[str, FloatArray] = {}
-        self._path: deque[PoseStamped] = deque(maxlen=params.path_max or None)
-        # The header stamp of each scan by its float stamp: outputs carry the scan's exact ROS
-        # time, since a float cannot hold a wall-clock stamp to the nanosecond and tf lookups
-        # at a scan's time fail when the map→odom stamp is even 1 ns earlier.
-        self._scan_stamps: dict[float, Any] = {}
-        self._scan_stamp_order: deque[float] = deque()
-        self.steps = 0
-        self.errors = 0
-        self._last_arrival = time.monotonic()
-        self._flushed = True
+        self.core = NodeCore(
+            config,
+            CoreSettings(
+                max_wait=params.max_wait,
+                idle_flush=params.idle_flush,
+                laser_frame=params.laser_frame,
+            ),
+            STAMPS,
+            self.laser_pose,
+            _RospyLog(),
+            slam,
+        )
+        self.slam = self.core.slam
 
         self._tf_buffer = tf2_ros.Buffer(cache_time=rospy.Duration(30.0))
         self._tf_listener = tf2_ros.TransformListener(self._tf_buffer)
@@ -173,13 +184,32 @@ class LineslamNode:
         )
         self.path_pub = rospy.Publisher("/lineslam/path", PathMsg, queue_size=2, latch=True)
         self.map_pub = rospy.Publisher("/lineslam/map", MarkerArray, queue_size=2, latch=True)
+        self.outputs = OutputPublisher(
+            convert.BUILD,
+            STAMPS,
+            Sinks(
+                pose=self.pose_pub.publish,
+                path=self.path_pub.publish,
+                map=self.map_pub.publish,
+                tf=self._tf_broadcaster.sendTransform if params.publish_tf else None,
+            ),
+            Frames(map=params.map_frame, odom=params.odom_frame),
+            path_max=params.path_max,
+            transform_tolerance=params.transform_tolerance,
+        )
 
         self._subscribers = [
             rospy.Subscriber(
-                params.odom_topic, Odometry, self._on_odometry, queue_size=params.queue_size
+                params.odom_topic,
+                Odometry,
+                lambda msg: self.core.push(ODOM, msg),
+                queue_size=params.queue_size,
             ),
             rospy.Subscriber(
-                params.scan_topic, LaserScan, self._on_scan, queue_size=params.queue_size
+                params.scan_topic,
+                LaserScan,
+                lambda msg: self.core.push(SCAN, msg),
+                queue_size=params.queue_size,
             ),
         ]
         rospy.loginfo(
@@ -192,119 +222,33 @@ class LineslamNode:
     @property
     def drops(self) -> DropCounts:
         """Messages dropped so far, by reason."""
-        return self._merger.drops
+        return self.core.drops
 
-    # -- callbacks (rospy threads): only queue ---------------------------------------------
+    @property
+    def steps(self) -> int:
+        return self.core.steps
 
-    def _on_odometry(self, msg: Odometry) -> None:
-        self._push(ODOM, msg)
-
-    def _on_scan(self, msg: LaserScan) -> None:
-        self._push(SCAN, msg)
-
-    def _push(self, stream: str, msg: Any) -> None:
-        stamp = convert.stamp_seconds(msg.header)
-        with self._lock:
-            reason = self._merger.push(stream, stamp, msg)
-            self._last_arrival = time.monotonic()
-            self._flushed = False
-            self._lock.notify()
-        if reason is not None and self._drop_warning.ready():
-            drops = self._merger.drops
-            rospy.logwarn(
-                "lineslam: dropped a %s message stamped %.6f (%s; newest processed %.6f). "
-                "Dropped so far: %d late, %d out of order, %d bad stamps",
-                stream,
-                stamp,
-                reason.replace("_", " "),
-                self._merger.released_until,
-                drops.late,
-                drops.out_of_order,
-                drops.bad_stamp,
-            )
-
-    # -- the worker (main thread) -------------------------------------------------------------
+    @property
+    def errors(self) -> int:
+        return self.core.errors
 
     def spin(self) -> None:
-        """Process released messages until ROS shuts down.
-
-        When no message has arrived for ``~idle_flush`` seconds (a bag ended, a sensor
-        stopped), the filter is flushed: a scan still waiting for the odometry after it is
-        processed with the newest odometry, as ``lineslam run`` does at the end of a file.
-        """
+        """Process released messages until ROS shuts down (flushing when input goes idle)."""
         while not rospy.is_shutdown():
-            with self._lock:
-                self._lock.wait(timeout=0.05)
-                ready = self._merger.pop_ready()
-                idle = (
-                    not self._flushed
-                    and self._merger.pending() == 0
-                    and time.monotonic() - self._last_arrival > self.params.idle_flush
-                )
-                if idle:
-                    self._flushed = True
+            ready, idle = self.core.next_batch()
             for released in ready:
-                self.handle(released)
+                self._publish(self.core.handle(released))
             if idle:
-                self.flush()
+                self._publish(self.core.flush())
 
-    def flush(self) -> StepOutput | None:
-        """Run the filter on observations still waiting for odometry, and publish."""
+    def _publish(self, output: StepOutput | None) -> None:
+        if output is None:
+            return
         try:
-            output = self.slam.flush()
-            if output is not None:
-                self.publish(output)
-                self.steps += 1
-            return output
-        except Exception:  # keep the node alive, as in handle()
-            self.errors += 1
-            rospy.logerr("lineslam: flushing the filter failed:\n%s", traceback.format_exc())
-            return None
-
-    def handle(self, released: Released[Any]) -> StepOutput | None:
-        """Convert one released message, feed it to the filter and publish what came out.
-
-        Any error while converting or filtering one message is logged (rate-limited, with the
-        traceback) and the message skipped: one bad message must not stop a robot's mapping.
-        """
-        try:
-            record = self._record(released)
-            output = self.slam.process(record)
-            if output is not None:
-                self.publish(output)
-                self.steps += 1
-            return output
-        except Exception:  # keep the node alive; the message is skipped and reported
-            self.errors += 1
-            if self._error_warning.ready():
-                rospy.logerr(
-                    "lineslam: skipped a %s message stamped %.6f (%d errors so far):\n%s",
-                    released.stream,
-                    released.stamp,
-                    self.errors,
-                    traceback.format_exc(),
-                )
-            return None
-
-    def _record(self, released: Released[Any]) -> Record:
-        if released.stream == ODOM:
-            record: OdometryRecord | ScanRecord = convert.odometry_record(released.item)
-            return record
-        msg: LaserScan = released.item
-        frame = self.params.laser_frame or msg.header.frame_id
-        scan = convert.scan_record(msg, self.laser_pose(frame))
-        self._remember_stamp(scan.stamp, msg.header.stamp)
-        if self._max_valid_range is not None and scan.range_max > self._max_valid_range:
-            scan = ScanRecord(
-                stamp=scan.stamp,
-                angle_min=scan.angle_min,
-                angle_increment=scan.angle_increment,
-                ranges=scan.ranges,
-                range_min=scan.range_min,
-                range_max=float(self._max_valid_range),
-                laser_pose=scan.laser_pose,
-            )
-        return scan
+            stamp = self.core.ros_stamp(float(output.stamp))
+            self.outputs.publish(output, stamp, np.asarray(self.slam.map_to_odom(), dtype=float))
+        except Exception:  # a failed publish must not stop the node either
+            rospy.logerr("lineslam: publishing a step failed:\n%s", traceback.format_exc())
 
     def laser_pose(self, frame: str) -> FloatArray:
         """The pose of laser ``frame`` in the base frame: from tf once, then cached.
@@ -350,51 +294,6 @@ class LineslamNode:
                 pose = np.asarray(self.params.laser_pose or (0.0, 0.0, 0.0), dtype=float)
         self._laser_poses[frame] = pose
         return pose
-
-    def _remember_stamp(self, stamp: float, ros_stamp: Any, keep: int = 512) -> None:
-        self._scan_stamps[stamp] = ros_stamp
-        self._scan_stamp_order.append(stamp)
-        while len(self._scan_stamp_order) > keep:
-            self._scan_stamps.pop(self._scan_stamp_order.popleft(), None)
-
-    def ros_stamp(self, stamp: float) -> Any:
-        """The exact ROS time of the scan stamped ``stamp`` (rounded from the float if unknown)."""
-        known = self._scan_stamps.get(stamp)
-        if known is not None:
-            return known
-        secs = math.floor(stamp)
-        nsecs = round((stamp - secs) * 1e9)
-        if nsecs >= 1_000_000_000:
-            secs, nsecs = secs + 1, nsecs - 1_000_000_000
-        return rospy.Time(int(secs), int(nsecs))
-
-    # -- publishing ---------------------------------------------------------------------------
-
-    def publish(self, output: StepOutput) -> None:
-        """Pose, path, map markers and map→odom for one filter step."""
-        stamp = self.ros_stamp(float(output.stamp))
-        hdr = convert.header(stamp, self.params.map_frame)
-        pose = np.asarray(output.pose, dtype=float)
-        self.pose_pub.publish(convert.pose_with_covariance(pose, output.pose_covariance, hdr))
-
-        self._path.append(convert.pose_stamped(pose, hdr))
-        self.path_pub.publish(convert.path_msg(self._path, hdr))
-
-        observed = None
-        if output.observations is not None and len(output.observations):
-            observed = convert.world_segments(pose, output.observations.endpoints)
-        self.map_pub.publish(convert.map_markers(output.map, hdr, observed_segments=observed))
-
-        if self.params.publish_tf:
-            # Dated ahead of the scan, so that tf users asking for "now" (rviz, planners)
-            # find map→odom until the next step publishes it again, as amcl and gmapping do.
-            map_to_odom = np.asarray(self.slam.map_to_odom(), dtype=float)
-            if np.all(np.isfinite(map_to_odom)):
-                ahead = stamp + rospy.Duration.from_sec(self.params.transform_tolerance)
-                tf_hdr = convert.header(ahead, self.params.map_frame)
-                self._tf_broadcaster.sendTransform(
-                    convert.transform_msg(map_to_odom, tf_hdr, self.params.odom_frame)
-                )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,7 +11,7 @@ is one older than its own stream's previous message (*out of order*) or one with
 stamp. Equal stamps release in the order of the stream list: the node lists odometry first, so
 a scan is processed with the odometry of its own instant.
 
-No ROS here: this is plain Python, unit-tested without a master.
+No ROS here: plain Python shared by the ROS 1 and ROS 2 nodes, unit-tested without either.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lineslam.ros.merge import RateLimiter, TimeOrderedMerger
+from lineslam.ros_common.merge import RateLimiter, TimeOrderedMerger
 
 
 class FakeClock:
