@@ -627,6 +627,62 @@ def smooth(
         _table_console().print(report)
 
 
+# --- lineslam ros2 (issue 15): the lab's launch on ROS 2; kept in one block -----------------
+
+
+@app.command("ros2")
+def ros2(
+    bag: Annotated[
+        Path | None, typer.Option(help="A ROS 1 or ROS 2 bag to play into the node.")
+    ] = None,
+    rate: Annotated[float, typer.Option(help="Bag playback rate (1: real time).")] = 1.0,
+    pause: Annotated[bool, typer.Option(help="Start the bag paused (space, s to step).")] = False,
+    simulator: Annotated[
+        bool, typer.Option(help="The simulated world driven by /cmd_vel, not a bag.")
+    ] = False,
+    dataset1: Annotated[bool, typer.Option(help="Intel Research Lab (real).")] = False,
+    dataset2: Annotated[bool, typer.Option(help="Mines ParisTech exp1 (real).")] = False,
+    dataset3: Annotated[bool, typer.Option(help="The simulated world's bag (default).")] = False,
+    rviz: Annotated[bool, typer.Option(help="Start rviz2 when it is installed.")] = False,
+    config_file: ConfigOpt = None,
+    data: Annotated[Path | None, typer.Option(help="Shared data ($LINESLAM_DATA).")] = None,
+    cache: Annotated[Path | None, typer.Option(help="Bag cache ($LINESLAM_CACHE).")] = None,
+    autodrive: Annotated[
+        bool, typer.Option(help="Simulator: drive the built-in route when /cmd_vel is silent.")
+    ] = False,
+    exit_when_done: Annotated[
+        bool, typer.Option(help="Stop once the played bag has been processed.")
+    ] = False,
+) -> None:
+    """Run the SLAM node on ROS 2 (rclpy), fed by a bag or the simulator (see docs/ros.md)."""
+    from lineslam.ros2.launcher import LaunchOptions, launch
+
+    dataset = 1 if dataset1 else 2 if dataset2 else 3
+    options = LaunchOptions(
+        bag=bag,
+        rate=rate,
+        pause=pause,
+        simulator=simulator,
+        dataset=dataset,
+        rviz=rviz,
+        config=config_file,
+        data_dir=data,
+        cache_dir=cache,
+        autodrive=autodrive,
+        exit_when_done=exit_when_done,
+    )
+    try:
+        code = launch(options)
+    except LineslamError as err:
+        fail(str(err))
+        return
+    if code != 0:
+        raise typer.Exit(code)
+
+
+# --- end of lineslam ros2 ---------------------------------------------------------------------
+
+
 def limit_blas_threads() -> None:
     """One BLAS thread unless the user chose otherwise.
 

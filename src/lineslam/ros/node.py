@@ -5,8 +5,9 @@ A thin shell around :class:`lineslam.pipeline.Slam`, the same filter ``lineslam 
 * subscribes to nav_msgs/Odometry (``~odom_topic``, default /odom) and sensor_msgs/LaserScan
   (``~scan_topic``, default /scan);
 * puts the two streams back into one time order with a short buffer
-  (:class:`~lineslam.ros_common.merge.TimeOrderedMerger`) and feeds them to the filter, dropping late,
-  repeated and out-of-order messages with a rate-limited warning instead of stopping;
+  (:class:`~lineslam.ros_common.merge.TimeOrderedMerger`, in the engine shared with the ROS 2
+  node, :class:`~lineslam.ros_common.core.NodeCore`) and feeds them to the filter, dropping
+  late, repeated and out-of-order messages with a rate-limited warning instead of stopping;
 * publishes the map as visualization_msgs/MarkerArray on /lineslam/map (segments, their 2σ
   bands, ids and this step's observed segments), the pose as
   geometry_msgs/PoseWithCovarianceStamped on /lineslam/pose, the estimated path as

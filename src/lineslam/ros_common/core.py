@@ -146,6 +146,13 @@ class NodeCore:
                 self._flushed = True
         return ready, idle
 
+    def idle_seconds(self) -> float:
+        """Seconds since the last message once everything was processed and flushed, else 0."""
+        with self._lock:
+            if not self._flushed or self._merger.pending() or self.scans_in == 0:
+                return 0.0
+            return time.monotonic() - self._last_arrival
+
     def handle(self, released: Released[Any]) -> StepOutput | None:
         """Convert one released message and feed it to the filter; the step it made, if any.
 
