@@ -49,7 +49,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS_HINT}") from err
 
 from lineslam.config import Config
-from lineslam.pipeline import Slam, StepOutput
+from lineslam.pipeline import StepOutput
 from lineslam.records import FloatArray
 from lineslam.ros import convert
 from lineslam.ros_common.core import (
@@ -158,7 +158,7 @@ STAMPS = Stamps(
 class LineslamNode:
     """Subscriptions and publishers of one running node around the shared engine (NodeCore)."""
 
-    def __init__(self, params: NodeParams, config: Config, slam: Slam | None = None) -> None:
+    def __init__(self, params: NodeParams, config: Config) -> None:
         self.params = params
         self.config = config
         self._laser_poses: dict[str, FloatArray] = {}
@@ -172,7 +172,6 @@ class LineslamNode:
             STAMPS,
             self.laser_pose,
             _RospyLog(),
-            slam,
         )
         self.slam = self.core.slam
 
@@ -238,13 +237,13 @@ class LineslamNode:
         while not rospy.is_shutdown():
             ready, idle = self.core.next_batch()
             for released in ready:
-                self._publish(self.core.handle(released))
+                for output in self.core.handle(released):
+                    self._publish(output)
             if idle:
-                self._publish(self.core.flush())
+                for output in self.core.flush():
+                    self._publish(output)
 
-    def _publish(self, output: StepOutput | None) -> None:
-        if output is None:
-            return
+    def _publish(self, output: StepOutput) -> None:
         try:
             stamp = self.core.ros_stamp(float(output.stamp))
             self.outputs.publish(output, stamp, np.asarray(self.slam.map_to_odom(), dtype=float))

@@ -61,6 +61,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS2_HINT}") from err
 
 from lineslam.config import Config
+from lineslam.pipeline import StepOutput
 from lineslam.records import FloatArray
 from lineslam.ros2 import convert
 from lineslam.ros_common.core import (
@@ -317,13 +318,13 @@ class LineslamNode(Node):
             for released in ready:
                 if not self.context.ok():
                     return
-                self._publish(self.core.handle(released))
+                for output in self.core.handle(released):
+                    self._publish(output)
             if idle:
-                self._publish(self.core.flush())
+                for output in self.core.flush():
+                    self._publish(output)
 
-    def _publish(self, output: Any) -> None:
-        if output is None:
-            return
+    def _publish(self, output: StepOutput) -> None:
         try:
             stamp = self.core.ros_stamp(float(output.stamp))
             map_to_odom = np.asarray(self.core.slam.map_to_odom(), dtype=float)
@@ -366,8 +367,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     core = node.core
     # stderr, not the logger: after Ctrl-C the context (and /rosout with it) is gone
     sys.stderr.write(
-        f"lineslam: {core.steps} steps, {core.drops.total} messages dropped, "
-        f"{core.errors} skipped on errors\n"
+        f"lineslam: {core.scans_in} scans in, {core.steps} steps, {core.drops.total} messages "
+        f"dropped, {core.invalid} invalid, {core.errors} skipped on errors\n"
     )
     executor.shutdown(timeout_sec=1.0)
     node.destroy_node()

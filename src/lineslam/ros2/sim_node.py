@@ -113,7 +113,8 @@ class SimNode(Node):
             mount = build.transform_msg(
                 self.laser_pose, build.header(now, self.frames["base"]), self.frames["laser"]
             )
-            self.tf_static_pub.publish(self.tf_type(transforms=[mount]))
+            tf_type: Any = self.tf_type
+            self.tf_static_pub.publish(tf_type(transforms=[mount]))
 
     def _on_cmd(self, msg: Twist) -> None:
         v, omega = float(msg.linear.x), float(msg.angular.z)

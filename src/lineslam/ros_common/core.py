@@ -69,7 +69,6 @@ class NodeCore:
         stamps: Stamps,
         laser_pose: Callable[[str], FloatArray],
         log: NodeLog,
-        slam: Slam | None = None,
     ) -> None:
         self.config = config
         self.settings = settings
@@ -77,8 +76,10 @@ class NodeCore:
         self.laser_pose = laser_pose
         self.log = log
         # A node gets raw scans, so "auto" means lines extracted from scans, as for a bag.
-        self.slam = (
-            slam if slam is not None else Slam(config, frontend=resolve_frontend(config, "rosbag"))
+        # Every step is collected: one odometry message can complete several waiting scans.
+        self._outputs: list[StepOutput] = []
+        self.slam = Slam(
+            config, frontend=resolve_frontend(config, "rosbag"), on_step=self._outputs.append
         )
         self._max_valid_range = config.source.max_valid_range_m
         self._lock = threading.Condition()
@@ -87,6 +88,7 @@ class NodeCore:
         )
         self._drop_warning = RateLimiter(period=5.0)
         self._error_warning = RateLimiter(period=5.0)
+        self._invalid_warning = RateLimiter(period=5.0)
         # The header stamp of each scan by its float stamp: outputs carry the scan's exact ROS
         # time, since a float cannot hold a wall-clock stamp to the nanosecond and tf lookups
         # at a scan's time fail when the map→odom stamp is even 1 ns earlier.
@@ -94,6 +96,7 @@ class NodeCore:
         self._scan_stamp_order: deque[float] = deque()
         self.steps = 0
         self.errors = 0
+        self.invalid = 0
         self.scans_in = 0
         self._last_arrival = time.monotonic()
         self._flushed = True
@@ -153,14 +156,29 @@ class NodeCore:
                 return 0.0
             return time.monotonic() - self._last_arrival
 
-    def handle(self, released: Released[Any]) -> StepOutput | None:
-        """Convert one released message and feed it to the filter; the step it made, if any.
+    def _take_outputs(self) -> list[StepOutput]:
+        outputs = list(self._outputs)
+        self._outputs.clear()
+        self.steps += len(outputs)
+        return outputs
+
+    def handle(self, released: Released[Any]) -> list[StepOutput]:
+        """Convert one released message and feed it to the filter; the steps it completed.
 
         Any error while converting or filtering one message is logged (rate-limited, with the
         traceback) and the message skipped: one bad message must not stop a robot's mapping.
         """
         try:
-            output = self.slam.process(self.record(released))
+            record = self.record(released)
+        except messages.InvalidMessage as err:
+            self.invalid += 1
+            if self._invalid_warning.ready():
+                self.log.warning(
+                    f"lineslam: dropped an invalid message: {err} ({self.invalid} so far)"
+                )
+            return []
+        try:
+            self.slam.process(record)
         except Exception:  # keep the node alive; the message is skipped and reported
             self.errors += 1
             if self._error_warning.ready():
@@ -169,22 +187,16 @@ class NodeCore:
                     f"{released.stamp:.6f} ({self.errors} errors so far):\n"
                     f"{traceback.format_exc()}"
                 )
-            return None
-        if output is not None:
-            self.steps += 1
-        return output
+        return self._take_outputs()
 
-    def flush(self) -> StepOutput | None:
-        """Run the filter on observations still waiting for odometry."""
+    def flush(self) -> list[StepOutput]:
+        """Run the filter on observations still waiting for odometry; the steps made."""
         try:
-            output = self.slam.flush()
+            self.slam.flush()
         except Exception:  # keep the node alive, as in handle()
             self.errors += 1
             self.log.error(f"lineslam: flushing the filter failed:\n{traceback.format_exc()}")
-            return None
-        if output is not None:
-            self.steps += 1
-        return output
+        return self._take_outputs()
 
     def record(self, released: Released[Any]) -> Record:
         """The lineslam record of one released message."""

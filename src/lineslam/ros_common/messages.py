@@ -24,8 +24,14 @@ from typing import Any
 
 import numpy as np
 
+from lineslam.errors import LineslamError
 from lineslam.geometry import transform_points
 from lineslam.records import FloatArray, OdometryRecord, ScanRecord
+
+
+class InvalidMessage(LineslamError):
+    """A message whose fields cannot be a record (non-finite geometry, impossible limits)."""
+
 
 #: Indices of x, y and yaw in a ROS 6×6 covariance (x, y, z, roll, pitch, yaw), row-major.
 PLANAR_INDICES = (0, 1, 5)
@@ -74,6 +80,8 @@ def odometry_record(msg: Any, stamp: float) -> OdometryRecord:
     """The planar odometry pose of a nav_msgs/Odometry message stamped ``stamp``."""
     p = msg.pose.pose
     pose = np.array([p.position.x, p.position.y, yaw_from_quaternion(p.orientation)])
+    if not np.all(np.isfinite(pose)):
+        raise InvalidMessage(f"odometry stamped {stamp:.6f}: non-finite pose {pose.tolist()}")
     return OdometryRecord(stamp=stamp, pose=pose)
 
 
@@ -88,18 +96,53 @@ def scan_record(
     bag reader does.
     """
     ranges = np.asarray(msg.ranges, dtype=np.float32).astype(np.float64)
+    angle_min = float(np.float32(msg.angle_min))
+    angle_increment = float(np.float32(msg.angle_increment))
+    range_min = float(np.float32(msg.range_min))
     range_max = float(np.float32(msg.range_max))
+    _check_scan(stamp, angle_min, angle_increment, range_min, range_max, laser_pose)
     if max_valid_range is not None and range_max > max_valid_range:
         range_max = float(max_valid_range)
     return ScanRecord(
         stamp=stamp,
-        angle_min=float(np.float32(msg.angle_min)),
-        angle_increment=float(np.float32(msg.angle_increment)),
+        angle_min=angle_min,
+        angle_increment=angle_increment,
         ranges=ranges,
-        range_min=float(np.float32(msg.range_min)),
+        range_min=range_min,
         range_max=range_max,
         laser_pose=np.asarray(laser_pose, dtype=float).reshape(3).copy(),
     )
+
+
+def _check_scan(
+    stamp: float,
+    angle_min: float,
+    angle_increment: float,
+    range_min: float,
+    range_max: float,
+    laser_pose: FloatArray,
+) -> None:
+    """Refuse a scan whose geometry is not a scan (a NaN there would reach the filter).
+
+    Readings themselves may be NaN or inf (no return): the extractor drops them.
+    """
+    fields = {
+        "angle_min": angle_min,
+        "angle_increment": angle_increment,
+        "range_min": range_min,
+        "range_max": range_max,
+    }
+    bad = [name for name, value in fields.items() if not math.isfinite(value)]
+    if bad:
+        raise InvalidMessage(f"scan stamped {stamp:.6f}: non-finite {', '.join(bad)}")
+    if angle_increment == 0.0:
+        raise InvalidMessage(f"scan stamped {stamp:.6f}: angle_increment is 0")
+    if not 0.0 <= range_min < range_max:
+        raise InvalidMessage(
+            f"scan stamped {stamp:.6f}: range limits [{range_min:g}, {range_max:g}] are empty"
+        )
+    if not np.all(np.isfinite(np.asarray(laser_pose, dtype=float))):
+        raise InvalidMessage(f"scan stamped {stamp:.6f}: non-finite laser pose")
 
 
 def pose_from_transform(transform: Any) -> FloatArray:
