@@ -20,7 +20,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 def main() -> None:
     from rich.console import Console
 
-    from lineslam.bench import SECTIONS, run_benchmarks
+    from lineslam.jobs.bench import SECTIONS, run_benchmarks
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sections", default="filter", help=f"comma-separated of {SECTIONS}")

@@ -29,8 +29,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 from lineslam.config import Config  # noqa: E402
-from lineslam.pipeline import StepOutput, run  # noqa: E402
 from lineslam.sim.source import SimulatedSource  # noqa: E402
+from lineslam.slam.step import run  # noqa: E402
+from lineslam.slam.telemetry import StepOutput  # noqa: E402
 from lineslam.viz.observers import (  # noqa: E402
     ObserverOptions,
     Observers,

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lineslam.association import (
+from lineslam.features.base import FeatureKind
+from lineslam.slam.associate import (
     Compatibility,
     chi2_threshold,
     compatibility,
@@ -15,8 +16,7 @@ from lineslam.association import (
     nearest_neighbour,
     segment_gaps,
 )
-from lineslam.features.base import FeatureKind
-from lineslam.state import JointState
+from lineslam.slam.state import JointState
 
 
 def test_chi2_threshold_is_the_quantile() -> None:

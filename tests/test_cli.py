@@ -98,7 +98,7 @@ def test_config_command_prints_the_effective_config() -> None:
 
 
 def test_options_and_set_values_merge_section_by_section() -> None:
-    from lineslam.cli import build_config
+    from lineslam.configure import build_config
 
     config, kind = build_config(
         None, None, {"source.max_scans": 7}, ["source.robot=2", "map.min_observations=2"]

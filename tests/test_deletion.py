@@ -13,9 +13,10 @@ import pytest
 from lineslam.config import load_config
 from lineslam.evaluate import run_metrics
 from lineslam.features.base import FeatureKind
-from lineslam.pipeline import Result, Slam, StepOutput
 from lineslam.sim import SimulatedSource
-from lineslam.state import JointState
+from lineslam.slam.state import JointState
+from lineslam.slam.step import Slam
+from lineslam.slam.telemetry import Result, StepOutput
 
 PARTITION_HIGH = 6  # wall index of the default world's 3.7 m partition piece
 VANISH = 200  # instant from which the removed things are gone

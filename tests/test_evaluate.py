@@ -18,8 +18,8 @@ from lineslam.evaluate import (
 )
 from lineslam.features.base import FeatureKind
 from lineslam.geometry import compose
-from lineslam.montecarlo import RunTrace, normalized_chi2_band, summarize
-from lineslam.state import JointState
+from lineslam.jobs.montecarlo import RunTrace, normalized_chi2_band, summarize
+from lineslam.slam.state import JointState
 
 # -- NEES / NIS -------------------------------------------------------------------------------
 
@@ -225,8 +225,8 @@ def test_relation_errors_of_a_heading_bias() -> None:
 
 def test_step_nees_agrees_with_the_filters_own_nees() -> None:
     from lineslam.config import Config
-    from lineslam.pipeline import run
     from lineslam.sim import SimConfig, SimulatedSource
+    from lineslam.slam.step import run
 
     sim = SimConfig(seed=4, laps=0.2)
     result = run(SimulatedSource(sim), Config(sim=sim))

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from lineslam.association import compatibility
 from lineslam.features.base import FeatureKind, model_for
 from lineslam.features.lines import LINE_MODEL
 from lineslam.features.points import POINT_MODEL, PointModel
-from lineslam.state import JointState
+from lineslam.slam.associate import compatibility
+from lineslam.slam.state import JointState
 from tests.jacobians import numerical_jacobian
 
 RNG = np.random.default_rng(11)
@@ -203,8 +203,8 @@ def test_mixed_line_and_point_world_maps_both_without_wrong_associations() -> No
     and the robot at least as well localized as with lines alone."""
     from lineslam.config import load_config
     from lineslam.evaluate import run_metrics
-    from lineslam.pipeline import run
     from lineslam.sim import SimulatedSource
+    from lineslam.slam.step import run
 
     metrics = {}
     for points in (False, True):

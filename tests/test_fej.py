@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lineslam.association import compatibility
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LINE_MODEL
 from lineslam.geometry import observe_line
-from lineslam.state import JointState
+from lineslam.slam.associate import compatibility
+from lineslam.slam.state import JointState
 
 
 def moved_state() -> JointState:
@@ -65,8 +65,8 @@ def test_fej_uses_the_first_estimate_in_the_current_representation() -> None:
 
 
 def test_fej_is_a_config_option_that_changes_the_run() -> None:
-    from lineslam.pipeline import run
     from lineslam.sim import SimConfig, SimulatedSource
+    from lineslam.slam.step import run
 
     sim = SimConfig(seed=3, laps=0.3)
     standard = run(SimulatedSource(sim), Config(sim=sim))
@@ -79,7 +79,7 @@ def test_fej_is_a_config_option_that_changes_the_run() -> None:
 
 
 def test_fej_monte_carlo_anees_is_inside_the_band() -> None:
-    from lineslam.montecarlo import evaluate_runs
+    from lineslam.jobs.montecarlo import evaluate_runs
 
     cfg = Config.model_validate({"sim": {"laps": 1.0}, "ekf": {"jacobians": "fej"}})
     s = evaluate_runs(cfg, range(20), label="fej")

@@ -9,10 +9,10 @@ from lineslam.config import MotionConfig, load_config
 from lineslam.frontend.icp import IcpParams, icp, prepare_reference
 from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
 from lineslam.geometry import between, compose, transform_points
-from lineslam.pipeline import Slam
 from lineslam.records import LineObservations, OdometryRecord, ScanRecord, TruthRecord
 from lineslam.sim import SimConfig, SimulatedSource, Wall, World, default_world
 from lineslam.sim.robot import NoiseStreams, Sensors
+from lineslam.slam.step import Slam
 
 PARAMS = IcpParams()
 EXTRACTION = LineExtractionParams()

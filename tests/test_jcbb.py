@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lineslam.association import (
+from lineslam.config import load_config
+from lineslam.evaluate import run_metrics
+from lineslam.features.base import FeatureKind
+from lineslam.features.points import POINT_MODEL
+from lineslam.geometry import compose
+from lineslam.sim import SimulatedSource, default_world
+from lineslam.slam.associate import (
     Association,
     chi2_threshold,
     compatibility,
@@ -15,14 +21,8 @@ from lineslam.association import (
     joint_predicted_covariance,
     nearest_neighbour,
 )
-from lineslam.config import load_config
-from lineslam.evaluate import run_metrics
-from lineslam.features.base import FeatureKind
-from lineslam.features.points import POINT_MODEL
-from lineslam.geometry import compose
-from lineslam.pipeline import run
-from lineslam.sim import SimulatedSource, default_world
-from lineslam.state import JointState
+from lineslam.slam.state import JointState
+from lineslam.slam.step import run
 
 R_POINT = np.diag([0.01**2, np.deg2rad(0.3) ** 2])
 

@@ -10,8 +10,8 @@ import pytest
 
 from lineslam.config import Config
 from lineslam.evaluate import chi2_band
-from lineslam.montecarlo import MonteCarloSummary, evaluate_runs, trace_run, with_seed
-from lineslam.parallel import ExecutorSpec
+from lineslam.jobs.montecarlo import MonteCarloSummary, evaluate_runs, trace_run, with_seed
+from lineslam.jobs.parallel import ExecutorSpec
 
 
 def one_lap(**sim: object) -> Config:
@@ -70,8 +70,9 @@ def test_summary_does_not_depend_on_the_executor() -> None:
 
 
 def test_covariance_stays_symmetric_psd_for_ten_thousand_steps() -> None:
-    from lineslam.pipeline import Slam, StepOutput
     from lineslam.sim import SimulatedSource
+    from lineslam.slam.step import Slam
+    from lineslam.slam.telemetry import StepOutput
 
     cfg = one_lap(laps=60.0, max_steps=10_000, seed=1)
     worst = {"asym": 0.0, "neg": 0.0, "steps": 0}
@@ -97,7 +98,7 @@ def test_covariance_stays_symmetric_psd_for_ten_thousand_steps() -> None:
 
 
 def test_plots_are_written(tmp_path: Path) -> None:
-    from lineslam.montecarlo_plots import write_montecarlo_plots
+    from lineslam.jobs.montecarlo_plots import write_montecarlo_plots
 
     cfg = one_lap(laps=0.2)
     a = evaluate_runs(cfg, range(3), label="standard")

@@ -13,8 +13,8 @@ from lineslam.errors import OutputError
 from lineslam.evaluate import run_metrics
 from lineslam.files import atomic_write, prepare_folder
 from lineslam.output import map_to_json, write_results
-from lineslam.pipeline import run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,10 @@ import pytest
 
 from lineslam.config import Config, load_config
 from lineslam.evaluate import run_metrics
-from lineslam.pipeline import Result, Slam, StepOutput, run
 from lineslam.records import LineObservations, OdometryRecord
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import Slam, run
+from lineslam.slam.telemetry import Result, StepOutput
 
 
 def simulate(overrides: dict[str, Any] | None = None, **kw: Any) -> tuple[Result, dict[str, Any]]:

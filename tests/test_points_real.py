@@ -12,8 +12,8 @@ import pytest
 
 from lineslam.config import Config, load_config
 from lineslam.evaluate import run_metrics
-from lineslam.pipeline import Result
-from lineslam.runner import reference_metrics, run_source
+from lineslam.jobs.runner import reference_metrics, run_source
+from lineslam.slam.telemetry import Result
 from lineslam.sources.recommended import recommended_config
 from tests.conftest import dataset
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lineslam.cli import build_config
+from lineslam.configure import build_config
 from lineslam.evaluate import run_metrics
-from lineslam.runner import reference_metrics, run_source
+from lineslam.jobs.runner import reference_metrics, run_source
 from tests.conftest import dataset
 
 

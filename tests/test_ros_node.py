@@ -3,7 +3,7 @@
 What is checked:
 
 * on the SENA bag (real scans and odometry, laser 0.78 m ahead of the base), the node's path
-  and final pose on /lineslam/pose equal ``lineslam.pipeline.run`` over the same bag read by
+  and final pose on /lineslam/pose equal ``lineslam.slam.step.run`` over the same bag read by
   ``lineslam.sources`` — to 1e-6 m and 1e-6 rad (the node feeds the filter the identical record
   sequence, so equality is expected; any lost, reordered or misconverted message would show) —
   while markers, path and map→odom keep flowing during playback;
@@ -78,8 +78,8 @@ def settle(probe: Probe, topic: str, quiet: float = 2.5, timeout: float = 60.0) 
 
 
 def test_node_matches_lineslam_run_on_a_real_bag(ros: RosSession, data_dir: Path) -> None:  # noqa: F811
-    from lineslam.cli import build_config
-    from lineslam.pipeline import run
+    from lineslam.configure import build_config
+    from lineslam.slam.step import run
     from lineslam.sources import open_source
 
     bag = dataset(data_dir, "mrpt-sena/sena.bag")

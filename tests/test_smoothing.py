@@ -15,7 +15,7 @@ from lineslam.sim import SimulatedSource
 
 gtsam = pytest.importorskip("gtsam")
 
-from lineslam.smoothing import (  # noqa: E402  (after the importorskip of the extra)
+from lineslam.jobs.smoothing import (  # noqa: E402  (after the importorskip of the extra)
     InputRecorder,
     line_error,
     run_and_smooth,
@@ -127,7 +127,7 @@ def test_final_error_matches_the_noise_model(half_lap: tuple) -> None:
 
 def test_isam2_agrees_with_batch() -> None:
     cfg = short_world(0.25, seed=2)
-    from lineslam.pipeline import run
+    from lineslam.slam.step import run
 
     recorder = InputRecorder(cfg.motion)
     result = run(SimulatedSource(cfg.sim), cfg, on_step=recorder)
@@ -139,7 +139,7 @@ def test_isam2_agrees_with_batch() -> None:
 
 def test_mismatched_inputs_are_rejected() -> None:
     cfg = short_world(0.1)
-    from lineslam.pipeline import run
+    from lineslam.slam.step import run
 
     result = run(SimulatedSource(cfg.sim), cfg)
     with pytest.raises(ValueError, match="InputRecorder"):

@@ -12,7 +12,13 @@ from typer.testing import CliRunner
 
 from lineslam.cli import app
 from lineslam.config import Config
-from lineslam.stages import STAGE_VIDEOS, StagesOptions, StagesSummary, run_stages, stage_configs
+from lineslam.jobs.stages import (
+    STAGE_VIDEOS,
+    StagesOptions,
+    StagesSummary,
+    run_stages,
+    stage_configs,
+)
 from lineslam.viz.video import ffmpeg_available
 
 MAX_STEPS = 12  # → 13 filter steps

@@ -7,7 +7,7 @@ import pytest
 
 from lineslam.features.base import FeatureKind
 from lineslam.geometry import compound
-from lineslam.state import JointState
+from lineslam.slam.state import JointState
 
 RNG = np.random.default_rng(11)
 

@@ -10,8 +10,16 @@ import pytest
 
 from lineslam.config import Config
 from lineslam.errors import ConfigError
-from lineslam.parallel import ExecutorSpec, map_tasks
-from lineslam.sweep import TIMING_COLUMNS, computed, configure, grid, run_sweep, to_csv, write_sweep
+from lineslam.jobs.parallel import ExecutorSpec, map_tasks
+from lineslam.jobs.sweep import (
+    TIMING_COLUMNS,
+    computed,
+    configure,
+    grid,
+    run_sweep,
+    to_csv,
+    write_sweep,
+)
 
 
 def short_world(laps: float = 0.25) -> Config:

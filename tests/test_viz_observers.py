@@ -10,8 +10,9 @@ from typer.testing import CliRunner
 from lineslam.cli import app
 from lineslam.config import Config
 from lineslam.errors import ConfigError
-from lineslam.pipeline import StepOutput, run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.observers import ObserverOptions, build_observers, observing
 
 

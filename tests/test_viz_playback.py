@@ -10,8 +10,9 @@ import pytest
 from matplotlib.backend_bases import KeyEvent
 
 from lineslam.config import Config
-from lineslam.pipeline import Result, StepOutput, run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import Result, StepOutput
 from lineslam.viz.observers import Observers, StepObserver
 from lineslam.viz.playback import Playback, TerminalKeys, handle_key
 

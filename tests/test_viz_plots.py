@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from lineslam.config import Config
-from lineslam.pipeline import Result, run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import Result
 from lineslam.viz.plots import write_run_plots
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from lineslam.config import Config
-from lineslam.pipeline import run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
 
 rr = pytest.importorskip("rerun")
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from lineslam.config import Config
-from lineslam.pipeline import StepOutput, run
 from lineslam.records import TruthMap
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.scene import ComparisonFrame, Frame
 
 
@@ -102,8 +103,8 @@ def test_comparison_frame_shows_both_runs_in_one_view() -> None:
 
 def test_nothing_heavy_is_imported_unless_asked() -> None:
     code = (
-        "import sys; import lineslam.cli, lineslam.runner, lineslam.pipeline, "
-        "lineslam.viz.observers, lineslam.stages; "
+        "import sys; import lineslam.cli, lineslam.jobs.runner, lineslam.slam.step, "
+        "lineslam.viz.observers, lineslam.jobs.stages; "
         "heavy = [m for m in ('matplotlib', 'imageio', 'rerun', 'PIL') if m in sys.modules]; "
         "print(','.join(heavy))"
     )

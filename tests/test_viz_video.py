@@ -11,8 +11,9 @@ import pytest
 
 from lineslam.config import Config
 from lineslam.errors import OutputError
-from lineslam.pipeline import StepOutput, run
 from lineslam.sim.source import SimulatedSource
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import StepOutput
 from lineslam.viz.video import FramePicker, VideoRecorder, VideoWriter, ffmpeg_available
 
 SIZE = (640, 360)

@@ -16,6 +16,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
+from lineslam.configure import build_config
 from lineslam.errors import LineslamError
 
 app = typer.Typer(
@@ -36,38 +37,6 @@ def fail(message: str) -> None:
     raise typer.Exit(EXIT_USER_ERROR)
 
 
-def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    node = tree
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        node = node.setdefault(key, {})
-    node[leaf] = value
-
-
-def _overrides(pairs: dict[str, Any]) -> dict[str, Any]:
-    tree: dict[str, Any] = {}
-    for key, value in pairs.items():
-        if value is not None:
-            _set(tree, key, value)
-    return tree
-
-
-def _parse_set(items: list[str] | None) -> dict[str, Any]:
-    """``--set section.key=value`` pairs (values parsed as YAML scalars)."""
-    import yaml
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            fail(f"--set {item!r}: expected section.key=value")
-        try:
-            out[key.strip()] = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            out[key.strip()] = raw
-    return out
-
-
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
 StageOpt = Annotated[str | None, typer.Option(help="predict | augment | slam (the lab's stages).")]
 MinObsOpt = Annotated[
@@ -82,26 +51,6 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="Any config value, e.g. --set motion.sigma_xy_m=0.03."),
 ]
-
-
-def build_config(
-    config_file: Path | None,
-    source_path: Path | None,
-    options: dict[str, Any],
-    sets: list[str] | None = None,
-) -> tuple[Any, str]:
-    """The effective Config for a source: defaults ← the source kind's recommendations ← file ←
-    command-line options. Returns (config, source kind)."""
-    from lineslam.config import load_config, merge_overrides
-    from lineslam.sources import guess_kind
-    from lineslam.sources.recommended import recommended_config
-
-    overrides = merge_overrides(_overrides(_parse_set(sets)), _overrides(options))
-    kind = overrides.get("source", {}).get("kind", "auto")
-    if kind == "auto":
-        kind = guess_kind(source_path)
-    config = load_config(config_file, overrides, base=recommended_config(kind, source_path))
-    return config, kind
 
 
 @app.command()
@@ -197,7 +146,7 @@ def run(
             config = config.model_copy(
                 update={"output": config.output.model_copy(update={"plots": False})}
             )
-        from lineslam.runner import run_and_write
+        from lineslam.jobs.runner import run_and_write
         from lineslam.viz.observers import ObserverOptions, observing
 
         watch = ObserverOptions(
@@ -266,7 +215,7 @@ def stages(
 ) -> None:
     """The lab's four stages on SOURCE as videos: prediction, state_augmentation, slam,
     slam_with_optional_part (min_observations 1 vs M side by side)."""
-    from lineslam.stages import STAGE_VIDEOS, StagesOptions, run_stages
+    from lineslam.jobs.stages import STAGE_VIDEOS, StagesOptions, run_stages
 
     chosen = tuple(s.strip() for s in only.split(",") if s.strip()) if only else STAGE_VIDEOS
     unknown = [s for s in chosen if s not in STAGE_VIDEOS]
@@ -351,7 +300,7 @@ def bench(
     real-time factor of SLAM on Intel, JCBB vs NN and ICP per scan, each measured in this run."""
     import json
 
-    from lineslam.bench import run_benchmarks
+    from lineslam.jobs.bench import run_benchmarks
 
     try:
         ns = [int(s) for s in sizes.split(",") if s.strip()]
@@ -397,8 +346,8 @@ def export_bag(
     sets: SetOpt = None,
 ) -> None:
     """Write a ROS 1 bag (/scan, /odom, /tf, /tf_static, ground truth on /lineslam/truth)."""
-    from lineslam.export import default_cache_dir, default_data_dir, export_lab_datasets
-    from lineslam.export import export_bag as export
+    from lineslam.jobs.export import default_cache_dir, default_data_dir, export_lab_datasets
+    from lineslam.jobs.export import export_bag as export
 
     try:
         config, kind = build_config(config_file, source, {"sim.seed": seed, "sim.laps": laps}, sets)
@@ -418,7 +367,7 @@ def export_bag(
         console.print(f"wrote {path}", highlight=False)
 
 
-# -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------
+# -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.jobs.studies) ---------
 
 RunsOpt = Annotated[int, typer.Option(help="Number of seeded runs of the simulated world.")]
 FirstSeedOpt = Annotated[int, typer.Option(help="Seed of the first run (then +1 per run).")]
@@ -495,7 +444,7 @@ def evaluate(
     """
     import json
 
-    from lineslam.studies import executor_spec, run_eval, seed_range
+    from lineslam.jobs.studies import executor_spec, run_eval, seed_range
 
     variants = [j.strip() for j in jacobians.split(",") if j.strip()]
     try:
@@ -548,7 +497,7 @@ def sweep(
 
     One merged CSV and plots; the results equal a sequential run of the same seeds.
     """
-    from lineslam.studies import executor_spec, parse_grid, run_sweep_job, seed_range
+    from lineslam.jobs.studies import executor_spec, parse_grid, run_sweep_job, seed_range
 
     try:
         config = _sim_config(config_file, laps, None)
@@ -598,7 +547,7 @@ def smooth(
     """
     import json
 
-    from lineslam.studies import run_smooth_job, seed_range
+    from lineslam.jobs.studies import run_smooth_job, seed_range
 
     if method not in ("lm", "isam2"):
         fail(f"--method {method!r}: expected lm or isam2")

@@ -14,8 +14,8 @@ from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import between, wrap_angle
 
 if TYPE_CHECKING:
-    from lineslam.pipeline import MapSnapshot, Result
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import MapSnapshot, Result
 
 
 # -- trajectories ---------------------------------------------------------------------------

@@ -16,7 +16,7 @@ from lineslam.config import dump_config
 from lineslam.evaluate import truth_at_steps
 from lineslam.features.base import FeatureKind
 from lineslam.files import atomic_write, prepare_folder
-from lineslam.pipeline import MapSnapshot, Result
+from lineslam.slam.telemetry import MapSnapshot, Result
 from lineslam.sources.tum import write_tum
 
 

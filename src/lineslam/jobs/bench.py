@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from lineslam.association import chi2_threshold, compatibility, nearest_neighbour
 from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LINE_MODEL
 from lineslam.features.points import POINT_MODEL
 from lineslam.geometry import compose
-from lineslam.state import JointState
+from lineslam.slam.associate import chi2_threshold, compatibility, nearest_neighbour
+from lineslam.slam.state import JointState
+from lineslam.slam.update import update_with_pairs
 
 STAGES = ("predict", "associate", "update", "augment", "step")
 FILTER_COLUMNS = [
@@ -71,22 +72,11 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
     compat = compatibility(predicted, FeatureKind.LINE, z, r_obs)
     assoc = nearest_neighbour(compat, gate)
 
-    def update_with(state: JointState, c: Any, a: Any) -> None:
-        obs = [i for i, _ in a.pairs]
-        cols = [col for _, col in a.pairs]
-        state.update(
-            c.feature_indices[cols],
-            c.innovations[obs, cols],
-            c.h_r[cols],
-            c.h_f[cols],
-            c.observation_covariances[obs, cols],
-        )
-
     def whole_step(state: JointState) -> None:
         state.predict(u, q)
         c = compatibility(state, FeatureKind.LINE, z, r_obs)
         a = nearest_neighbour(c, gate)
-        update_with(state, c, a)
+        update_with_pairs(state, [(c, a.pairs)])
         state.augment(z[a.new], r_obs[a.new], FeatureKind.LINE)
 
     row: dict[str, Any] = {"n": n, "N": base.dim, "m": m, "paired": len(assoc.pairs)}
@@ -96,7 +86,9 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
         lambda s: nearest_neighbour(compatibility(s, FeatureKind.LINE, z, r_obs), gate),
         repeats,
     )
-    row["update_ms"] = _median_ms(predicted, lambda s: update_with(s, compat, assoc), repeats)
+    row["update_ms"] = _median_ms(
+        predicted, lambda s: update_with_pairs(s, [(compat, assoc.pairs)]), repeats
+    )
     row["augment_ms"] = _median_ms(
         predicted, lambda s: s.augment(z[assoc.new], r_obs[assoc.new], FeatureKind.LINE), repeats
     )
@@ -151,8 +143,8 @@ SECTIONS = ("filter", "extraction", "realtime", "jcbb", "icp")
 
 def realtime_row(path: Path, label: str) -> dict[str, Any]:
     """End-to-end SLAM on a real log (reading, extraction, filter): data time / wall time."""
-    from lineslam.cli import build_config
-    from lineslam.runner import run_source
+    from lineslam.configure import build_config
+    from lineslam.jobs.runner import run_source
 
     config, kind = build_config(None, path, {})
     config = config.model_copy(update={"output": config.output.model_copy(update={"plots": False})})
@@ -254,7 +246,7 @@ def _point_map(n: int, rng: np.random.Generator) -> JointState:
 def jcbb_row(n: int, m: int = 10, repeats: int = 30, seed: int = 0) -> dict[str, Any]:
     """Median association time (ms) of NN and of JCBB (each with the shared compatibility)
     for m point observations of the m landmarks nearest the robot, among n."""
-    from lineslam.association import jcbb_search, joint_compatibility_branch_and_bound
+    from lineslam.slam.associate import jcbb_search, joint_compatibility_branch_and_bound
 
     rng = np.random.default_rng(seed)
     state = _point_map(n, rng)

@@ -29,7 +29,7 @@ from scipy.stats import chi2
 from lineslam.config import Config
 from lineslam.evaluate import chi2_band, pose_errors, run_metrics, step_nees, truth_at_steps
 from lineslam.features.base import FloatArray
-from lineslam.parallel import ExecutorSpec, map_tasks
+from lineslam.jobs.parallel import ExecutorSpec, map_tasks
 
 POSE_DOF = 3
 
@@ -55,8 +55,8 @@ def with_seed(config: Config, seed: int) -> Config:
 
 def trace_run(task: tuple[Config, int]) -> RunTrace:
     """Run the filter on the simulated world with one seed (module level: picklable)."""
-    from lineslam.pipeline import run
     from lineslam.sim import SimulatedSource
+    from lineslam.slam.step import run
 
     config, seed = task
     cfg = with_seed(config, seed)

@@ -19,7 +19,7 @@ from lineslam.viz.plots import new_figure, save_figure
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from lineslam.montecarlo import MonteCarloSummary
+    from lineslam.jobs.montecarlo import MonteCarloSummary
 
 COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 

@@ -16,7 +16,8 @@ from lineslam.config import Config
 from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
 from lineslam.features.base import FloatArray
 from lineslam.output import write_results
-from lineslam.pipeline import Result, StepOutput, run
+from lineslam.slam.step import run
+from lineslam.slam.telemetry import Result, StepOutput
 from lineslam.sources import open_source
 
 if TYPE_CHECKING:

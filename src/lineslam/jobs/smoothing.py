@@ -42,7 +42,7 @@ from lineslam.geometry import between, wrap_angle
 
 if TYPE_CHECKING:
     from lineslam.config import MotionConfig
-    from lineslam.pipeline import Result, StepOutput
+    from lineslam.slam.telemetry import Result, StepOutput
 
 Method = Literal["lm", "isam2"]
 
@@ -424,7 +424,7 @@ def run_and_smooth(
     method: Method = "lm",
 ) -> tuple[Result, SmoothingResult]:
     """Run the filter on ``source`` while recording its inputs, then smooth the same problem."""
-    from lineslam.pipeline import run
+    from lineslam.slam.step import run
 
     recorder = InputRecorder(config.motion)
     result = run(source, config, source_kind=source_kind, on_step=recorder)

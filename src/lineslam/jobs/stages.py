@@ -34,8 +34,8 @@ from lineslam.evaluate import run_metrics
 from lineslam.files import atomic_write, prepare_folder
 
 if TYPE_CHECKING:
-    from lineslam.pipeline import Result, StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import Result, StepOutput
 
 STAGE_VIDEOS = ("prediction", "state_augmentation", "slam", "slam_with_optional_part")
 
@@ -203,7 +203,7 @@ def _single(
     options: StagesOptions,
     reference: Path | None,
 ) -> tuple[StageVideo, bool]:
-    from lineslam.runner import run_source
+    from lineslam.jobs.runner import run_source
     from lineslam.viz.video import VideoRecorder
 
     recorder = VideoRecorder(
@@ -238,7 +238,7 @@ def _comparison(
     reference: Path | None,
 ) -> tuple[StageVideo, bool]:
     """Two filters on the same records in lockstep, drawn side by side."""
-    from lineslam.pipeline import Slam, resolve_frontend
+    from lineslam.slam.step import Slam, resolve_frontend
     from lineslam.sources import open_source
     from lineslam.viz.scene import ComparisonFrame
     from lineslam.viz.video import FramePicker, VideoWriter
@@ -316,7 +316,7 @@ def _source_label(source_path: Path | None) -> str:
 
 
 def _metrics(result: Result, reference: Path | None) -> dict[str, Any]:
-    from lineslam.runner import reference_metrics
+    from lineslam.jobs.runner import reference_metrics
 
     metrics = run_metrics(result)
     if reference is not None and result.steps:

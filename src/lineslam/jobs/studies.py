@@ -15,13 +15,13 @@ from typing import TYPE_CHECKING, Any
 
 from lineslam.config import Config
 from lineslam.errors import ConfigError
-from lineslam.parallel import ExecutorSpec
+from lineslam.jobs.parallel import ExecutorSpec
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
-    from lineslam.montecarlo import MonteCarloSummary
-    from lineslam.smoothing import Method, SmoothingResult
+    from lineslam.jobs.montecarlo import MonteCarloSummary
+    from lineslam.jobs.smoothing import Method, SmoothingResult
 
 
 def seed_range(runs: int, first_seed: int = 0) -> list[int]:
@@ -147,7 +147,7 @@ def run_eval(
     on_done: Callable[[int], None] | None = None,
 ) -> EvalReport:
     """Monte Carlo runs for each Jacobian variant; summary.json, runs.csv and plots in out_dir."""
-    from lineslam.montecarlo import evaluate_runs
+    from lineslam.jobs.montecarlo import evaluate_runs
 
     spec = executor or ExecutorSpec()
     for j in jacobians:
@@ -162,7 +162,7 @@ def run_eval(
     if out_dir is not None:
         from lineslam.config import dump_config
         from lineslam.files import atomic_write, prepare_folder
-        from lineslam.sweep import flatten, to_csv
+        from lineslam.jobs.sweep import flatten, to_csv
 
         out = prepare_folder(out_dir)
         report.files.append(atomic_write(out / "config.yaml", dump_config(config)))
@@ -175,7 +175,7 @@ def run_eval(
         ]
         report.files.append(atomic_write(out / "runs.csv", to_csv(rows)))
         if plots:
-            from lineslam.montecarlo_plots import write_montecarlo_plots
+            from lineslam.jobs.montecarlo_plots import write_montecarlo_plots
 
             report.files += write_montecarlo_plots(summaries, out)
     return report
@@ -196,7 +196,7 @@ class SweepReport:
     def __rich__(self) -> Any:
         from rich.table import Table
 
-        from lineslam.sweep import summary_rows
+        from lineslam.jobs.sweep import summary_rows
 
         metrics = ("ate_rmse_m", "anees", "map_rmse_rho_m")
         table = Table(
@@ -229,7 +229,7 @@ def run_sweep_job(
     on_done: Callable[[int], None] | None = None,
 ) -> SweepReport:
     """The grid seeds × values on the executor; sweep.csv and plots in out_dir."""
-    from lineslam.sweep import run_sweep, write_sweep
+    from lineslam.jobs.sweep import run_sweep, write_sweep
 
     spec = executor or ExecutorSpec()
     t0 = time.perf_counter()
@@ -299,12 +299,12 @@ def run_smooth_job(
     out_dir: Path | None = None,
 ) -> SmoothReport:
     """Filter + smoothing on a source (the simulated world: one run per seed)."""
-    from lineslam.smoothing import run_and_smooth
+    from lineslam.jobs.smoothing import run_and_smooth
 
     runs: list[tuple[str, SmoothingResult]] = []
     stamps_poses: list[tuple[str, Any, Any]] = []
     if kind == "sim":
-        from lineslam.montecarlo import with_seed
+        from lineslam.jobs.montecarlo import with_seed
         from lineslam.sim import SimulatedSource
 
         for seed in seeds or [config.sim.seed]:

@@ -22,7 +22,7 @@ from typing import Any
 
 from lineslam.config import Config, load_config
 from lineslam.errors import ConfigError
-from lineslam.parallel import ExecutorSpec, map_tasks
+from lineslam.jobs.parallel import ExecutorSpec, map_tasks
 
 # Measured, not computed: they differ between any two executions of the same run.
 TIMING_COLUMNS = frozenset(
@@ -117,8 +117,8 @@ def run_task(task: SweepTask) -> Row:
     import time
 
     from lineslam.evaluate import run_metrics
-    from lineslam.pipeline import run
     from lineslam.sim import SimulatedSource
+    from lineslam.slam.step import run
 
     t0 = time.perf_counter()
     result = run(SimulatedSource(task.config.sim), task.config, source_kind="sim")
@@ -207,7 +207,7 @@ def write_sweep(
     files = [atomic_write(out / "sweep.csv", to_csv(rows))]
     if not plots or not rows:
         return files
-    from lineslam.montecarlo_plots import plot_sweep
+    from lineslam.jobs.montecarlo_plots import plot_sweep
 
     x_params = list(params) or ["seed"]
     for x in x_params:

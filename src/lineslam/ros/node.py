@@ -1,6 +1,6 @@
 """lineslam's ROS 1 node: odometry and laser scans in, the line map, pose, path and tf out.
 
-A thin shell around :class:`lineslam.pipeline.Slam`, the same filter ``lineslam run`` drives:
+A thin shell around :class:`lineslam.slam.step.Slam`, the same filter ``lineslam run`` drives:
 
 * subscribes to nav_msgs/Odometry (``~odom_topic``, default /odom) and sensor_msgs/LaserScan
   (``~scan_topic``, default /scan);
@@ -51,12 +51,13 @@ try:
 except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS_HINT}") from err
 
-from lineslam.config import Config, load_config
-from lineslam.pipeline import Slam, StepOutput, resolve_frontend
+from lineslam.config import Config
+from lineslam.configure import layered_config
 from lineslam.records import FloatArray, OdometryRecord, Record, ScanRecord
 from lineslam.ros import convert
 from lineslam.ros.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
-from lineslam.sources.recommended import recommended_config
+from lineslam.slam.step import Slam, resolve_frontend
+from lineslam.slam.telemetry import StepOutput
 
 ODOM = "odom"
 SCAN = "scan"
@@ -129,9 +130,8 @@ def node_config() -> Config:
     overrides = rospy.get_param("~overrides", {}) or {}
     if not isinstance(overrides, dict):
         raise LineslamError(f"~overrides must be a dict of config sections, got {overrides!r}")
-    base = recommended_config(profile)
-    base.pop("source", None)  # the node reads ROS topics, not a file source
-    return load_config(Path(path) if path else None, dict(overrides), base=base)
+    # keep_source=False: the node reads ROS topics, not a file source.
+    return layered_config(profile, Path(path) if path else None, dict(overrides), keep_source=False)
 
 
 class LineslamNode:

@@ -9,6 +9,7 @@ Everything is vectorized over the m observations and n features.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
@@ -18,10 +19,11 @@ from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray, model_for
 from lineslam.geometry import wrap_angle
-from lineslam.state import JointState
+from lineslam.records import LineObservations, PointObservations
+from lineslam.slam.state import JointState
 
 if TYPE_CHECKING:
-    from lineslam.config import AssociationConfig
+    from lineslam.config import AssociationConfig, Config
 
 IntArray = np.ndarray
 
@@ -55,7 +57,7 @@ def predicted_covariances(
     state: JointState, feature_indices: IntArray, h_r: FloatArray, h_f: FloatArray
 ) -> FloatArray:
     """H_j P H_jᵀ for each feature j (n, 2, 2), from the robot, cross and feature blocks."""
-    p_rr = state.P[:3, :3]
+    p_rr = state.pose_covariance
     p_rf = state.robot_feature_covariances(feature_indices)  # (n, 3, 2)
     p_ff = state.feature_covariances(feature_indices)  # (n, 2, 2)
     h_r_t = np.swapaxes(h_r, 1, 2)
@@ -224,8 +226,7 @@ def joint_predicted_covariance(
     cols = np.asarray(columns, dtype=int)
     k = cols.shape[0]
     idx = compat.feature_indices[cols]
-    rows = np.concatenate([np.arange(3), (3 + 2 * idx[:, None] + np.arange(2)).ravel()]).astype(int)
-    p_sub = state.P[np.ix_(rows, rows)]
+    p_sub = state.robot_and_features_covariance(idx)
     h = np.zeros((2 * k, 3 + 2 * k))
     h[:, :3] = compat.h_r[cols].reshape(2 * k, 3)
     for a in range(k):
@@ -441,3 +442,101 @@ def gate_by_extent(
     if not far.any():
         return compat
     return replace(compat, d2=np.where(far, np.inf, compat.d2))
+
+
+# -- one step's association -------------------------------------------------------------------
+
+
+def sub_compatibility(compat: Compatibility, rows: np.ndarray, cols: np.ndarray) -> Compatibility:
+    """The compatibility of a subset of observations (rows) and candidate features (cols)."""
+    return Compatibility(
+        compat.feature_indices[cols],
+        compat.innovations[np.ix_(rows, cols)],
+        compat.covariances[np.ix_(rows, cols)],
+        compat.observation_covariances[np.ix_(rows, cols)],
+        compat.d2[np.ix_(rows, cols)],
+        compat.h_r[cols],
+        compat.h_f[cols],
+    )
+
+
+def known_association(
+    compat: Compatibility,
+    ids: np.ndarray,
+    state: JointState,
+    landmark_feature: Mapping[int, int],
+    config: AssociationConfig,
+) -> Association:
+    """Pair observations with id ≥ 0 with the feature made from that id; new ids are new.
+
+    ``landmark_feature`` maps landmark ids to the ids of the features made from them.
+    Observations with id −1 are associated by the configured method among the features
+    no known id claimed. ``known_outlier_confidence`` optionally rejects known pairings
+    with an implausible D² (they are reported ambiguous: neither updated nor augmented).
+    """
+    column = {int(j): c for c, j in enumerate(compat.feature_indices)}
+    outlier = (
+        None
+        if config.known_outlier_confidence is None
+        else chi2_threshold(config.known_outlier_confidence, 2)
+    )
+    result = Association()
+    claimed: set[int] = set()
+    seen_new: set[int] = set()
+    unknown: list[int] = []
+    for i, lid in enumerate(int(v) for v in ids):
+        if lid < 0:
+            unknown.append(i)
+            continue
+        fid = landmark_feature.get(lid)
+        if fid is None:
+            # New landmark; a second sighting of it in the same instant waits a step.
+            (result.ambiguous if lid in seen_new else result.new).append(i)
+            seen_new.add(lid)
+            continue
+        col = column[state.index_of(fid)]
+        if col in claimed or (outlier is not None and compat.d2[i, col] >= outlier):
+            result.ambiguous.append(i)
+            continue
+        claimed.add(col)
+        result.pairs.append((i, col))
+    if unknown:
+        cols = np.array([c for c in range(compat.shape[1]) if c not in claimed], dtype=int)
+        sub = sub_compatibility(compat, np.array(unknown, dtype=int), cols)
+        inner = associate(sub, state, config)
+        result.pairs += [(unknown[i], int(cols[c])) for i, c in inner.pairs]
+        result.new += [unknown[i] for i in inner.new]
+        result.ambiguous += [unknown[i] for i in inner.ambiguous]
+    result.pairs.sort()
+    result.new.sort()
+    result.ambiguous.sort()
+    return result
+
+
+def associate_observations(
+    state: JointState,
+    obs: LineObservations | PointObservations,
+    config: Config,
+    landmark_feature: Mapping[int, int],
+) -> tuple[Association, Compatibility]:
+    """One record's observations against the confirmed features of their kind: individual
+    compatibility, the extent gate for lines, then known ids or the configured method."""
+    is_lines = isinstance(obs, LineObservations)
+    kind = FeatureKind.LINE if is_lines else FeatureKind.POINT
+    z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
+    fej = config.ekf.jacobians == "fej"
+    compat = compatibility(
+        state,
+        kind,
+        z,
+        obs.covariances,
+        feature_indices=state.indices_of_kind(kind, confirmed=True),
+        linearization="first" if fej else "current",
+    )
+    max_gap = config.association.max_segment_gap_m
+    if isinstance(obs, LineObservations) and max_gap is not None:
+        compat = gate_by_extent(compat, state, obs.endpoints, max_gap)
+    if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
+        assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)
+        return assoc, compat
+    return associate(compat, state, config.association), compat

@@ -148,6 +148,47 @@ class JointState:
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
 
+    def robot_and_features_covariance(self, indices: Indices) -> FloatArray:
+        """The block of P (3 + 2k square) of the robot and the features at ``indices``."""
+        idx = np.asarray(indices, dtype=int)
+        rows = np.concatenate(
+            [
+                np.arange(POSE_DIM),
+                (self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(2)).ravel(),
+            ]
+        ).astype(int)
+        return self._P[np.ix_(rows, rows)]
+
+    # -- feature life cycle -------------------------------------------------------------------
+
+    def mark_seen(self, indices: Indices, step: int) -> None:
+        """Features updated at ``step``: one more observation, no misses in a row."""
+        for j in indices:
+            info = self.features[int(j)]
+            info.observed += 1
+            info.misses = 0
+            info.last_seen_step = step
+
+    def count_sighting(self, index: int, step: int) -> int:
+        """A tentative feature seen again (not updated): returns its sightings so far."""
+        info = self.features[index]
+        info.observed += 1
+        info.last_seen_step = step
+        return info.observed
+
+    def confirm(self, index: int) -> None:
+        self.features[index].confirmed = True
+
+    def count_miss(self, index: int) -> int:
+        """A feature predicted in view but not seen: returns its misses in a row."""
+        info = self.features[index]
+        info.misses += 1
+        return info.misses
+
+    def set_extent(self, index: int, extent: FloatArray) -> None:
+        """The world endpoints (2, 2) of a line's observed part."""
+        self.features[index].extent = extent
+
     # -- prediction -------------------------------------------------------------------------
 
     def predict(self, u: FloatArray, q: FloatArray) -> None:

@@ -27,8 +27,8 @@ from lineslam.viz.playback import Playback, TerminalKeys
 if TYPE_CHECKING:
     from lineslam.config import Config
     from lineslam.frontend.line_extraction import LineExtractionParams
-    from lineslam.pipeline import StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import StepOutput
 
 
 class StepObserver(Protocol):

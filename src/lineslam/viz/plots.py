@@ -21,7 +21,7 @@ from lineslam.viz.drawing import covariance_ellipse, draw_line_map, draw_truth_m
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from lineslam.pipeline import Result
+    from lineslam.slam.telemetry import Result
 
 
 def new_figure(width: float, height: float) -> Figure:

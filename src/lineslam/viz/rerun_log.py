@@ -39,8 +39,8 @@ from lineslam.viz.shapes import (
 
 if TYPE_CHECKING:
     from lineslam.frontend.line_extraction import LineExtractionParams
-    from lineslam.pipeline import StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import StepOutput
 
 #: Stamps above this are seconds since the epoch (real logs); below, simulated time.
 EPOCH_LIKE_S = 1e8

@@ -45,8 +45,8 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
     from lineslam.frontend.line_extraction import LineExtractionParams
-    from lineslam.pipeline import StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import StepOutput
 
 DEFAULT_SIZE = (1280, 720)
 DPI = 100

@@ -25,8 +25,8 @@ from lineslam.errors import OutputError
 
 if TYPE_CHECKING:
     from lineslam.frontend.line_extraction import LineExtractionParams
-    from lineslam.pipeline import StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import StepOutput
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".mkv", ".mov", ".avi", ".webm"})
 #: GIF frames are halved above this width: a GIF keeps every frame in memory until closed.

@@ -24,8 +24,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from lineslam.frontend.line_extraction import LineExtractionParams
-    from lineslam.pipeline import StepOutput
     from lineslam.records import TruthMap
+    from lineslam.slam.telemetry import StepOutput
 
 
 def has_display() -> bool:

@@ -1,0 +1,263 @@
+"""The map's life cycle: augmentation of new features, tentative lines, deletion of unseen ones.
+
+- Augmentation (``JointState.augment``): observations no confirmed feature explains become
+  features, their cross-covariance with the robot and the map kept.
+- Tentative features (``map.min_observations`` = k > 1; lines only — points, whose sources
+  label or barely clutter them, always enter confirmed): a new line enters x and P at its first
+  sighting as a *tentative* feature; later sightings (χ² and extent gate against the tentative
+  lines) only count, and the k-th confirms it with its first update. A tentative line unseen
+  for ``map.tentative_timeout_steps`` steps is removed.
+- Deletion (``map.max_misses``): a confirmed feature predicted in view but not observed that
+  many steps in a row leaves x and P.
+- Extents: each line keeps the world endpoints of its observed part (for the extent gate,
+  visibility and drawing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lineslam.config import Config
+from lineslam.features.base import FeatureKind, FloatArray
+from lineslam.geometry import line_direction, transform_points
+from lineslam.records import LineObservations, PointObservations, ScanRecord
+from lineslam.slam.associate import (
+    Association,
+    Compatibility,
+    chi2_threshold,
+    compatibility,
+    gate_by_extent,
+    nearest_neighbour,
+)
+from lineslam.slam.state import JointState
+from lineslam.slam.telemetry import AssociationCounts, mapped_truth
+from lineslam.slam.update import update_with_pairs
+from lineslam.visibility import lines_in_view, points_in_view
+
+AssociationItem = tuple[Association, Compatibility]
+
+
+@dataclass(frozen=True)
+class ObserverLimits:
+    """What the line observer can see: a line shorter than ``min_length_m`` or with fewer than
+    ``min_points`` beams on it is not observed, so its absence is not a miss."""
+
+    min_length_m: float
+    min_points: int
+
+
+def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None:
+    """Extend a line feature's observed extent by a newly observed segment (world frame)."""
+    info = state.features[index]
+    rho, phi = state.feature_values([index])[0]
+    d = line_direction([rho, phi])
+    n = np.array([np.cos(phi), np.sin(phi)])
+    pts = world_points
+    if info.extent is not None:
+        pts = np.vstack([pts, info.extent])
+    t = pts @ d
+    state.set_extent(index, np.array([rho * n + t.min() * d, rho * n + t.max() * d]))
+
+
+def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:
+    """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``."""
+    for i, j in pairs:
+        grow_extent(state, j, transform_points(state.pose, lines.endpoints[i]))
+
+
+class MapKeeper:
+    """Augmentation, tentative lines and deletion over one run (keeps the landmark → feature
+    table of known association and the ids deleted so far)."""
+
+    def __init__(self, config: Config, observer: ObserverLimits, counts: AssociationCounts) -> None:
+        self.config = config
+        self.observer = observer
+        self.counts = counts
+        self._gate = chi2_threshold(config.association.confidence, 2)
+        self.landmark_feature: dict[int, int] = {}  # known association: landmark id → feature id
+        self.deleted: list[int] = []  # ids of the features deleted so far
+
+    # -- augmentation -------------------------------------------------------------------------
+
+    def add_lines(
+        self,
+        state: JointState,
+        lines: LineObservations,
+        which: list[int],
+        step: int,
+        confirmed: bool = True,
+    ) -> list[int]:
+        if not which:
+            return []
+        truth = None if lines.truth_ids is None else [int(lines.truth_ids[i]) for i in which]
+        if truth is not None and confirmed:
+            self.counts.count_duplicates(truth, mapped_truth(state))
+        ids = state.augment(
+            lines.lines[which],
+            lines.covariances[which],
+            FeatureKind.LINE,
+            step,
+            None,
+            truth,
+            confirmed=confirmed,
+        )
+        grow_extents(
+            state, lines, [(i, state.index_of(fid)) for fid, i in zip(ids, which, strict=True)]
+        )
+        return ids
+
+    def add_points(
+        self, state: JointState, points: PointObservations, which: list[int], step: int
+    ) -> list[int]:
+        """Augment point features; their truth id is the observation's id (when it has one)."""
+        if not which:
+            return []
+        ids = None if points.ids is None else [int(points.ids[i]) for i in which]
+        if ids is not None:
+            self.counts.count_duplicates(
+                ids, mapped_truth(state, FeatureKind.POINT, confirmed_only=False)
+            )
+        new = state.augment(
+            points.measurements[which],
+            points.covariances[which],
+            FeatureKind.POINT,
+            step,
+            None,
+            ids,
+        )
+        if ids is not None:
+            for fid, lid in zip(new, ids, strict=True):
+                if lid >= 0 and lid not in self.landmark_feature:
+                    self.landmark_feature[lid] = fid
+        return new
+
+    # -- tentative lines ----------------------------------------------------------------------
+
+    def new_lines(
+        self, state: JointState, lines: LineObservations, new: list[int], step: int
+    ) -> list[int]:
+        """Observations matched by no confirmed feature: new features, tentative or not.
+
+        With ``map.min_observations`` = 1 they are augmented as confirmed features. Otherwise
+        each is compared (χ² gate, extent gate) with the tentative lines: a match counts one
+        sighting, and at the k-th the tentative line is confirmed; the rest are augmented as
+        new tentative lines. A tentative line is augmented at its first sighting — so it keeps
+        that instant's correlation with the robot (deferring the augmentation instead loses the
+        map's anchoring: 20 runs with min_observations 3 had ANEES 6.3) — but its later
+        sightings only count; it is not updated, drawn or counted until confirmed. Returns the
+        ids of the features that entered the map at this step.
+        """
+        min_obs = self.config.map.min_observations
+        if min_obs <= 1:
+            return self.add_lines(state, lines, new, step)
+        confirmed_now: list[int] = []
+        fresh = list(new)
+        tentative = state.indices_of_kind(FeatureKind.LINE, confirmed=False)
+        if fresh and tentative.size:
+            rows = np.asarray(fresh)
+            compat = compatibility(
+                state,
+                FeatureKind.LINE,
+                lines.lines[rows],
+                lines.covariances[rows],
+                feature_indices=tentative,
+            )
+            max_gap = self.config.association.max_segment_gap_m
+            if max_gap is not None:
+                compat = gate_by_extent(compat, state, lines.endpoints[rows], max_gap)
+            assoc = nearest_neighbour(compat, self._gate, self._gate)
+            confirming: list[tuple[int, int]] = []
+            for r, col in assoc.pairs:
+                j = int(compat.feature_indices[col])
+                sightings = state.count_sighting(j, step)
+                grow_extents(state, lines, [(fresh[r], j)])
+                if sightings >= min_obs:
+                    state.confirm(j)
+                    confirmed_now.append(state.features[j].id)
+                    confirming.append((r, col))
+            # The confirming sighting is the feature's first update (the earlier ones only
+            # counted): a second, small batch after the scan's main update.
+            update_with_pairs(state, [(compat, confirming)])
+            fresh = [fresh[r] for r in assoc.new]
+        self.add_lines(state, lines, fresh, step, confirmed=False)
+        return confirmed_now
+
+    def drop_stale_tentatives(self, state: JointState, step: int) -> None:
+        """Tentative lines unseen for ``map.tentative_timeout_steps`` leave x and P (run last in
+        a step: removal renumbers the features the step's associations refer to)."""
+        timeout = self.config.map.tentative_timeout_steps
+        stale = [
+            i
+            for i, f in enumerate(state.features)
+            if not f.confirmed and step - f.last_seen_step >= timeout
+        ]
+        state.remove(stale)
+
+    # -- deletion -----------------------------------------------------------------------------
+
+    def delete_unseen(
+        self,
+        state: JointState,
+        step: int,
+        scan: ScanRecord | None,
+        line_assoc: AssociationItem | None,
+        point_assoc: AssociationItem | None,
+    ) -> list[int]:
+        """Count a miss for every feature predicted in view but not observed; delete those
+        with ``map.max_misses`` misses in a row (their rows and columns leave x and P).
+
+        Only kinds observed at this step are judged (a points-only record says nothing about
+        lines). Conservative: a feature within the wide new-feature gate of any observation
+        may have been seen (ambiguous) and is not missed.
+        """
+        max_misses = self.config.map.max_misses
+        assert max_misses is not None
+        wide = chi2_threshold(self.config.association.new_feature_confidence, 2)
+        drop: list[int] = []
+        for item, kind in ((line_assoc, FeatureKind.LINE), (point_assoc, FeatureKind.POINT)):
+            if item is None:
+                continue
+            assoc, compat = item
+            paired = {int(compat.feature_indices[c]) for _, c in assoc.pairs}
+            near = np.zeros(compat.shape[1], dtype=bool)
+            if compat.shape[0]:
+                near = np.asarray((compat.d2 < wide).any(axis=0), dtype=bool)
+            candidates = [
+                int(j)
+                for c, j in enumerate(compat.feature_indices)
+                if int(j) not in paired
+                and not near[c]
+                and state.features[int(j)].created_step < step
+            ]
+            if not candidates:
+                continue
+            visible = self._in_view(state, kind, candidates, scan)
+            for j, vis in zip(candidates, visible, strict=True):
+                if vis and state.count_miss(j) >= max_misses:
+                    drop.append(j)
+        if not drop:
+            return []
+        ids = [state.features[j].id for j in drop]
+        state.remove(drop)
+        for lid, fid in list(self.landmark_feature.items()):
+            if fid in ids:
+                del self.landmark_feature[lid]
+        self.deleted += ids
+        return ids
+
+    def _in_view(
+        self, state: JointState, kind: FeatureKind, indices: list[int], scan: ScanRecord | None
+    ) -> list[bool]:
+        if kind == FeatureKind.POINT:
+            return points_in_view(state.pose, state.feature_values(indices), scan, self.config.map)
+        return lines_in_view(
+            state.pose,
+            [state.features[j].extent for j in indices],
+            scan,
+            self.config.map,
+            observer_min_length_m=self.observer.min_length_m,
+            observer_min_points=self.observer.min_points,
+            max_valid_range_m=self.config.extraction.max_valid_range_m,
+        )

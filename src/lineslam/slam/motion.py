@@ -1,0 +1,202 @@
+"""Predict's inputs: the increment u and its noise Q between two filter steps.
+
+Three ways to get them, in order of preference of the configured motion model:
+
+- odometry poses, interpolated at the observation instants (:class:`OdometryBuffer`);
+  u = odom(t_k−1) ⊖ odom(t_k), Q from ``MotionConfig.covariance``;
+- motion increments (v, ω integrated by the reader, or increments with their own covariance),
+  compounded between steps (:class:`MotionAccumulator`);
+- scan matching (:class:`IcpMotion`, owning the reference scan): ICP between the previous
+  step's scan and this one, seeded and regularized by the odometry increment.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lineslam.features.base import FloatArray
+from lineslam.geometry import between, compose, compound
+from lineslam.records import MotionRecord, OdometryRecord, ScanRecord
+
+if TYPE_CHECKING:
+    from lineslam.config import MotionConfig
+    from lineslam.frontend.icp import ReferenceScan
+    from lineslam.frontend.line_extraction import LineExtractionParams
+
+
+class OdometryBuffer:
+    """The latest odometry records, for the pose at an observation instant."""
+
+    def __init__(self, maxlen: int = 256) -> None:
+        self._records: deque[OdometryRecord] = deque(maxlen=maxlen)
+
+    def __bool__(self) -> bool:
+        return bool(self._records)
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def append(self, record: OdometryRecord) -> None:
+        self._records.append(record)
+
+    def pose_at(self, stamp: float, force: bool) -> FloatArray | None:
+        """Odometry pose at ``stamp``, interpolated between the records that bracket it.
+
+        None when no record is newer than ``stamp`` yet (wait for one), unless ``force``: then
+        the newest pose. Before the oldest record: the oldest pose.
+        """
+        if not self._records:
+            return None
+        newest = self._records[-1]
+        if newest.stamp < stamp:
+            return np.asarray(newest.pose, dtype=float) if force else None
+        before = None
+        for rec in reversed(self._records):
+            if rec.stamp <= stamp:
+                before = rec
+                break
+        if before is None:
+            return np.asarray(self._records[0].pose, dtype=float)
+        after = next(r for r in self._records if r.stamp >= stamp)
+        if after.stamp == before.stamp:
+            return np.asarray(before.pose, dtype=float)
+        a = (stamp - before.stamp) / (after.stamp - before.stamp)
+        d = between(before.pose, after.pose)
+        return compose(before.pose, np.array([a * d[0], a * d[1], a * d[2]]))
+
+
+class MotionAccumulator:
+    """Motion increments compounded since the last step, with their covariance if they have one.
+
+    Also the path length and total |rotation| travelled: the noise of an accumulated motion
+    grows with what was travelled, not with the net increment (a robot that turned 190° back
+    and forth has a small net rotation).
+    """
+
+    def __init__(self) -> None:
+        self.saw_motion = False
+        self.delta = np.zeros(3)
+        self.covariance = np.zeros((3, 3))
+        self.has_covariance = False
+        self.travel = np.zeros(2)
+
+    def add(self, record: MotionRecord) -> None:
+        self.saw_motion = True
+        delta = np.asarray(record.delta, dtype=float)
+        new, j1, j2 = compound(self.delta, delta)
+        self.travel += (float(np.hypot(delta[0], delta[1])), abs(float(delta[2])))
+        q = record.covariance
+        if q is not None:
+            self.has_covariance = True
+            self.covariance = j1 @ self.covariance @ j1.T + j2 @ np.asarray(q) @ j2.T
+        else:
+            self.covariance = j1 @ self.covariance @ j1.T
+        self.delta = new
+
+    def restart(self) -> None:
+        """Forget what came before the first step (the filter starts there)."""
+        self.delta = np.zeros(3)
+        self.covariance = np.zeros((3, 3))
+        self.travel = np.zeros(2)
+
+    def take(self, motion: MotionConfig) -> tuple[FloatArray, FloatArray]:
+        """(u, Q) accumulated since the last step, and start accumulating anew."""
+        u = self.delta
+        if self.has_covariance:
+            q = self.covariance
+        else:
+            travel = np.array([self.travel[0], 0.0, self.travel[1]])
+            q = motion.covariance(travel)
+        self.travel = np.zeros(2)
+        self.delta = np.zeros(3)
+        self.covariance = np.zeros((3, 3))
+        self.has_covariance = False
+        return u, q
+
+
+class IcpMotion:
+    """ICP between consecutive steps' scans; owns the reference scan (the previous step's)."""
+
+    def __init__(self, motion: MotionConfig, extraction: LineExtractionParams) -> None:
+        self.motion = motion
+        self.extraction = extraction
+        self.enabled = motion.model == "icp"
+        self._reference: ReferenceScan | None = None
+        #: Outcomes: "icp" for used matches, else the reason of the fallback.
+        self.counts: Counter[str] = Counter()
+
+    def keep_reference(self, scan: ScanRecord | None) -> None:
+        """Prepare this step's scan as the next ICP target (None when the step has no scan:
+        the next step then uses odometry, since its scan cannot be matched to this instant)."""
+        if not self.enabled:
+            return
+        if scan is None:
+            self._reference = None
+            return
+        from lineslam.frontend.icp import prepare_reference
+        from lineslam.frontend.line_extraction import scan_points
+
+        points, _ = scan_points(scan, self.extraction)
+        self._reference = prepare_reference(points, self.motion.icp)
+
+    def increment(
+        self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
+    ) -> tuple[FloatArray, FloatArray, str]:
+        """The increment between the previous step's scan and this one by ICP, seeded (and,
+        with odometry, regularized) by the odometry increment; the odometry itself when the
+        match is poor. Returns (u, Q, "icp" or "odometry")."""
+        from lineslam.frontend.icp import icp
+        from lineslam.frontend.line_extraction import scan_points
+
+        reference = self._reference
+        self.keep_reference(scan)
+        if scan is None or reference is None:
+            self.counts["no scan"] += 1
+            return u_odom, q_odom, "odometry"
+        points, _ = scan_points(scan, self.extraction)
+        prior = q_odom if has_odometry and self.motion.icp_prior else None
+        result = icp(reference, points, u_odom, self.motion.icp, prior)
+        if not result.ok:
+            self.counts[result.reason] += 1
+            return u_odom, q_odom, "odometry"
+        self.counts["icp"] += 1
+        return result.delta, result.covariance, "icp"
+
+
+class MotionInput:
+    """Everything predict needs between two steps, from whichever motion records arrive."""
+
+    def __init__(self, motion: MotionConfig, extraction: LineExtractionParams) -> None:
+        self.config = motion
+        self.odometry = OdometryBuffer()
+        self.accumulated = MotionAccumulator()
+        self.icp = IcpMotion(motion, extraction)
+        #: The odometry pose at the last step (None until a step had odometry).
+        self.odometry_at_last_step: FloatArray | None = None
+
+    def start(self, scan: ScanRecord | None) -> None:
+        """The first step: nothing to predict; its scan is the first ICP reference."""
+        self.accumulated.restart()
+        self.icp.keep_reference(scan)
+
+    def increment(
+        self, odom: FloatArray | None, scan: ScanRecord | None
+    ) -> tuple[FloatArray, FloatArray, str]:
+        """(u, Q, source) from the last step to this one (odometry pose ``odom`` at it)."""
+        if odom is not None and self.odometry_at_last_step is not None:
+            u = between(self.odometry_at_last_step, odom)
+            q = self.config.covariance(u)
+        else:
+            u, q = self.accumulated.take(self.config)
+        if self.config.model == "icp":
+            has_odometry = bool(self.odometry) or self.accumulated.saw_motion
+            return self.icp.increment(scan, u, q, has_odometry)
+        return u, q, "odometry"
+
+    def stepped(self, odom: FloatArray | None) -> None:
+        """A step happened at odometry pose ``odom`` (kept when known)."""
+        if odom is not None:
+            self.odometry_at_last_step = odom

@@ -1,0 +1,335 @@
+"""What the filter reports: step outputs, map snapshots, the run's history and Result, NEES,
+and the scoring of associations against the simulator's (or the dataset's) truth labels.
+
+Nothing here changes x or P; it reads the joint state through :class:`JointState`'s views.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lineslam.config import Config
+from lineslam.features.base import FeatureKind, FloatArray
+from lineslam.geometry import wrap_angle
+from lineslam.records import LineObservations, PointObservations, ScanRecord, TruthMap
+from lineslam.slam.state import JointState
+
+if TYPE_CHECKING:
+    from lineslam.slam.associate import Association, Compatibility
+
+TIMING_KEYS = ("predict", "associate", "update", "augment", "step")
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """The confirmed map at one instant (values and marginal covariances; not P)."""
+
+    ids: np.ndarray  # (n,)
+    kinds: np.ndarray  # (n,) FeatureKind values
+    values: FloatArray  # (n, 2) lines (ρ, φ) or points (x, y), world frame
+    covariances: FloatArray  # (n, 2, 2)
+    extents: FloatArray  # (n, 2, 2) world endpoints of each line's observed part (NaN: none)
+    observed: np.ndarray  # (n,) times observed
+    truth_ids: np.ndarray  # (n,) true landmark each was created from (−1: unknown)
+    tentative: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (t, 2) lines
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def lines(self) -> FloatArray:
+        return self.values[self.kinds == FeatureKind.LINE]
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """Everything about one filter step that a viewer, a recorder or a node needs."""
+
+    index: int
+    stamp: float
+    pose: FloatArray
+    pose_covariance: FloatArray
+    odometry_pose: FloatArray  # dead reckoning in the map frame
+    truth_pose: FloatArray | None
+    map: MapSnapshot
+    observations: LineObservations | None
+    point_observations: PointObservations | None
+    associations: np.ndarray  # (m, 2): observation index, feature id (lines then points)
+    new_feature_ids: list[int]
+    scan: ScanRecord | None
+    nees: float
+    nis: float
+    nis_dof: int
+    timings: dict[str, float]
+    deleted_feature_ids: list[int] = field(default_factory=list)
+    motion_source: str = "odometry"  # "icp" when the step's motion came from scan matching
+
+
+@dataclass
+class AssociationCounts:
+    """Association quality, known only when the source labels observations with truth."""
+
+    correct: int = 0
+    wrong: int = 0
+    missed: int = 0
+    duplicates: int = 0
+
+    def score(
+        self,
+        state: JointState,
+        assoc: Association,
+        compat: Compatibility,
+        labels: np.ndarray,
+        mapped: set[int],
+        skip_unlabelled: bool,
+    ) -> None:
+        """Count the pairs whose feature was made from the observation's landmark (correct)
+        or from another (wrong), and the unpaired observations of mapped landmarks (missed).
+
+        ``labels`` are the observations' truth ids; ``mapped`` the truth ids already in the
+        map; ``skip_unlabelled``: pairs of observations labelled −1 are not judged.
+        """
+        for i, col in assoc.pairs:
+            if skip_unlabelled and int(labels[i]) < 0:
+                continue
+            j = int(compat.feature_indices[col])
+            if state.features[j].truth_id == int(labels[i]):
+                self.correct += 1
+            else:
+                self.wrong += 1
+        for i in assoc.new + assoc.ambiguous:
+            if int(labels[i]) in mapped:
+                self.missed += 1
+
+    def count_duplicates(self, labels: Iterable[int], mapped: set[int]) -> None:
+        """New features made from landmarks the map already holds."""
+        self.duplicates += sum(1 for t in labels if t >= 0 and t in mapped)
+
+
+@dataclass
+class Result:
+    """A whole run."""
+
+    config: Config
+    source_name: str
+    stamps: FloatArray
+    poses: FloatArray
+    covariances: FloatArray
+    odometry_poses: FloatArray
+    truth_stamps: FloatArray
+    truth_poses: FloatArray
+    step_truth: FloatArray  # (K, 3) truth at each step (NaN where unknown)
+    map: MapSnapshot
+    truth_map: TruthMap | None
+    n_features: np.ndarray  # (K,) confirmed features after each step
+    nees: FloatArray  # (K,) NaN where truth is unknown
+    nis: FloatArray
+    nis_dof: np.ndarray
+    timings: dict[str, FloatArray]
+    associations: AssociationCounts
+    runtime_s: float
+    observed_truth_ids: set[int]
+    interrupted: bool = False
+
+    @property
+    def steps(self) -> int:
+        return int(self.stamps.shape[0])
+
+    @property
+    def data_duration_s(self) -> float:
+        return float(self.stamps[-1] - self.stamps[0]) if self.steps > 1 else 0.0
+
+
+# -- the map as the outside sees it ---------------------------------------------------------
+
+
+def snapshot(state: JointState) -> MapSnapshot:
+    """The confirmed map of ``state`` now (tentative lines only as their values)."""
+    keep = [i for i, f in enumerate(state.features) if f.confirmed]
+    tentative = [i for i, f in enumerate(state.features) if not f.confirmed]
+    features = [state.features[i] for i in keep]
+    n = len(keep)
+    values = state.feature_values(keep).reshape(n, 2)
+    extents = np.array(
+        [np.full((2, 2), np.nan) if f.extent is None else f.extent for f in features]
+    ).reshape(n, 2, 2)
+    # The line estimate moves after the extent was last grown: keep it on the line.
+    normals = np.column_stack([np.cos(values[:, 1]), np.sin(values[:, 1])])
+    offset = np.einsum("nkd,nd->nk", extents, normals) - values[:, :1]  # (n, 2)
+    kinds = np.array([int(f.kind) for f in features], dtype=int)
+    is_line = (kinds == FeatureKind.LINE)[:, None]
+    extents = extents - np.where(is_line, offset, 0.0)[:, :, None] * normals[:, None, :]
+    return MapSnapshot(
+        ids=np.array([f.id for f in features], dtype=int),
+        kinds=kinds,
+        values=values,
+        covariances=state.feature_covariances(keep).reshape(n, 2, 2),
+        extents=extents,
+        observed=np.array([f.observed for f in features], dtype=int),
+        truth_ids=np.array([f.truth_id for f in features], dtype=int),
+        tentative=state.feature_values(tentative).reshape(-1, 2),
+    )
+
+
+def empty_map() -> MapSnapshot:
+    return MapSnapshot(
+        ids=np.zeros(0, dtype=int),
+        kinds=np.zeros(0, dtype=int),
+        values=np.zeros((0, 2)),
+        covariances=np.zeros((0, 2, 2)),
+        extents=np.zeros((0, 2, 2)),
+        observed=np.zeros(0, dtype=int),
+        truth_ids=np.zeros(0, dtype=int),
+    )
+
+
+# -- truth ----------------------------------------------------------------------------------
+
+
+class TruthTrack:
+    """Ground-truth poses as they arrive (at their own rate), interpolated at step instants."""
+
+    def __init__(self) -> None:
+        self._poses: list[tuple[float, FloatArray]] = []
+
+    def __bool__(self) -> bool:
+        return bool(self._poses)
+
+    def add(self, stamp: float, pose: FloatArray) -> None:
+        self._poses.append((stamp, np.asarray(pose, dtype=float)))
+
+    @property
+    def latest(self) -> tuple[float, FloatArray]:
+        return self._poses[-1]
+
+    def at(self, stamp: float) -> FloatArray | None:
+        """Truth at ``stamp``: the latest record if it is that instant, else interpolated
+        between the two records around it; None when no record brackets it."""
+        if not self._poses:
+            return None
+        t_last, p_last = self._poses[-1]
+        if abs(t_last - stamp) < 1e-9:
+            return p_last
+        for k in range(len(self._poses) - 1, 0, -1):
+            t0, p0 = self._poses[k - 1]
+            t1, p1 = self._poses[k]
+            if t0 <= stamp <= t1:
+                a = (stamp - t0) / (t1 - t0) if t1 > t0 else 0.0
+                d = p1 - p0
+                d[2] = wrap_angle(d[2])
+                out = p0 + a * d
+                out[2] = wrap_angle(out[2])
+                return out
+            if t1 < stamp:
+                break
+        return None
+
+    def sorted_arrays(self) -> tuple[FloatArray, FloatArray]:
+        """(stamps (T,), poses (T, 3)) in time order."""
+        truth = sorted(self._poses, key=lambda item: item[0])
+        return (
+            np.array([t for t, _ in truth], dtype=float),
+            np.array([p for _, p in truth]).reshape(-1, 3),
+        )
+
+
+def pose_nees(pose: FloatArray, covariance: FloatArray, truth: FloatArray) -> float:
+    """eᵀ P⁻¹ e of the pose error e = x̂ − x (heading wrapped); NaN for a singular P."""
+    e = pose - truth
+    e[2] = wrap_angle(e[2])
+    try:
+        return float(e @ np.linalg.solve(covariance, e))
+    except np.linalg.LinAlgError:
+        return np.nan
+
+
+# -- scoring against truth labels -----------------------------------------------------------
+
+
+def mapped_truth(
+    state: JointState, kind: FeatureKind | None = None, confirmed_only: bool = True
+) -> set[int]:
+    """Truth ids the map already holds (of one kind, or of all kinds when None)."""
+    return {
+        f.truth_id
+        for f in state.features
+        if f.truth_id >= 0
+        and (kind is None or f.kind == kind)
+        and (f.confirmed or not confirmed_only)
+    }
+
+
+# -- the run's history ----------------------------------------------------------------------
+
+
+class History:
+    """Per-step values kept for the Result."""
+
+    def __init__(self) -> None:
+        self.stamps: list[float] = []
+        self.poses: list[FloatArray] = []
+        self.covariances: list[FloatArray] = []
+        self.odometry: list[FloatArray] = []
+        self.truth: list[FloatArray] = []
+        self.n_features: list[int] = []
+        self.nees: list[float] = []
+        self.nis: list[float] = []
+        self.nis_dof: list[int] = []
+        self.timings: dict[str, list[float]] = {k: [] for k in TIMING_KEYS}
+        self.started = time.perf_counter()
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def append(self, out: StepOutput, n_features: int) -> None:
+        self.stamps.append(out.stamp)
+        self.poses.append(out.pose)
+        self.covariances.append(out.pose_covariance)
+        self.odometry.append(out.odometry_pose)
+        truth = out.truth_pose
+        self.truth.append(np.full(3, np.nan) if truth is None else truth.copy())
+        self.n_features.append(n_features)
+        self.nees.append(out.nees)
+        self.nis.append(out.nis)
+        self.nis_dof.append(out.nis_dof)
+        for k in TIMING_KEYS:
+            self.timings[k].append(out.timings[k])
+
+    def result(
+        self,
+        config: Config,
+        source_name: str,
+        truth: TruthTrack,
+        final_map: MapSnapshot,
+        truth_map: TruthMap | None,
+        counts: AssociationCounts,
+        observed_truth: set[int],
+    ) -> Result:
+        k = len(self.stamps)
+        truth_stamps, truth_poses = truth.sorted_arrays()
+        return Result(
+            config=config,
+            source_name=source_name,
+            stamps=np.array(self.stamps, dtype=float),
+            poses=np.array(self.poses).reshape(k, 3),
+            covariances=np.array(self.covariances).reshape(k, 3, 3),
+            odometry_poses=np.array(self.odometry).reshape(k, 3),
+            truth_stamps=truth_stamps,
+            truth_poses=truth_poses,
+            step_truth=np.array(self.truth).reshape(k, 3),
+            map=final_map,
+            truth_map=truth_map,
+            n_features=np.array(self.n_features, dtype=int),
+            nees=np.array(self.nees, dtype=float),
+            nis=np.array(self.nis, dtype=float),
+            nis_dof=np.array(self.nis_dof, dtype=int),
+            timings={key: np.array(v) for key, v in self.timings.items()},
+            associations=counts,
+            runtime_s=time.perf_counter() - self.started,
+            observed_truth_ids=set(observed_truth),
+        )
