@@ -70,9 +70,9 @@ def play(session: Ros2Session, bag: Path, rate: float) -> tuple[float, float]:
 
 
 def test_node_matches_lineslam_run_on_sena(ros2: Ros2Session, sena_ros2: Path) -> None:  # noqa: F811
-    from lineslam.cli import build_config
-    from lineslam.pipeline import run
+    from lineslam.configure import build_config
     from lineslam.ros2.player import bag_laser_pose
+    from lineslam.slam.step import run
     from lineslam.sources import open_source
 
     config, kind = build_config(None, sena_ros2, {})  # what `lineslam run BAG` uses

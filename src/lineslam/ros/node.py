@@ -1,6 +1,6 @@
 """lineslam's ROS 1 node: odometry and laser scans in, the line map, pose, path and tf out.
 
-A thin shell around :class:`lineslam.pipeline.Slam`, the same filter ``lineslam run`` drives:
+A thin shell around :class:`lineslam.slam.step.Slam`, the same filter ``lineslam run`` drives:
 
 * subscribes to nav_msgs/Odometry (``~odom_topic``, default /odom) and sensor_msgs/LaserScan
   (``~scan_topic``, default /scan);
@@ -49,7 +49,6 @@ except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS_HINT}") from err
 
 from lineslam.config import Config
-from lineslam.pipeline import StepOutput
 from lineslam.records import FloatArray
 from lineslam.ros import convert
 from lineslam.ros_common.core import (
@@ -65,6 +64,7 @@ from lineslam.ros_common.core import (
 from lineslam.ros_common.merge import DropCounts
 from lineslam.ros_common.messages import split_stamp
 from lineslam.ros_common.profiles import node_config as _node_config
+from lineslam.slam.telemetry import StepOutput
 
 
 @dataclass(frozen=True)

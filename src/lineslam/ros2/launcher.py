@@ -55,7 +55,7 @@ class LaunchOptions:
 def dataset_bag(number: int, data_dir: Path, cache_dir: Path) -> Path:
     """The bag of lab dataset ``number``, converted or exported into ``cache_dir`` if needed."""
     from lineslam.config import load_config
-    from lineslam.export import export_bag
+    from lineslam.jobs.export import export_bag
 
     if number == 2:
         bag = data_dir / "mines" / "exp1.bag"
@@ -105,7 +105,7 @@ class Launch:
 
     def _plan(self) -> list[tuple[str, list[str], bool]]:
         o = self.options
-        from lineslam.export import default_cache_dir, default_data_dir
+        from lineslam.jobs.export import default_cache_dir, default_data_dir
 
         data = o.data_dir or default_data_dir()
         cache = o.cache_dir or default_cache_dir()

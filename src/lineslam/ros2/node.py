@@ -61,7 +61,6 @@ except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS2_HINT}") from err
 
 from lineslam.config import Config
-from lineslam.pipeline import StepOutput
 from lineslam.records import FloatArray
 from lineslam.ros2 import convert
 from lineslam.ros_common.core import (
@@ -75,6 +74,7 @@ from lineslam.ros_common.core import (
 )
 from lineslam.ros_common.messages import pose_from_transform
 from lineslam.ros_common.profiles import node_config
+from lineslam.slam.telemetry import StepOutput
 
 #: Parameters and their defaults ("" and None: unset).
 DEFAULTS: dict[str, Any] = {

@@ -23,10 +23,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from lineslam.config import Config
-from lineslam.pipeline import Slam, StepOutput, resolve_frontend
 from lineslam.records import FloatArray, Record
 from lineslam.ros_common import messages
 from lineslam.ros_common.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
+from lineslam.slam.step import Slam, resolve_frontend
+from lineslam.slam.telemetry import StepOutput
 
 ODOM = "odom"
 SCAN = "scan"

@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from lineslam.config import Config, load_config
+from lineslam.config import Config
+from lineslam.configure import layered_config
 from lineslam.errors import LineslamError
-from lineslam.sources.recommended import recommended_config
 
 PROFILES = ("rosbag", "sim")
 
@@ -25,6 +25,5 @@ def node_config(profile: str, path: str = "", overrides: Any = None) -> Config:
     overrides = overrides or {}
     if not isinstance(overrides, dict):
         raise LineslamError(f"overrides must be a dict of config sections, got {overrides!r}")
-    base = recommended_config(profile)
-    base.pop("source", None)  # a node reads ROS topics, not a file source
-    return load_config(Path(path) if path else None, dict(overrides), base=base)
+    # keep_source=False: a node reads ROS topics, not a file source.
+    return layered_config(profile, Path(path) if path else None, dict(overrides), keep_source=False)
