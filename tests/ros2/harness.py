@@ -34,7 +34,13 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script (the probe): make `tests` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tests.ros_harness import RosProcess, stop_process, wait_until
+from tests.ros_harness import (
+    RosProcess,
+    _same_process_alive,
+    descendants,
+    stop_process,
+    wait_until,
+)
 
 PYTHON = sys.executable
 ROS2_MODULES = (
@@ -177,6 +183,14 @@ class Ros2Session:
         """Stop every process this session started, newest first."""
         while self.processes:
             self.stop(self.processes[-1])
+
+
+def descendants_alive(process: RosProcess) -> list[Callable[[], bool]]:
+    """For each process below ``process`` now: a check whether that same process still runs."""
+    return [
+        (lambda pid=pid, started=started: _same_process_alive(pid, started))
+        for pid, started in descendants(process.pid).items()
+    ]
 
 
 def _param_text(value: Any) -> str:
