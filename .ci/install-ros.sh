@@ -3,7 +3,8 @@
 # its integration tests. Idempotent and non-interactive; returns at once when all is installed.
 #
 #   bash .ci/install-ros.sh            # the headless set the node and the tests need
-#   bash .ci/install-ros.sh --rviz     # also rviz, for the shipped lineslam.rviz view
+#   bash .ci/install-ros.sh --rviz     # also rviz and a display stack (Xvfb, xwd, ImageMagick)
+#                                      # for lineslam.rviz and its screenshot test
 #
 # Debian ships ROS 1 as ordinary packages (no /opt/ros, no setup.bash to source): roscore,
 # rosbag, roslaunch in /usr/bin, Python modules in /usr/lib/python3/dist-packages, packages
@@ -26,7 +27,7 @@ packages=(
   python3-visualization-msgs
 )
 if [[ "${1:-}" == "--rviz" ]]; then
-  packages+=(rviz)
+  packages+=(rviz xvfb xauth x11-apps imagemagick)
 fi
 
 missing=()
@@ -38,7 +39,7 @@ for pkg in "${packages[@]}"; do
 done
 
 if [[ ${#missing[@]} -eq 0 ]]; then
-  echo "install-ros: ROS 1 packages already installed"
+  echo "install-ros: packages already installed"
   exit 0
 fi
 

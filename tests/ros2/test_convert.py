@@ -95,3 +95,37 @@ def test_published_messages_carry_the_estimate() -> None:
     back = messages.scan_record(scan, 5.0, np.zeros(3))
     np.testing.assert_array_equal(back.ranges, record.ranges)
     assert scan.angle_max == pytest.approx(1.0)  # type: ignore[attr-defined]
+
+
+def test_map_markers_bands_are_the_lateral_sigmas_at_each_end() -> None:
+    require_ros2()
+    from types import SimpleNamespace
+
+    from lineslam.ros2 import convert
+    from lineslam.ros_common import messages
+
+    rng = np.random.default_rng(2)
+    n = 40
+    lines = np.c_[rng.uniform(0.5, 8.0, n), rng.uniform(-3.0, 3.0, n)]
+    normal = np.c_[np.cos(lines[:, 1]), np.sin(lines[:, 1])]
+    direction = np.c_[-np.sin(lines[:, 1]), np.cos(lines[:, 1])]
+    s = np.sort(rng.uniform(-4.0, 4.0, (n, 2)), axis=1)
+    ends = lines[:, 0, None, None] * normal[:, None, :] + s[:, :, None] * direction[:, None, :]
+    ends[7] = np.nan  # a line never seen whole: not drawn
+    a = rng.normal(size=(n, 2, 2)) * 0.01
+    covs = a @ a.transpose(0, 2, 1) + 1e-6 * np.eye(2)
+    snapshot = SimpleNamespace(ids=np.arange(n) + 100, lines=lines, covariances=covs, extents=ends)
+    hdr = convert.BUILD.header(convert.time_msg(1.0), "map")
+    array = convert.BUILD.map_markers(snapshot, hdr, sigmas=2.0)
+    by_ns = {m.ns: m for m in array.markers if m.ns in ("segments", "uncertainty")}
+    seg = np.array([[p.x, p.y] for p in by_ns["segments"].points]).reshape(-1, 2, 2)
+    band = np.array([[p.x, p.y] for p in by_ns["uncertainty"].points]).reshape(-1, 2, 2, 2)
+    shown = [k for k in range(n) if k != 7]
+    np.testing.assert_allclose(seg, ends[shown])
+    for row, k in enumerate(shown):
+        sigma = 2.0 * messages.lateral_sigma(lines[k], covs[k], ends[k])
+        np.testing.assert_allclose(band[row, 0], ends[k] + sigma[:, None] * normal[k], atol=1e-12)
+        np.testing.assert_allclose(band[row, 1], ends[k] - sigma[:, None] * normal[k], atol=1e-12)
+    labels = [m for m in array.markers if m.ns == "ids"]
+    assert [m.id for m in labels] == [100 + k for k in shown]
+    assert array.markers[0].action == array.markers[0].DELETEALL

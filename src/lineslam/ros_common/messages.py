@@ -166,6 +166,15 @@ def lateral_sigma(line: FloatArray, covariance: FloatArray, points: FloatArray) 
     return np.sqrt(np.maximum(var, 0.0))
 
 
+def _lateral_sigmas(phi: FloatArray, covariances: FloatArray, ends: FloatArray) -> FloatArray:
+    """:func:`lateral_sigma` of m lines at their two endpoints at once: (m, 2)."""
+    t = np.stack([-np.sin(phi), np.cos(phi)], axis=1)  # (m, 2)
+    s = np.einsum("mkj,mj->mk", ends, t)  # p·t at each end, (m, 2)
+    c = covariances
+    var = c[:, None, 0, 0] - 2.0 * s * c[:, None, 0, 1] + s * s * c[:, None, 1, 1]
+    return np.sqrt(np.maximum(var, 0.0))
+
+
 def world_segments(pose: FloatArray, endpoints: FloatArray) -> FloatArray:
     """Base-frame segment endpoints (k, 2, 2) placed in the world at ``pose``."""
     ends = np.asarray(endpoints, dtype=float).reshape(-1, 2)
@@ -270,8 +279,11 @@ class MessageBuilder:
     def _color(self, r: float, g: float, b: float, a: float = 1.0) -> Any:
         return self.types.ColorRGBA(r=r, g=g, b=b, a=a)
 
-    def _points(self, xy: Iterable[Sequence[float]]) -> list[Any]:
-        return [self.types.Point(x=float(p[0]), y=float(p[1]), z=0.0) for p in xy]
+    def _points(self, xy: Any) -> list[Any]:
+        point = self.types.Point
+        return [
+            point(x=x, y=y, z=0.0) for x, y in np.asarray(xy, dtype=float).reshape(-1, 2).tolist()
+        ]
 
     def _line_list(self, hdr: Any, ns: str, width: float, color: Any) -> Any:
         marker = self.types.Marker(header=hdr, ns=ns, id=0, type=self.types.Marker.LINE_LIST)
@@ -315,20 +327,24 @@ class MessageBuilder:
         lines = np.asarray(snapshot.lines, dtype=float).reshape(-1, 2)
         covs = np.asarray(snapshot.covariances, dtype=float).reshape(-1, 2, 2)
         extents = np.asarray(snapshot.extents, dtype=float).reshape(-1, 2, 2)
+        # Vectorized over features: message construction, not numpy, should be the cost.
+        shown = np.all(np.isfinite(extents.reshape(-1, 4)), axis=1)
+        ends = extents[shown]
+        segments.points.extend(self._points(ends.reshape(-1, 2)))
+        phi = lines[shown, 1]
+        normal = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+        sig = sigmas * _lateral_sigmas(phi, covs[shown], ends)  # (m, 2): at both ends
+        good = np.all(np.isfinite(sig), axis=1)
+        offset = sig[:, :, None] * normal[:, None, :]  # (m, 2 ends, 2 xy)
+        bands = np.stack([ends + offset, ends - offset], axis=1)[good]  # (m, ±, end, xy)
+        band.points.extend(self._points(bands.reshape(-1, 2)))
         labels: list[Any] = []
-        for k in range(ids.shape[0]):
-            ends = extents[k]
-            if not np.all(np.isfinite(ends)):
-                continue
-            segments.points.extend(self._points(ends))
-            phi = float(lines[k, 1])
-            normal = np.array([math.cos(phi), math.sin(phi)])
-            sig = sigmas * lateral_sigma(lines[k], covs[k], ends)
-            if np.all(np.isfinite(sig)):
-                for side in (1.0, -1.0):
-                    band.points.extend(self._points(ends + side * sig[:, None] * normal))
-            if show_ids:
-                labels.append(self._label(hdr, int(ids[k]), ends.mean(axis=0)))
+        if show_ids:
+            middles = ends.mean(axis=1)
+            labels = [
+                self._label(hdr, int(ident), middle)
+                for ident, middle in zip(ids[shown], middles, strict=True)
+            ]
         markers.extend([segments, band, *labels])
 
         if observed_segments is not None:
