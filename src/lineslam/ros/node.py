@@ -85,6 +85,7 @@ class NodeParams:
     idle_flush: float = 1.0  # s without messages: process scans still waiting for odometry
     publish_tf: bool = True
     transform_tolerance: float = 0.1  # s the map→odom transform is dated ahead (as amcl does)
+    tf_publish_period: float = 0.05  # s between republications of map→odom at "now" (0: off)
     path_max: int = 0  # 0: keep the whole path
     queue_size: int = 10000
 
@@ -110,6 +111,7 @@ class NodeParams:
             transform_tolerance=float(
                 rospy.get_param("~transform_tolerance", cls.transform_tolerance)
             ),
+            tf_publish_period=float(rospy.get_param("~tf_publish_period", cls.tf_publish_period)),
             path_max=int(rospy.get_param("~path_max", cls.path_max)),
             queue_size=int(rospy.get_param("~queue_size", cls.queue_size)),
         )
@@ -197,6 +199,13 @@ class LineslamNode:
             path_max=params.path_max,
             transform_tolerance=params.transform_tolerance,
         )
+
+        self._tf_timer = None
+        if params.publish_tf and params.tf_publish_period > 0.0:
+            self._tf_timer = rospy.Timer(
+                rospy.Duration.from_sec(params.tf_publish_period),
+                lambda _event: self.outputs.republish_tf(rospy.Time.now().to_sec()),
+            )
 
         self._subscribers = [
             rospy.Subscriber(

@@ -93,6 +93,7 @@ DEFAULTS: dict[str, Any] = {
     "idle_flush": 1.0,
     "publish_tf": True,
     "transform_tolerance": 0.1,
+    "tf_publish_period": 0.05,  # s between republications of map→odom at "now" (0: off)
     "path_max": 0,
     "queue_size": 1000,
     "scan_reliability": "best_effort",
@@ -230,6 +231,13 @@ class LineslamNode(Node):
             path_max=int(params["path_max"]),
             transform_tolerance=float(params["transform_tolerance"]),
         )
+
+        period = float(params["tf_publish_period"])
+        if tf_sink is not None and period > 0.0:
+            self.create_timer(
+                period,
+                lambda: self.outputs.republish_tf(self.get_clock().now().nanoseconds * 1e-9),
+            )
 
         depth = int(params["queue_size"])
         reliable = QoSProfile(

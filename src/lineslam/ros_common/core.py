@@ -12,6 +12,7 @@ its message classes (through a :class:`~lineslam.ros_common.messages.MessageBuil
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import traceback
@@ -257,6 +258,9 @@ class OutputPublisher:
         self.frames = frames
         self.transform_tolerance = transform_tolerance
         self._path: deque[Any] = deque(maxlen=path_max or None)
+        self._tf_lock = threading.Lock()
+        self._map_to_odom: FloatArray | None = None
+        self._tf_sent = -math.inf  # newest map→odom stamp sent: tf wants them increasing
 
     def publish(self, output: StepOutput, stamp: Any, map_to_odom: FloatArray | None) -> None:
         """Publish one step; ``stamp`` is the scan's exact ROS time (see NodeCore.ros_stamp)."""
@@ -273,12 +277,30 @@ class OutputPublisher:
             observed = messages.world_segments(pose, output.observations.endpoints)
         self.sinks.map(build.map_markers(output.map, hdr, observed_segments=observed))
 
-        if self.sinks.tf is not None and map_to_odom is not None:
+        if map_to_odom is not None and np.all(np.isfinite(map_to_odom)):
+            with self._tf_lock:
+                self._map_to_odom = np.array(map_to_odom, dtype=float)
             # Dated ahead of the scan, so that tf users asking for "now" (rviz, planners)
             # find map→odom until the next step publishes it again, as amcl and gmapping do.
-            if np.all(np.isfinite(map_to_odom)):
-                ahead = self.stamps.from_seconds(
-                    self.stamps.to_seconds(stamp) + self.transform_tolerance
-                )
-                tf_hdr = build.header(ahead, self.frames.map)
-                self.sinks.tf(build.transform_msg(map_to_odom, tf_hdr, self.frames.odom))
+            self._send_tf(self.stamps.to_seconds(stamp) + self.transform_tolerance)
+
+    def republish_tf(self, now: float) -> None:
+        """Send the newest map→odom again, dated ``now`` + tolerance (a timer calls this).
+
+        Why: a filter step ends some time after its scan arrived, so between steps (and for as
+        long as the filter lags behind the sensor) the scans and odometry arriving are newer
+        than the last map→odom, and a display of the scan in the map frame (rviz's LaserScan
+        with its tf message filter) would wait for a transform that comes too late and drop
+        the scan. Republishing the latest estimate at the current time, as slam_gmapping does,
+        keeps map→odom ahead of the data; it changes only at steps, so nothing is invented.
+        """
+        self._send_tf(now + self.transform_tolerance)
+
+    def _send_tf(self, stamp: float) -> None:
+        with self._tf_lock:
+            map_to_odom = self._map_to_odom
+            if self.sinks.tf is None or map_to_odom is None or stamp <= self._tf_sent:
+                return
+            self._tf_sent = stamp
+        hdr = self.build.header(self.stamps.from_seconds(stamp), self.frames.map)
+        self.sinks.tf(self.build.transform_msg(map_to_odom, hdr, self.frames.odom))
