@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -104,19 +106,25 @@ def main() -> int:
         scans = [c for c in reader.connections if c.topic == "/scan"]
         stamps = [t for _, t, _ in reader.messages(connections=scans)]
     bag_seconds = (stamps[-1] - stamps[0]) * 1e-9
-    play_seconds = bag_seconds / args.rate
-    arriving = len(stamps) / play_seconds
-    received = [p["received"] for p in poses]
+    arriving = len(stamps) / (bag_seconds / args.rate)
+    received = np.array([p["received"] for p in poses])
     processed = (len(poses) - 1) / (received[-1] - received[0]) if len(poses) > 1 else 0.0
-    lag = received[-1] - (t0 + play_seconds) if poses else float("nan")
+    # When each pose was due: the player's start (the wall time of its "messages from" log
+    # line) plus its scan's bag time / rate. The lag is how long after that it arrived.
+    start = float(published[0].split("]")[1].strip(" [")) if published else t0
+    pose_stamps = np.array([p["stamp"] for p in poses])
+    lags = received - (start + (pose_stamps - stamps[0] * 1e-9) / args.rate)
     summary = node_log.strip().splitlines()[-1] if node_log.strip() else ""
     print(f"bag: {bag} ({len(stamps)} scans over {bag_seconds:.1f} s), rate {args.rate:g}×")
     print(published[0] if published else "")
-    print("| scans | arriving [scans/s] | processed [scans/s] | ratio | last pose after end [s] |")
+    print(
+        "| scans | arriving [scans/s] | processed [scans/s] | ratio | lag median / p95 / max [s] |"
+    )
     print("|---|---|---|---|---|")
     print(
         f"| {len(poses)} of {len(stamps)} | {arriving:.1f} | {processed:.1f} | "
-        f"{processed / arriving:.2f} | {lag:.2f} |"
+        f"{processed / arriving:.2f} | {np.median(lags):.2f} / {np.percentile(lags, 95):.2f} / "
+        f"{lags.max():.2f} |"
     )
     print(f"node: {summary}")
     return 0
