@@ -178,6 +178,13 @@ class Launch:
 
 def launch(options: LaunchOptions) -> int:
     """Run the launch until it ends; the exit code of the SLAM node (or simulator)."""
+    import importlib.util
+
+    from lineslam.errors import DependencyError
+    from lineslam.ros2 import ROS2_HINT
+
+    if importlib.util.find_spec("rclpy") is None:
+        raise DependencyError(f"rclpy not found in {PYTHON}: {ROS2_HINT}")
     run = Launch(options)
 
     def on_term(signum: int, frame: object) -> None:
