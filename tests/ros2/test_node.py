@@ -71,8 +71,8 @@ def play(session: Ros2Session, bag: Path, rate: float) -> tuple[float, float]:
 
 def test_node_matches_lineslam_run_on_sena(ros2: Ros2Session, sena_ros2: Path) -> None:  # noqa: F811
     from lineslam.configure import build_config
+    from lineslam.jobs.runner import run
     from lineslam.ros2.player import bag_laser_pose
-    from lineslam.slam.step import run
     from lineslam.sources import open_source
 
     config, kind = build_config(None, sena_ros2, {})  # what `lineslam run BAG` uses

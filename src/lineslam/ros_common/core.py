@@ -24,10 +24,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from lineslam.config import Config
+from lineslam.jobs.runner import slam_for
 from lineslam.records import FloatArray, Record
 from lineslam.ros_common import messages
 from lineslam.ros_common.merge import DropCounts, RateLimiter, Released, TimeOrderedMerger
-from lineslam.slam.step import Slam, resolve_frontend
+from lineslam.slam.step import Slam
 from lineslam.slam.telemetry import StepOutput
 
 ODOM = "odom"
@@ -80,9 +81,7 @@ class NodeCore:
         # A node gets raw scans, so "auto" means lines extracted from scans, as for a bag.
         # Every step is collected: one odometry message can complete several waiting scans.
         self._outputs: list[StepOutput] = []
-        self.slam = Slam(
-            config, frontend=resolve_frontend(config, "rosbag"), on_step=self._outputs.append
-        )
+        self.slam: Slam = slam_for(config, "rosbag", on_step=self._outputs.append)
         self._max_valid_range = config.source.max_valid_range_m
         self._lock = threading.Condition()
         self._merger: TimeOrderedMerger[Any] = TimeOrderedMerger(

@@ -27,6 +27,7 @@ import numpy as np
 from lineslam.errors import LineslamError
 from lineslam.geometry import transform_points
 from lineslam.records import FloatArray, OdometryRecord, ScanRecord
+from lineslam.sources.rosbag import laser_scan_fields, scan_from_message
 
 
 class InvalidMessage(LineslamError):
@@ -90,28 +91,20 @@ def scan_record(
 ) -> ScanRecord:
     """A LaserScan as a ScanRecord; invalid readings (NaN, inf, out of range) are kept as is.
 
-    Ranges travel as float32 in the message, exactly as a bag stores them; they are widened to
-    float64 without rounding, so the node and a bag reader see the same numbers. A
-    ``max_valid_range`` (the config's ``source.max_valid_range_m``) caps ``range_max`` as the
-    bag reader does.
+    The conversion is the bag reader's own (:func:`lineslam.sources.rosbag.scan_from_message`:
+    float32 fields widened without rounding, ``range_max`` capped by ``max_valid_range``), so
+    the node and ``lineslam run`` see the same numbers; a scan whose geometry is not a scan is
+    refused here (InvalidMessage) before it can reach the filter.
     """
-    ranges = np.asarray(msg.ranges, dtype=np.float32).astype(np.float64)
-    angle_min = float(np.float32(msg.angle_min))
-    angle_increment = float(np.float32(msg.angle_increment))
-    range_min = float(np.float32(msg.range_min))
-    range_max = float(np.float32(msg.range_max))
-    _check_scan(stamp, angle_min, angle_increment, range_min, range_max, laser_pose)
-    if max_valid_range is not None and range_max > max_valid_range:
-        range_max = float(max_valid_range)
-    return ScanRecord(
-        stamp=stamp,
-        angle_min=angle_min,
-        angle_increment=angle_increment,
-        ranges=ranges,
-        range_min=range_min,
-        range_max=range_max,
-        laser_pose=np.asarray(laser_pose, dtype=float).reshape(3).copy(),
+    _check_scan(
+        stamp,
+        float(np.float32(msg.angle_min)),
+        float(np.float32(msg.angle_increment)),
+        float(np.float32(msg.range_min)),
+        float(np.float32(msg.range_max)),
+        laser_pose,
     )
+    return scan_from_message(msg, stamp, laser_pose, max_valid_range)
 
 
 def _check_scan(
@@ -262,16 +255,9 @@ class MessageBuilder:
 
     def laser_scan_msg(self, record: ScanRecord, hdr: Any) -> Any:
         """A ScanRecord as sensor_msgs/LaserScan (bearing i = angle_min + i · angle_increment)."""
-        n = int(record.ranges.shape[0])
         return self.types.LaserScan(
             header=hdr,
-            angle_min=float(record.angle_min),
-            angle_max=float(record.angle_min + record.angle_increment * max(n - 1, 0)),
-            angle_increment=float(record.angle_increment),
-            time_increment=0.0,
-            scan_time=0.0,
-            range_min=float(record.range_min),
-            range_max=float(record.range_max),
+            **laser_scan_fields(record),
             ranges=[float(r) for r in record.ranges],
             intensities=[],
         )
