@@ -59,6 +59,8 @@ if TYPE_CHECKING:
     from lineslam.frontend.icp import ReferenceScan
 
 TIMING_KEYS = ("predict", "associate", "update", "augment", "step")
+#: Truth records kept for interpolation when the run keeps no history.
+_TRUTH_KEPT = 256
 
 
 @dataclass(frozen=True)
@@ -169,13 +171,17 @@ class Slam:
         truth_map: TruthMap | None = None,
         frontend: str = "lines",
         on_step: Callable[[StepOutput], None] | None = None,
+        history: bool = True,
     ) -> None:
+        """``history=False`` keeps no per-step history (``result()`` then has no trajectory),
+        so memory stays flat over an unbounded run (the ROS node, the soak benchmark)."""
         if frontend not in ("lines", "scan"):
             raise ValueError(f"frontend must be 'lines' or 'scan', got {frontend!r}")
         self.config = config
         self.truth_map = truth_map
         self.frontend = frontend
         self.on_step = on_step
+        self.history = history
         self.state: JointState | None = None
         self._gate = chi2_threshold(config.association.confidence, 2)
         self._odom: deque[OdometryRecord] = deque(maxlen=256)
@@ -229,6 +235,8 @@ class Slam:
             self._add_motion(record)
         elif isinstance(record, TruthRecord):
             self._truth.append((record.stamp, np.asarray(record.pose, dtype=float)))
+            if not self.history and len(self._truth) > 2 * _TRUTH_KEPT:
+                del self._truth[:-_TRUTH_KEPT]
         elif isinstance(record, ScanRecord):
             self._last_scan = record
             if self.frontend == "scan":
@@ -928,7 +936,31 @@ class Slam:
             deleted_feature_ids=list(deleted or []),
             motion_source=motion_source,
         )
-        self._h_stamps.append(event.stamp)
+        self._step += 1
+        self.latest = out
+        if self.history:
+            self._append_history(event.stamp, out, truth, nis, nis_dof, timings)
+        if self.on_step is not None:
+            self.on_step(out)
+
+    @property
+    def steps_done(self) -> int:
+        """Filter steps taken so far."""
+        return self._step
+
+    def _append_history(
+        self,
+        stamp: float,
+        out: StepOutput,
+        truth: FloatArray | None,
+        nis: float,
+        nis_dof: int,
+        timings: dict[str, float],
+    ) -> None:
+        assert self.state is not None
+        state = self.state
+        pose, cov, nees = out.pose, out.pose_covariance, out.nees
+        self._h_stamps.append(stamp)
         self._h_poses.append(pose)
         self._h_cov.append(cov)
         self._h_odom.append(out.odometry_pose)
@@ -939,10 +971,6 @@ class Slam:
         self._h_nis_dof.append(nis_dof)
         for k in TIMING_KEYS:
             self._h_timing[k].append(timings[k])
-        self._step += 1
-        self.latest = out
-        if self.on_step is not None:
-            self.on_step(out)
 
     def result(self, source_name: str = "") -> Result:
         """The run so far as a Result (callable at any time, e.g. after an interruption)."""
