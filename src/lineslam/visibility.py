@@ -96,45 +96,96 @@ def lines_in_view(
     min_len = max(config.min_visible_length_m, VIEW_MARGIN * observer_min_length_m)
     min_beams = int(np.ceil(VIEW_MARGIN * observer_min_points))
     cos_grazing = np.cos(np.deg2rad(MAX_INCIDENCE_DEG))
-    near = _segments_within(laser[:2], extents, max_range)
-    out: list[bool] = []
-    for extent, close in zip(extents, near, strict=True):
-        if extent is None or not close:
-            out.append(False)
-            continue
-        a, b = np.asarray(extent, dtype=float)
-        length = float(np.hypot(*(b - a)))
-        if length < min_len:
-            out.append(False)
-            continue
-        k = max(2, int(np.ceil(length / LINE_SAMPLE_STEP_M)) + 1)
-        t = np.linspace(0.0, 1.0, k)
-        d = a + t[:, None] * (b - a) - laser[:2]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
-        inside &= (dist < max_range) & (dist > scan.range_min)
-        direction = (b - a) / length
-        normal = np.array([-direction[1], direction[0]])
-        inside &= np.abs(d @ normal) / np.maximum(dist, 1e-9) > cos_grazing
-        reading = np.full(k, np.nan)
-        reading[inside] = ranges[beam[inside]]
-        no_return = np.isinf(reading) | (reading >= cap)
-        unoccluded = inside & (no_return | (reading >= dist - config.occlusion_margin_m))
-        start, stop = longest_run(unoccluded)
-        span = float((t[stop - 1] - t[start]) * length) if stop - start >= 2 else 0.0
-        beams = int(np.unique(beam[start:stop]).size)
-        out.append(span >= min_len and beams >= min_beams)
-    return out
+    segs = _segment_array(extents)
+    a, b = segs[:, 0], segs[:, 1]
+    length = np.hypot(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
+    judged = np.flatnonzero(_segments_within(laser[:2], segs, max_range) & (length >= min_len))
+    out = np.zeros(len(extents), dtype=bool)
+    if judged.size == 0:
+        return out.tolist()
+    # Sample all judged lines at once: sample s belongs to line seg[s], at t = i / (k − 1).
+    a, b, length = a[judged], b[judged], length[judged]
+    k = np.maximum(2, np.ceil(length / LINE_SAMPLE_STEP_M).astype(int) + 1)
+    first = np.concatenate([[0], np.cumsum(k)[:-1]])
+    seg = np.repeat(np.arange(judged.size), k)
+    i = np.arange(seg.size) - first[seg]
+    t = i * (1.0 / (k - 1))[seg]  # as np.linspace(0, 1, k) computes it, ends exact
+    t[first + k - 1] = 1.0
+    ab = b - a
+    d = a[seg] + t[:, None] * ab[seg] - laser[:2]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
+    inside &= (dist < max_range) & (dist > scan.range_min)
+    direction = ab / length[:, None]
+    normal = np.column_stack([-direction[:, 1], direction[:, 0]])[seg]
+    incidence = np.abs(d[:, 0] * normal[:, 0] + d[:, 1] * normal[:, 1])
+    inside &= incidence / np.maximum(dist, 1e-9) > cos_grazing
+    reading = np.full(seg.size, np.nan)
+    reading[inside] = ranges[beam[inside]]
+    no_return = np.isinf(reading) | (reading >= cap)
+    unoccluded = inside & (no_return | (reading >= dist - config.occlusion_margin_m))
+    start, stop = _longest_runs(unoccluded, first, k)
+    s0, s1 = first + start, first + np.maximum(stop, 1) - 1
+    span = np.where(stop - start >= 2, (t[s1] - t[s0]) * length, 0.0)
+    beams = _distinct_in_runs(beam, s0, stop - start)
+    out[judged] = (span >= min_len) & (beams >= min_beams)
+    return out.tolist()
 
 
-def _segments_within(
-    origin: FloatArray, extents: Sequence[FloatArray | None], max_range: float
-) -> np.ndarray:
-    """Whether any point of each segment lies within ``max_range`` of ``origin`` (vectorized
-    pre-filter: most of a large map is out of range, and sampling it would dominate a step)."""
-    segs = np.array([np.full((2, 2), np.nan) if e is None else e for e in extents]).reshape(
-        -1, 2, 2
-    )
+def _segment_array(extents: Sequence[FloatArray | None]) -> FloatArray:
+    """Extents as one (n, 2, 2) array, NaN for features without one."""
+    segs = np.full((len(extents), 2, 2), np.nan)
+    for j, e in enumerate(extents):
+        if e is not None:
+            segs[j] = e
+    return segs
+
+
+def _longest_runs(
+    mask: np.ndarray, first: np.ndarray, k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per group of ``mask`` (group g = mask[first[g] : first[g] + k[g]]), [start, stop) of its
+    longest run of True relative to the group (the earliest of equal runs; (0, 0) when none),
+    as :func:`longest_run` gives for each group alone."""
+    groups = first.size
+    # One False between consecutive groups and at both ends keeps runs inside their group.
+    padded = np.zeros(mask.size + groups + 1, dtype=np.int8)
+    padded[np.arange(mask.size) + np.repeat(np.arange(groups), k) + 1] = mask
+    edges = np.flatnonzero(np.diff(padded))
+    starts, stops = edges[0::2], edges[1::2]
+    start_out, stop_out = np.zeros(groups, dtype=int), np.zeros(groups, dtype=int)
+    if starts.size == 0:
+        return start_out, stop_out
+    # An edge at p (padded[p + 1] differs from padded[p]) is sample p − g of group g.
+    padded_first = first + np.arange(groups)
+    group = np.searchsorted(padded_first, starts, side="right") - 1
+    order = np.lexsort((starts, -(stops - starts), group))  # longest first, then earliest
+    best = order[np.flatnonzero(np.diff(np.concatenate([[-1], group[order]])))]
+    g = group[best]
+    start_out[g] = starts[best] - padded_first[g]
+    stop_out[g] = stops[best] - padded_first[g]
+    return start_out, stop_out
+
+
+def _distinct_in_runs(values: np.ndarray, begin: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Number of distinct values[begin[g] : begin[g] + count[g]] for each group g."""
+    groups = begin.size
+    total = int(count.sum())
+    if total == 0:
+        return np.zeros(groups, dtype=int)
+    owner = np.repeat(np.arange(groups), count)
+    offsets = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    picked = values[np.repeat(begin, count) + offsets]
+    order = np.lexsort((picked, owner))
+    o, v = owner[order], picked[order]
+    fresh = np.ones(total, dtype=bool)
+    fresh[1:] = (o[1:] != o[:-1]) | (v[1:] != v[:-1])
+    return np.bincount(o[fresh], minlength=groups)
+
+
+def _segments_within(origin: FloatArray, segs: FloatArray, max_range: float) -> np.ndarray:
+    """Whether any point of each segment (n, 2, 2) lies within ``max_range`` of ``origin``
+    (a cheap pre-filter: most of a large map is out of range)."""
     a, b = segs[:, 0], segs[:, 1]
     ab = b - a
     length2 = np.einsum("nd,nd->n", ab, ab)
