@@ -225,7 +225,7 @@ def joint_predicted_covariance(
     k = cols.shape[0]
     idx = compat.feature_indices[cols]
     rows = np.concatenate([np.arange(3), (3 + 2 * idx[:, None] + np.arange(2)).ravel()]).astype(int)
-    p_sub = state.P[np.ix_(rows, rows)]
+    p_sub = state.covariance_block(rows)
     h = np.zeros((2 * k, 3 + 2 * k))
     h[:, :3] = compat.h_r[cols].reshape(2 * k, 3)
     for a in range(k):

@@ -1,10 +1,18 @@
-"""`lineslam bench`: per-step filter cost against a bare rank-10 covariance update, and the
-costs of JCBB (against nearest neighbour) and of ICP odometry per scan.
+"""`lineslam bench`: per-step filter cost against the memory floor and a bare rank-10
+covariance update, and the costs of JCBB (against nearest neighbour) and of ICP odometry per
+scan.
 
-The reference operation is P − K S Kᵀ for an N×N P and a 10-row update (m = 5 line
-observations): the irreducible O(m·N²) part of any EKF update. A whole lineslam step
-(predict, associate, update, augment one new line) should cost a small multiple of it.
-Each repetition starts from a fresh copy of the same state, so sizes stay fixed.
+Two references, both measured in the same run on an N×N array:
+
+* the roofline: one read and one write pass over P (``np.add(p, 0.0, out=p)`` on a
+  contiguous N×N array): an EKF update must at least touch every entry of P once, so this is
+  its floor once P is out of cache;
+* the bare update P − K S Kᵀ for a 10-row update (m = 5 line observations), written the
+  obvious way (one N×N temporary).
+
+A whole lineslam step (predict, associate, update, augment one new line) is reported as a
+multiple of both. Each repetition starts from a fresh copy of the same state, so sizes stay
+fixed. The fitted exponent of step time against N (sizes with N ≥ 400) should be 2.
 """
 
 from __future__ import annotations
@@ -26,16 +34,19 @@ from lineslam.state import JointState
 
 STAGES = ("predict", "associate", "update", "augment", "step")
 FILTER_COLUMNS = [
-    "n", "N", "predict_ms", "associate_ms", "update_ms", "augment_ms", "step_ms",
-    "bare_rank10_ms", "step_over_bare",
+    "n", "N", "P_MB", "pass_ms", "predict_x", "associate_x", "update_x", "augment_x", "step_ms",
+    "step_x", "steps_per_s", "bare_rank10_ms", "update_over_bare", "step_over_bare",
 ]  # fmt: skip
+#: Sizes whose P (with the copies the benchmark makes) does not fit in memory are skipped.
+_MEMORY_COPIES = 4
 
 
 def _random_map(n: int, rng: np.random.Generator) -> JointState:
     state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-3, 1e-3, 1e-4]), capacity=n + 16)
     z = np.column_stack([rng.uniform(0.5, 30.0, n), rng.uniform(-np.pi, np.pi, n)])
     r = np.tile(np.diag([1e-3, 1e-4]), (n, 1, 1))
-    state.augment(z, r, FeatureKind.LINE)
+    for start in range(0, n, 64):  # in chunks: one augment of n lines would need (2n)² scratch
+        state.augment(z[start : start + 64], r[start : start + 64], FeatureKind.LINE)
     for _ in range(3):  # correlate the map with the robot like a real run does
         state.predict(np.array([0.1, 0.0, 0.01]), np.diag([1e-4, 1e-4, 1e-5]))
     return state
@@ -103,23 +114,63 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
     row["step_ms"] = _median_ms(base, whole_step, repeats)
 
     dim = base.dim
-    p = rng.normal(size=(dim, dim))
-    p = p @ p.T
-    k = rng.normal(size=(dim, 2 * m))
-    s = rng.normal(size=(2 * m, 2 * m))
-    s = s @ s.T + np.eye(2 * m)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.subtract(p, k @ s @ k.T, out=p)
-        times.append(time.perf_counter() - t0)
-    row["bare_rank10_ms"] = float(np.median(times) * 1e3)
+    p = base.P.copy()  # contiguous N×N, the same numbers
+    k = rng.normal(size=(dim, 2 * m)) * 1e-3
+    s = np.eye(2 * m)
+
+    def timed(work: Callable[[], object]) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times) * 1e3)
+
+    row["P_MB"] = dim * dim * 8 / 1e6
+    row["pass_ms"] = timed(lambda: np.add(p, 0.0, out=p))
+    row["bare_rank10_ms"] = timed(lambda: np.subtract(p, k @ s @ k.T, out=p))
+    for stage in ("predict", "associate", "update", "augment", "step"):
+        row[f"{stage}_x"] = row[f"{stage}_ms"] / row["pass_ms"]
+    row["steps_per_s"] = 1e3 / row["step_ms"]
+    row["update_over_bare"] = row["update_ms"] / row["bare_rank10_ms"]
     row["step_over_bare"] = row["step_ms"] / row["bare_rank10_ms"]
     return row
 
 
+def _available_bytes() -> float:
+    """MemAvailable from /proc/meminfo (inf where unknown)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
 def filter_step_table(sizes: list[int], repeats: int = 30) -> list[dict[str, Any]]:
-    return [filter_step_row(n, repeats=repeats) for n in sizes]
+    """One row per size; a size whose P does not fit in memory gets a row saying so."""
+    rows: list[dict[str, Any]] = []
+    for n in sizes:
+        dim = 3 + 2 * n
+        if _MEMORY_COPIES * dim * dim * 8 > _available_bytes():
+            rows.append({c: "skipped: memory" if c == "P_MB" else "" for c in FILTER_COLUMNS})
+            rows[-1].update(n=n, N=dim)
+            continue
+        # Big sizes take long per repetition and are steady: fewer repetitions.
+        rows.append(filter_step_row(n, repeats=repeats if n <= 1000 else max(5, repeats // 4)))
+    return rows
+
+
+def step_exponent(rows: list[dict[str, Any]], min_dim: int = 400) -> float:
+    """Least-squares slope of log(step time) against log N over the sizes with N ≥ min_dim."""
+    pts = [(r["N"], r["step_ms"]) for r in rows if isinstance(r.get("step_ms"), float)]
+    pts = [(d, t) for d, t in pts if d >= min_dim]
+    if len(pts) < 2:
+        return float("nan")
+    d, t = np.log(np.array(pts)).T
+    return float(np.polyfit(d, t, 1)[0])
 
 
 # -- all sections -------------------------------------------------------------------------
@@ -146,7 +197,74 @@ class BenchTable:
         return table
 
 
-SECTIONS = ("filter", "extraction", "realtime", "jcbb", "icp")
+SECTIONS = ("filter", "memory", "extraction", "realtime", "jcbb", "icp")
+MEMORY_COLUMNS = [
+    "n", "N", "P_MB", "baseline_rss_MB", "peak_rss_MB", "peak_over_P", "added_over_P",
+]  # fmt: skip
+
+
+def memory_probe(n: int, steps: int = 20, seed: int = 0) -> dict[str, Any]:
+    """Peak RSS of whole filter steps at n features, in this process (run it in a fresh one:
+    ``memory_row``). ``added_over_P`` counts only what the state and the steps added."""
+
+    def rss_mb(field: str = "VmRSS") -> float:
+        # VmHWM is this process's peak RSS (ru_maxrss would carry the parent's across fork).
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
+        return float("nan")
+
+    rng = np.random.default_rng(seed)
+    baseline = rss_mb()
+    state = _random_map(n, rng)
+    gate = chi2_threshold(0.95)
+    q, u = np.diag([1e-4, 1e-4, 1e-5]), np.array([0.1, 0.0, 0.01])
+    r_obs = np.tile(np.diag([1e-3, 1e-4]), (6, 1, 1))
+    for _ in range(steps):
+        state.predict(u, q)
+        seen = rng.choice(state.n_features, size=5, replace=False)
+        z = LINE_MODEL.predict(state.pose, state.feature_values(seen))[0]
+        z[:, 0] = np.abs(z[:, 0])
+        z = np.vstack([z + rng.normal(size=(5, 2)) * [0.005, 0.002], [[40.0, 0.5]]])
+        c = compatibility(state, FeatureKind.LINE, z, r_obs)
+        a = nearest_neighbour(c, gate)
+        obs, cols = [i for i, _ in a.pairs], [col for _, col in a.pairs]
+        state.update(
+            c.feature_indices[cols],
+            c.innovations[obs, cols],
+            c.h_r[cols],
+            c.h_f[cols],
+            c.observation_covariances[obs, cols],
+        )
+        state.augment(z[a.new], r_obs[a.new], FeatureKind.LINE)
+    peak = rss_mb("VmHWM")
+    p_mb = state.dim**2 * 8 / 2**20
+    return {
+        "n": n,
+        "N": state.dim,
+        "P_MB": p_mb,
+        "baseline_rss_MB": baseline,
+        "peak_rss_MB": peak,
+        "peak_over_P": peak / p_mb,
+        "added_over_P": (peak - baseline) / p_mb,
+    }
+
+
+def memory_row(n: int) -> dict[str, Any]:
+    """:func:`memory_probe` in a fresh interpreter, so the peak is this size's alone."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json; from lineslam.bench import memory_probe; "
+        f"print(json.dumps(memory_probe({n})))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True
+    ).stdout
+    return dict(json.loads(out.strip().splitlines()[-1]))
 
 
 def realtime_row(path: Path, label: str) -> dict[str, Any]:
@@ -186,10 +304,20 @@ def run_benchmarks(
         raise ConfigError(f"unknown bench section(s): {', '.join(sorted(unknown))}")
     tables: dict[str, BenchTable] = {}
     if "filter" in wanted:
+        filter_rows = filter_step_table(sizes, repeats=repeats)
         tables["filter"] = BenchTable(
-            "filter step (median ms); m = 5 observed lines + 1 new; ratio = step / bare P−KSKᵀ",
+            "filter step; m = 5 observed lines + 1 new; *_x = stage time / one read+write pass "
+            f"over P (pass_ms); step time ∝ N^{step_exponent(filter_rows):.2f} (N ≥ 400)",
             FILTER_COLUMNS,
-            filter_step_table(sizes, repeats=repeats),
+            filter_rows,
+        )
+    if "memory" in wanted:
+        mem_sizes = [n for n in sizes if n >= 400] or sizes
+        tables["memory"] = BenchTable(
+            "peak RSS of 20 whole steps against the bytes of P (MB = 2²⁰ B); target ≤ 3× at "
+            "n = 2,000",
+            MEMORY_COLUMNS,
+            [memory_row(n) for n in mem_sizes],
         )
     if "extraction" in wanted:
         from lineslam.frontend.bench import benchmark_line_extraction

@@ -9,6 +9,12 @@ to which feature (open_vins' StateHelper idea). Layout of x (N = 3 + 2n):
 Costs: predict O(N) (only the robot rows and columns change), augment O(k·N) for k new
 features (P is kept in a buffer with spare capacity, so growing does not copy N² entries),
 update O(m·N²) for m observations, never building a dense N×N Jacobian.
+
+Storage of P. The buffer is Fortran-ordered and the update is a BLAS ``dsyrk`` downdate of its
+lower triangle in place (no N×N temporary, half the arithmetic and half the memory traffic of a
+full update): the lower triangle (i ≥ j) and the robot rows and columns are always current; the
+rest of the upper triangle is brought up to date only when the whole P is asked for (``P``).
+Every reader inside this class takes what it needs from the lower triangle.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_factor, solve_triangular
 
+from lineslam.blas import syrk_lower_inplace
 from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
 from lineslam.geometry import compound, wrap_angle
 
@@ -66,7 +73,8 @@ class JointState:
     ) -> None:
         cap = POSE_DIM + FEATURE_DIM * max(capacity, 1)
         self._x = np.zeros(cap)
-        self._P = np.zeros((cap, cap))
+        self._P = np.zeros((cap, cap), order="F")
+        self._upper_stale = False  # the upper triangle (beyond the robot rows) lags the lower
         self._dim = POSE_DIM
         self._x[:POSE_DIM] = np.asarray(pose, dtype=float)
         if covariance is not None:
@@ -82,7 +90,7 @@ class JointState:
 
         out = _copy.copy(self)
         out._x = self._x.copy()
-        out._P = self._P.copy()
+        out._P = self._P.copy(order="F")
         out.features = [_copy.copy(f) for f in self.features]
         out._kinds = self._kinds.copy()
         out._index_of_id = dict(self._index_of_id)
@@ -101,8 +109,41 @@ class JointState:
 
     @property
     def P(self) -> FloatArray:
-        """The covariance (a view: do not keep it across augment or remove)."""
+        """The covariance (a view: do not keep it across augment, update or remove)."""
+        if self._upper_stale:
+            self._mirror_lower()
         return self._P[: self._dim, : self._dim]
+
+    def _mirror_lower(self, block: int = 256) -> None:
+        """Copy the lower triangle onto the upper one, a band of columns at a time."""
+        n, p = self._dim, self._P
+        for j0 in range(0, n, block):
+            j1 = min(n, j0 + block)
+            p[:j0, j0:j1] = p[j0:j1, :j0].T
+            diag = p[j0:j1, j0:j1]
+            upper = np.triu_indices(j1 - j0, 1)
+            diag[upper] = diag.T[upper]
+        self._upper_stale = False
+
+    def _lower_take(self, rows: NDArray[np.integer], cols: NDArray[np.integer]) -> FloatArray:
+        """P[rows, cols] (broadcast index arrays) read from the lower triangle only."""
+        return self._P[np.maximum(rows, cols), np.minimum(rows, cols)]
+
+    def covariance_block(self, rows: Indices) -> FloatArray:
+        """P[rows][:, rows] (the joint covariance of a subset of the state's entries)."""
+        r = np.asarray(rows, dtype=int)
+        return self._lower_take(r[:, None], r[None, :])
+
+    def _columns(self, cols: NDArray[np.integer]) -> FloatArray:
+        """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
+        n, p = self._dim, self._P
+        if not self._upper_stale:
+            return np.ascontiguousarray(p[:n, cols])
+        out = np.empty((n, cols.shape[0]))
+        for i, c in enumerate(cols.tolist()):
+            out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
+            out[c:, i] = p[c:n, c]
+        return out
 
     @property
     def pose(self) -> FloatArray:
@@ -130,7 +171,7 @@ class JointState:
         """Marginal covariances (k, 2, 2) of features."""
         idx = np.arange(self.n_features) if indices is None else np.asarray(indices, dtype=int)
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        return self._P[rows[:, :, None], rows[:, None, :]]
+        return self._lower_take(rows[:, :, None], rows[:, None, :])
 
     def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
@@ -174,9 +215,9 @@ class JointState:
             return
         new_cap = max(dim, 2 * cap)
         x = np.zeros(new_cap)
-        p = np.zeros((new_cap, new_cap))
+        p = np.zeros((new_cap, new_cap), order="F")
         x[: self._dim] = self.x
-        p[: self._dim, : self._dim] = self.P
+        p[: self._dim, : self._dim] = self._P[: self._dim, : self._dim]
         self._x, self._P = x, p
 
     def augment(
@@ -258,7 +299,8 @@ class JointState:
         innovations (m, 2), h_r (m, 2, 3) = ∂h/∂x_r, h_f (m, 2, 2) = ∂h/∂f_j, r (m, 2, 2).
         The stacked H (2m × N) is never formed: each of its row blocks touches the robot and
         one feature, so P Hᵀ costs O(m·N). With S = L Lᵀ (Cholesky) and W = P Hᵀ L⁻ᵀ:
-            x ← x + W L⁻¹ v,    P ← P − W Wᵀ    (= P − K S Kᵀ, a symmetric downdate), O(m·N²).
+            x ← x + W L⁻¹ v,    P ← P − W Wᵀ    (= P − K S Kᵀ, a symmetric downdate), O(m·N²),
+        the downdate by BLAS dsyrk on the lower triangle of P, in place.
         """
         idx = np.asarray(feature_indices, dtype=int)
         m = idx.shape[0]
@@ -270,7 +312,7 @@ class JointState:
         cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
         pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
-        p_f = np.ascontiguousarray(p[:, cols]).reshape(n, m, FEATURE_DIM).transpose(1, 0, 2)
+        p_f = self._columns(cols).reshape(n, m, FEATURE_DIM).transpose(1, 0, 2)
         pht += np.matmul(p_f, h_f.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(n, k)
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
@@ -282,11 +324,15 @@ class JointState:
         chol, _ = cho_factor(s, lower=True, check_finite=False)
         # L⁻¹ is only 2m × 2m: inverting it once is cheaper than a triangular solve per column.
         l_inv = solve_triangular(np.tril(chol), np.eye(k), lower=True, check_finite=False)
-        w = pht @ l_inv.T  # (N, 2m) = P Hᵀ L⁻ᵀ
+        w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
         white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
-        # w @ w.T is computed by BLAS syrk, so it is exactly symmetric and P stays so.
-        p -= w @ w.T
+        syrk_lower_inplace(self._P, n, w, -1.0)
+        # Keep the robot rows and the robot block whole (predict and augment read them).
+        p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            p[i, j] = p[j, i]
+        self._upper_stale = n > POSE_DIM
         self._canonicalize()
         return UpdateReport(float(white @ white), k)
 
