@@ -200,3 +200,28 @@ def test_remove_deletes_rows_and_columns() -> None:
     # Augmenting after a removal still works and gives fresh ids.
     new = state.augment(np.array([[1.0, 0.0]]), np.array([np.eye(2)]), FeatureKind.LINE)
     assert new[0] not in ids and state.n_features == 4
+
+
+def test_remove_after_an_update_keeps_exactly_the_other_rows_and_columns() -> None:
+    """remove() compacts P in place from its lower triangle; the result must be the kept
+    rows and columns of the whole (symmetric) P, whatever features go."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        n = int(rng.integers(2, 90))
+        state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-3, 1e-3, 1e-4]), capacity=4)
+        z = np.column_stack([rng.uniform(0.5, 30.0, n), rng.uniform(-3.0, 3.0, n)])
+        state.augment(z, np.tile(np.diag([1e-3, 1e-4]), (n, 1, 1)), FeatureKind.LINE)
+        state.predict(np.array([0.1, 0.0, 0.01]), np.diag([1e-4, 1e-4, 1e-5]))
+        seen = rng.choice(n, size=min(n, 3), replace=False)
+        h_r = np.tile(np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), (seen.size, 1, 1))
+        h_f = np.tile(np.eye(2), (seen.size, 1, 1))
+        r = np.tile(np.diag([1e-2, 1e-3]), (seen.size, 1, 1))
+        state.update(seen, rng.normal(size=(seen.size, 2)) * 1e-2, h_r, h_f, r)
+        p, x = state.P.copy(), state.x.copy()
+        drop = set(rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False).tolist())
+        keep = [i for i in range(n) if i not in drop]
+        rows = np.concatenate([np.arange(3)] + [3 + 2 * i + np.arange(2) for i in keep])
+        state.remove(sorted(drop))
+        assert np.array_equal(state.P, p[np.ix_(rows, rows)])
+        assert np.array_equal(state.x, x[rows])
+        assert np.array_equal(state.P, state.P.T)

@@ -358,19 +358,38 @@ class JointState:
     # -- removal ----------------------------------------------------------------------------
 
     def remove(self, feature_indices: Indices) -> None:
-        """Delete features: their entries of x and their rows and columns of P."""
-        drop = set(int(i) for i in feature_indices)
+        """Delete features: their entries of x and their rows and columns of P.
+
+        In place, no N×N temporary: the kept rows and columns slide up and left, run by run
+        (the runs between deleted features), in bands small enough for numpy's overlap copy.
+        """
+        drop = sorted(set(int(i) for i in feature_indices))
         if not drop:
             return
-        keep_features = [i for i in range(self.n_features) if i not in drop]
-        rows = np.concatenate(
-            [np.arange(POSE_DIM)] + [self.offset(i) + np.arange(FEATURE_DIM) for i in keep_features]
-        ).astype(int)
-        x = self._x[rows].copy()
-        p = self._P[np.ix_(rows, rows)]
-        self._dim = rows.shape[0]
-        self._x[: self._dim] = x
-        self._P[: self._dim, : self._dim] = p
+        n_before = self.n_features
+        keep_features = np.setdiff1d(np.arange(n_before), drop)
+        # Runs [a, b) of kept state rows and how far each moves up.
+        runs: list[tuple[int, int, int]] = []
+        start, shift = self.offset(0), 0
+        for j in [*drop, n_before]:
+            a, b = start, self.offset(j)
+            if b > a and shift:
+                runs.append((a, b, shift))
+            start, shift = self.offset(j + 1), shift + FEATURE_DIM
+        n, new_dim = self._dim, self._dim - FEATURE_DIM * len(drop)
+        p, x = self._P, self._x
+        band = 64
+        for a, b, sh in runs:
+            for c0 in range(a, b, band):
+                c1 = min(b, c0 + band)
+                x[c0 - sh : c1 - sh] = x[c0:c1]
+                p[:n, c0 - sh : c1 - sh] = p[:n, c0:c1]
+        for a, b, sh in runs:
+            for r0 in range(a, b, band):
+                r1 = min(b, r0 + band)
+                p[r0 - sh : r1 - sh, :new_dim] = p[r0:r1, :new_dim]
+        self._dim = new_dim
+        keep_features = keep_features.tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
