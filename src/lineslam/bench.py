@@ -274,9 +274,9 @@ def realtime_row(path: Path, label: str) -> dict[str, Any]:
 
     config, kind = build_config(None, path, {})
     config = config.model_copy(update={"output": config.output.model_copy(update={"plots": False})})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = run_source(path, kind, config)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "dataset": label,
         "scans": result.steps,
@@ -284,8 +284,11 @@ def realtime_row(path: Path, label: str) -> dict[str, Any]:
         "data_s": result.data_duration_s,
         "wall_s": wall,
         "realtime_factor": result.data_duration_s / wall if wall > 0 else float("nan"),
+        # CPU time is what a shared machine's load distorts least.
+        "cpu_s": cpu,
+        "realtime_factor_cpu": result.data_duration_s / cpu if cpu > 0 else float("nan"),
         "ms_per_scan": wall / max(result.steps, 1) * 1e3,
-        "target_ratio": result.data_duration_s / wall / 500.0 if wall > 0 else float("nan"),
+        "target_ratio": result.data_duration_s / wall / 1000.0 if wall > 0 else float("nan"),
     }
 
 
@@ -335,7 +338,7 @@ def run_benchmarks(
         path = intel if intel is not None else data / "intel-lab" / "intel-raw.clf"
         realtime = [realtime_row(path, "intel")] if path.is_file() else []
         tables["realtime"] = BenchTable(
-            "SLAM end to end on a real log; target ratio = factor / 500",
+            "SLAM end to end on a real log; target ratio = factor / 1,000",
             [
                 "dataset",
                 "scans",
@@ -343,6 +346,8 @@ def run_benchmarks(
                 "data_s",
                 "wall_s",
                 "realtime_factor",
+                "cpu_s",
+                "realtime_factor_cpu",
                 "ms_per_scan",
                 "target_ratio",
             ],

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, solve_triangular
+from scipy.linalg import cho_factor
+from scipy.linalg.lapack import dtrtri
 
 from lineslam.blas import syrk_lower_inplace
 from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
@@ -312,8 +313,13 @@ class JointState:
         cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
         pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
-        p_f = self._columns(cols).reshape(n, m, FEATURE_DIM).transpose(1, 0, 2)
-        pht += np.matmul(p_f, h_f.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(n, k)
+        # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
+        # BLAS call instead of m tiny ones.
+        h_f_t = np.zeros((k, k))
+        for i in range(m):
+            b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
+            h_f_t[b, b] = h_f[i].T
+        pht += self._columns(cols) @ h_f_t
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
@@ -323,7 +329,10 @@ class JointState:
         s = 0.5 * (s + s.T)
         chol, _ = cho_factor(s, lower=True, check_finite=False)
         # L⁻¹ is only 2m × 2m: inverting it once is cheaper than a triangular solve per column.
-        l_inv = solve_triangular(np.tril(chol), np.eye(k), lower=True, check_finite=False)
+        l_inv, info = dtrtri(chol, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+        l_inv = np.tril(l_inv)
         w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
         white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
