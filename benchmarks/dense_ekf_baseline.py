@@ -12,7 +12,7 @@ from it), keeping what makes it costly — the classic textbook formulation:
 * a new landmark appends a row and a column (np.vstack / np.hstack of P).
 
 Range–bearing point landmarks (as in the example), n landmarks and 5 observations of mapped
-ones. lineslam's step (``lineslam.bench.filter_step_row``: predict, associate, update, augment,
+ones. lineslam's step (``lineslam.jobs.bench.filter_step_row``: predict, associate, update, augment,
 m = 5 line observations + 1 new) is measured in the same run at the same n: the ratio of the
 two is what the table shows (issue 13: ≥ 600× at n = 400).
 """
@@ -144,7 +144,7 @@ def observations_of(slam: DenseEkfSlam, which: np.ndarray, rng: np.random.Genera
 
 
 def compare(n: int, repeats: int, seed: int = 0) -> dict[str, Any]:
-    from lineslam.bench import filter_step_row
+    from lineslam.jobs.bench import filter_step_row
 
     rng = np.random.default_rng(seed)
     base = dense_map(n, rng)

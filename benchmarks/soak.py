@@ -45,9 +45,9 @@ def check_covariance(p: Any) -> tuple[float, float]:
 
 def soak(steps: int, every: int, warmup: float, seed: int = 0) -> dict[str, Any]:
     from lineslam.config import Config
-    from lineslam.pipeline import Slam
     from lineslam.sim.robot import SimConfig
     from lineslam.sim.source import SimulatedSource
+    from lineslam.slam.step import Slam
 
     sim = SimConfig(seed=seed, laps=1e6, max_steps=steps)
     config = Config(sim=sim)

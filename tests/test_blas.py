@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lineslam import blas
-from lineslam.blas import syrk_lower_inplace
+from lineslam.slam import blas
+from lineslam.slam.blas import syrk_lower_inplace
 
 
 @pytest.mark.parametrize("use_blas", [True, False])
