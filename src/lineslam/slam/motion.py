@@ -128,9 +128,10 @@ class IcpMotion:
         #: Outcomes: "icp" for used matches, else the reason of the fallback.
         self.counts: Counter[str] = Counter()
 
-    def keep_reference(self, scan: ScanRecord | None) -> None:
+    def keep_reference(self, scan: ScanRecord | None, points: FloatArray | None = None) -> None:
         """Prepare this step's scan as the next ICP target (None when the step has no scan:
-        the next step then uses odometry, since its scan cannot be matched to this instant)."""
+        the next step then uses odometry, since its scan cannot be matched to this instant).
+        ``points``: the scan's valid points when the caller already has them."""
         if not self.enabled:
             return
         if scan is None:
@@ -139,7 +140,8 @@ class IcpMotion:
         from lineslam.frontend.icp import prepare_reference
         from lineslam.frontend.line_extraction import scan_points
 
-        points, _ = scan_points(scan, self.extraction)
+        if points is None:
+            points, _ = scan_points(scan, self.extraction)
         self._reference = prepare_reference(points, self.motion.icp)
 
     def increment(
@@ -152,11 +154,12 @@ class IcpMotion:
         from lineslam.frontend.line_extraction import scan_points
 
         reference = self._reference
-        self.keep_reference(scan)
-        if scan is None or reference is None:
+        # The scan's points serve twice: matched now, and the next step's reference.
+        points = None if scan is None else scan_points(scan, self.extraction)[0]
+        self.keep_reference(scan, points)
+        if scan is None or reference is None or points is None:
             self.counts["no scan"] += 1
             return u_odom, q_odom, "odometry"
-        points, _ = scan_points(scan, self.extraction)
         prior = q_odom if has_odometry and self.motion.icp_prior else None
         result = icp(reference, points, u_odom, self.motion.icp, prior)
         if not result.ok:
