@@ -56,13 +56,13 @@ class Compatibility:
 def predicted_covariances(
     state: JointState, feature_indices: IntArray, h_r: FloatArray, h_f: FloatArray
 ) -> FloatArray:
-    """H_j P H_jᵀ for each feature j (n, 2, 2), from the robot, cross and feature blocks."""
-    p_rr = state.pose_covariance
-    p_rf = state.robot_feature_covariances(feature_indices)  # (n, 3, 2)
-    p_ff = state.feature_covariances(feature_indices)  # (n, 2, 2)
-    h_r_t = np.swapaxes(h_r, 1, 2)
-    b = h_r @ p_rf @ np.swapaxes(h_f, 1, 2)
-    return (h_r @ p_rr) @ h_r_t + b + np.swapaxes(b, 1, 2) + h_f @ p_ff @ np.swapaxes(h_f, 1, 2)
+    """H_j P H_jᵀ for each feature j (n, 2, 2), from the robot, cross and feature blocks.
+
+    With H_j = [H_r,j  H_f,j] (2 × 5) and P_j the joint 5 × 5 covariance of the robot and
+    feature j: two batched products, one gather of P.
+    """
+    h = np.concatenate([h_r, h_f], axis=2)  # (n, 2, 5)
+    return np.asarray(h @ state.robot_feature_blocks(feature_indices) @ np.swapaxes(h, 1, 2))
 
 
 def mahalanobis2(v: FloatArray, s: FloatArray) -> FloatArray:

@@ -180,6 +180,14 @@ class JointState:
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
 
+    def robot_feature_blocks(self, indices: Indices) -> FloatArray:
+        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
+        idx = np.asarray(indices, dtype=int)
+        rows = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM), dtype=int)
+        rows[:, :POSE_DIM] = np.arange(POSE_DIM)
+        rows[:, POSE_DIM:] = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
+        return self._lower_take(rows[:, :, None], rows[:, None, :])
+
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
         idx = np.flatnonzero(self._kinds == int(kind))
