@@ -2,7 +2,8 @@
 covariance update, and the costs of JCBB (against nearest neighbour) and of ICP odometry per
 scan.
 
-Two references, both measured in the same run on an N×N array:
+Two references, both measured in the same run on an N×N array (all timings are CPU time of
+this process, see ``_clock``):
 
 * the roofline: one read and one write pass over P (``np.add(p, 0.0, out=p)`` on a
   contiguous N×N array): an EKF update must at least touch every entry of P once, so this is
@@ -33,6 +34,10 @@ from lineslam.slam.associate import chi2_threshold, compatibility, nearest_neigh
 from lineslam.slam.state import JointState
 from lineslam.slam.update import update_with_pairs
 
+#: Stage timers read the process's CPU time: on a shared machine wall time also counts the
+#: time other processes hold the core, which is noise here (memory stalls still count).
+_clock = time.process_time
+
 STAGES = ("predict", "associate", "update", "augment", "step")
 FILTER_COLUMNS = [
     "n", "N", "P_MB", "pass_ms", "predict_x", "associate_x", "update_x", "augment_x", "step_ms",
@@ -57,9 +62,9 @@ def _median_ms(base: JointState, work: Callable[[JointState], object], repeats: 
     times = []
     for _ in range(repeats):
         state = base.copy()  # not timed
-        t0 = time.perf_counter()
+        t0 = _clock()
         work(state)
-        times.append(time.perf_counter() - t0)
+        times.append(_clock() - t0)
     return float(np.median(times) * 1e3)
 
 
@@ -113,9 +118,9 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
     def timed(work: Callable[[], object]) -> float:
         times = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0 = _clock()
             work()
-            times.append(time.perf_counter() - t0)
+            times.append(_clock() - t0)
         return float(np.median(times) * 1e3)
 
     row["P_MB"] = dim * dim * 8 / 1e6
@@ -446,9 +451,9 @@ def icp_row(beams: int, repeats: int = 30, seed: int = 0) -> dict[str, Any]:
     def timed(work: Callable[[], object]) -> float:
         times = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0 = _clock()
             work()
-            times.append(time.perf_counter() - t0)
+            times.append(_clock() - t0)
         return float(np.median(times) * 1e3)
 
     row: dict[str, Any] = {
