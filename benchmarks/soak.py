@@ -45,6 +45,7 @@ def check_covariance(p: Any) -> tuple[float, float]:
 
 def soak(steps: int, every: int, warmup: float, seed: int = 0) -> dict[str, Any]:
     from lineslam.config import Config
+    from lineslam.jobs.runner import observer_limits
     from lineslam.sim.robot import SimConfig
     from lineslam.sim.source import SimulatedSource
     from lineslam.slam.step import Slam
@@ -52,7 +53,13 @@ def soak(steps: int, every: int, warmup: float, seed: int = 0) -> dict[str, Any]
     sim = SimConfig(seed=seed, laps=1e6, max_steps=steps)
     config = Config(sim=sim)
     source = SimulatedSource(sim)
-    slam = Slam(config, truth_map=source.truth_map, frontend="lines", history=False)
+    slam = Slam(
+        config,
+        truth_map=source.truth_map,
+        frontend="lines",
+        observer=observer_limits(config, "lines"),
+        history=False,
+    )
     samples: list[dict[str, Any]] = []
     worst_asym, worst_eig = 0.0, 1.0
     t0 = time.perf_counter()

@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor
 from scipy.linalg.lapack import dtrtri
 
-from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
+from lineslam.arrays import FloatArray
+from lineslam.features import FEATURE_DIM, FeatureKind, model_for
 from lineslam.geometry import compound, wrap_angle
 from lineslam.slam.blas import syrk_lower_inplace
 
@@ -53,6 +54,25 @@ class FeatureInfo:
     #: first sighting, so its correlation with the robot at that instant is kept, but it is
     #: not associated for updates, drawn or counted until it is confirmed.
     confirmed: bool = True
+
+    # The life cycle (the only places these counters change):
+
+    def seen(self, step: int) -> None:
+        """Updated at ``step``: one more observation, no misses in a row."""
+        self.observed += 1
+        self.misses = 0
+        self.last_seen_step = step
+
+    def sighted(self, step: int) -> int:
+        """A tentative feature seen again (counted, not updated): its sightings so far."""
+        self.observed += 1
+        self.last_seen_step = step
+        return self.observed
+
+    def missed(self) -> int:
+        """Predicted in view but not seen: its misses in a row."""
+        self.misses += 1
+        return self.misses
 
 
 @dataclass(frozen=True)
@@ -112,19 +132,9 @@ class JointState:
     def P(self) -> FloatArray:
         """The covariance (a view: do not keep it across augment, update or remove)."""
         if self._upper_stale:
-            self._mirror_lower()
+            _mirror_lower(self._P, self._dim)
+            self._upper_stale = False
         return self._P[: self._dim, : self._dim]
-
-    def _mirror_lower(self, block: int = 256) -> None:
-        """Copy the lower triangle onto the upper one, a band of columns at a time."""
-        n, p = self._dim, self._P
-        for j0 in range(0, n, block):
-            j1 = min(n, j0 + block)
-            p[:j0, j0:j1] = p[j0:j1, :j0].T
-            diag = p[j0:j1, j0:j1]
-            upper = np.triu_indices(j1 - j0, 1)
-            diag[upper] = diag.T[upper]
-        self._upper_stale = False
 
     def _lower_take(self, rows: NDArray[np.integer], cols: NDArray[np.integer]) -> FloatArray:
         """P[rows, cols] (broadcast index arrays) read from the lower triangle only."""
@@ -137,14 +147,9 @@ class JointState:
 
     def _columns(self, cols: NDArray[np.integer]) -> FloatArray:
         """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
-        n, p = self._dim, self._P
         if not self._upper_stale:
-            return np.ascontiguousarray(p[:n, cols])
-        out = np.empty((n, cols.shape[0]))
-        for i, c in enumerate(cols.tolist()):
-            out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
-            out[c:, i] = p[c:n, c]
-        return out
+            return np.ascontiguousarray(self._P[: self._dim, cols])
+        return _columns_from_lower(self._P, self._dim, cols)
 
     @property
     def pose(self) -> FloatArray:
@@ -201,43 +206,8 @@ class JointState:
     def robot_and_features_covariance(self, indices: Indices) -> FloatArray:
         """The block of P (3 + 2k square) of the robot and the features at ``indices``."""
         idx = np.asarray(indices, dtype=int)
-        rows = np.concatenate(
-            [
-                np.arange(POSE_DIM),
-                (self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(2)).ravel(),
-            ]
-        ).astype(int)
-        return self.covariance_block(rows)
-
-    # -- feature life cycle -------------------------------------------------------------------
-
-    def mark_seen(self, indices: Indices, step: int) -> None:
-        """Features updated at ``step``: one more observation, no misses in a row."""
-        for j in indices:
-            info = self.features[int(j)]
-            info.observed += 1
-            info.misses = 0
-            info.last_seen_step = step
-
-    def count_sighting(self, index: int, step: int) -> int:
-        """A tentative feature seen again (not updated): returns its sightings so far."""
-        info = self.features[index]
-        info.observed += 1
-        info.last_seen_step = step
-        return info.observed
-
-    def confirm(self, index: int) -> None:
-        self.features[index].confirmed = True
-
-    def count_miss(self, index: int) -> int:
-        """A feature predicted in view but not seen: returns its misses in a row."""
-        info = self.features[index]
-        info.misses += 1
-        return info.misses
-
-    def set_extent(self, index: int, extent: FloatArray) -> None:
-        """The world endpoints (2, 2) of a line's observed part."""
-        self.features[index].extent = extent
+        rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
+        return self.covariance_block(np.concatenate([np.arange(POSE_DIM), rows.ravel()]))
 
     # -- prediction -------------------------------------------------------------------------
 
@@ -263,12 +233,7 @@ class JointState:
         cap = self._x.shape[0]
         if dim <= cap:
             return
-        new_cap = max(dim, 2 * cap)
-        x = np.zeros(new_cap)
-        p = np.zeros((new_cap, new_cap), order="F")
-        x[: self._dim] = self.x
-        p[: self._dim, : self._dim] = self._P[: self._dim, : self._dim]
-        self._x, self._P = x, p
+        self._x, self._P = _grown(self._x, self._P, self._dim, max(dim, 2 * cap))
 
     def augment(
         self,
@@ -292,17 +257,7 @@ class JointState:
         k = z.shape[0]
         if k == 0:
             return []
-        model = model_for(kind)
-        pose = self._x[:POSE_DIM].copy()
-        values = np.empty((k, FEATURE_DIM))
-        g_r = np.empty((k * FEATURE_DIM, POSE_DIM))
-        noise = np.zeros((k * FEATURE_DIM, k * FEATURE_DIM))
-        for i in range(k):
-            f, gr, gz = model.initialize(pose, z[i])
-            rows = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-            values[i] = f
-            g_r[rows] = gr
-            noise[rows, rows] = gz @ r[i] @ gz.T
+        values, g_r, noise = _initial_estimates(kind, self._x[:POSE_DIM].copy(), z, r)
         n = self._dim
         self._reserve(n + FEATURE_DIM * k)
         new = slice(n, n + FEATURE_DIM * k)
@@ -364,32 +319,20 @@ class JointState:
         pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
         # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
         # BLAS call instead of m tiny ones.
-        h_f_t = np.zeros((k, k))
-        for i in range(m):
-            b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-            h_f_t[b, b] = h_f[i].T
-        pht += self._columns(cols) @ h_f_t
+        pht += self._columns(cols) @ _block_diagonal(h_f.transpose(0, 2, 1))
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
-        for i in range(m):
-            b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-            s[b, b] += r[i]
-        s = 0.5 * (s + s.T)
-        chol, _ = cho_factor(s, lower=True, check_finite=False)
-        # L⁻¹ is only 2m × 2m: inverting it once is cheaper than a triangular solve per column.
-        l_inv, info = dtrtri(chol, lower=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
-        l_inv = np.tril(l_inv)
+        l_inv = _inverse_cholesky(s + _block_diagonal(r))
         w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
         white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
         syrk_lower_inplace(self._P, n, w, -1.0)
         # Keep the robot rows and the robot block whole (predict and augment read them).
         p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
-        for i, j in ((0, 1), (0, 2), (1, 2)):
-            p[i, j] = p[j, i]
+        p[:POSE_DIM, :POSE_DIM] = (
+            np.tril(p[:POSE_DIM, :POSE_DIM]) + np.tril(p[:POSE_DIM, :POSE_DIM], -1).T
+        )
         self._upper_stale = n > POSE_DIM
         self._canonicalize()
         return UpdateReport(float(white @ white), k)
@@ -424,30 +367,102 @@ class JointState:
         drop = sorted(set(int(i) for i in feature_indices))
         if not drop:
             return
-        n_before = self.n_features
-        keep_features = np.setdiff1d(np.arange(n_before), drop)
         # Runs [a, b) of kept state rows and how far each moves up.
         runs: list[tuple[int, int, int]] = []
         start, shift = self.offset(0), 0
-        for j in [*drop, n_before]:
-            a, b = start, self.offset(j)
-            if b > a and shift:
-                runs.append((a, b, shift))
+        for j in [*drop, self.n_features]:
+            if self.offset(j) > start and shift:
+                runs.append((start, self.offset(j), shift))
             start, shift = self.offset(j + 1), shift + FEATURE_DIM
-        n, new_dim = self._dim, self._dim - FEATURE_DIM * len(drop)
-        p, x = self._P, self._x
-        band = 64
-        for a, b, sh in runs:
-            for c0 in range(a, b, band):
-                c1 = min(b, c0 + band)
-                x[c0 - sh : c1 - sh] = x[c0:c1]
-                p[:n, c0 - sh : c1 - sh] = p[:n, c0:c1]
-        for a, b, sh in runs:
-            for r0 in range(a, b, band):
-                r1 = min(b, r0 + band)
-                p[r0 - sh : r1 - sh, :new_dim] = p[r0:r1, :new_dim]
+        new_dim = self._dim - FEATURE_DIM * len(drop)
+        _compact(self._P, self._x, self._dim, new_dim, runs)
         self._dim = new_dim
-        keep_features = keep_features.tolist()
+        keep_features = np.setdiff1d(np.arange(self.n_features), drop).tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
+
+
+# -- the covariance buffer's lower-triangle storage ---------------------------------------------
+
+
+def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
+    """Copy the lower triangle of p[:n, :n] onto its upper one, a band of columns at a time."""
+    for j0 in range(0, n, block):
+        j1 = min(n, j0 + block)
+        p[:j0, j0:j1] = p[j0:j1, :j0].T
+        diag = p[j0:j1, j0:j1]
+        upper = np.triu_indices(j1 - j0, 1)
+        diag[upper] = diag.T[upper]
+
+
+def _columns_from_lower(p: FloatArray, n: int, cols: NDArray[np.integer]) -> FloatArray:
+    """Whole symmetric columns of p[:n, :n] (N, len(cols)) read from its lower triangle."""
+    out = np.empty((n, cols.shape[0]))
+    for i, c in enumerate(cols.tolist()):
+        out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
+        out[c:, i] = p[c:n, c]
+    return out
+
+
+def _compact(
+    p: FloatArray, x: FloatArray, n: int, new_dim: int, runs: list[tuple[int, int, int]]
+) -> None:
+    """Slide each run [a, b) of rows and columns (and entries of x) up and left by its shift,
+    in bands small enough for numpy's overlap copy (no N×N temporary)."""
+    band = 64
+    for a, b, sh in runs:
+        for c0 in range(a, b, band):
+            c1 = min(b, c0 + band)
+            x[c0 - sh : c1 - sh] = x[c0:c1]
+            p[:n, c0 - sh : c1 - sh] = p[:n, c0:c1]
+    for a, b, sh in runs:
+        for r0 in range(a, b, band):
+            r1 = min(b, r0 + band)
+            p[r0 - sh : r1 - sh, :new_dim] = p[r0:r1, :new_dim]
+
+
+def _block_diagonal(blocks: FloatArray) -> FloatArray:
+    """The block-diagonal matrix (2m × 2m) of m 2×2 blocks."""
+    m = blocks.shape[0]
+    out = np.zeros((FEATURE_DIM * m, FEATURE_DIM * m))
+    for i in range(m):
+        b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
+        out[b, b] = blocks[i]
+    return out
+
+
+def _inverse_cholesky(s: FloatArray) -> FloatArray:
+    """L⁻¹ for S = L Lᵀ (S symmetrized first). S is only 2m × 2m: inverting L once is cheaper
+    than a triangular solve per column of P Hᵀ."""
+    chol, _ = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
+    l_inv, info = dtrtri(chol, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+    return np.asarray(np.tril(l_inv))
+
+
+def _grown(x: FloatArray, p: FloatArray, dim: int, cap: int) -> tuple[FloatArray, FloatArray]:
+    """x and P's buffer with room for ``cap`` entries, the first ``dim`` kept."""
+    x_new, p_new = np.zeros(cap), np.zeros((cap, cap), order="F")
+    x_new[:dim] = x[:dim]
+    p_new[:dim, :dim] = p[:dim, :dim]
+    return x_new, p_new
+
+
+def _initial_estimates(
+    kind: FeatureKind, pose: FloatArray, z: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """New features g(x_r, z_i) (k, 2), G_r stacked (2k, 3), blockdiag(G_z,i R_i G_z,iᵀ)."""
+    k = z.shape[0]
+    model = model_for(kind)
+    values = np.empty((k, FEATURE_DIM))
+    g_r = np.empty((k * FEATURE_DIM, POSE_DIM))
+    noise = np.zeros((k * FEATURE_DIM, k * FEATURE_DIM))
+    for i in range(k):
+        f, gr, gz = model.initialize(pose, z[i])
+        rows = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
+        values[i] = f
+        g_r[rows] = gr
+        noise[rows, rows] = gz @ r[i] @ gz.T
+    return values, g_r, noise
