@@ -9,6 +9,12 @@ to which feature (open_vins' StateHelper idea). Layout of x (N = 3 + 2n):
 Costs: predict O(N) (only the robot rows and columns change), augment O(k·N) for k new
 features (P is kept in a buffer with spare capacity, so growing does not copy N² entries),
 update O(m·N²) for m observations, never building a dense N×N Jacobian.
+
+Storage of P. The buffer is Fortran-ordered and the update is a BLAS ``dsyrk`` downdate of its
+lower triangle in place (no N×N temporary, half the arithmetic and half the memory traffic of a
+full update): the lower triangle (i ≥ j) and the robot rows and columns are always current; the
+rest of the upper triangle is brought up to date only when the whole P is asked for (``P``).
+Every reader inside this class takes what it needs from the lower triangle.
 """
 
 from __future__ import annotations
@@ -18,11 +24,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, solve_triangular
+from scipy.linalg import cho_factor
+from scipy.linalg.lapack import dtrtri
 
 from lineslam.arrays import FloatArray
 from lineslam.features import FEATURE_DIM, FeatureKind, model_for
 from lineslam.geometry import compound, wrap_angle
+from lineslam.slam.blas import syrk_lower_inplace
 
 POSE_DIM = 3
 
@@ -86,7 +94,8 @@ class JointState:
     ) -> None:
         cap = POSE_DIM + FEATURE_DIM * max(capacity, 1)
         self._x = np.zeros(cap)
-        self._P = np.zeros((cap, cap))
+        self._P = np.zeros((cap, cap), order="F")
+        self._upper_stale = False  # the upper triangle (beyond the robot rows) lags the lower
         self._dim = POSE_DIM
         self._x[:POSE_DIM] = np.asarray(pose, dtype=float)
         if covariance is not None:
@@ -102,7 +111,7 @@ class JointState:
 
         out = _copy.copy(self)
         out._x = self._x.copy()
-        out._P = self._P.copy()
+        out._P = self._P.copy(order="F")
         out.features = [_copy.copy(f) for f in self.features]
         out._kinds = self._kinds.copy()
         out._index_of_id = dict(self._index_of_id)
@@ -121,8 +130,26 @@ class JointState:
 
     @property
     def P(self) -> FloatArray:
-        """The covariance (a view: do not keep it across augment or remove)."""
+        """The covariance (a view: do not keep it across augment, update or remove)."""
+        if self._upper_stale:
+            _mirror_lower(self._P, self._dim)
+            self._upper_stale = False
         return self._P[: self._dim, : self._dim]
+
+    def _lower_take(self, rows: NDArray[np.integer], cols: NDArray[np.integer]) -> FloatArray:
+        """P[rows, cols] (broadcast index arrays) read from the lower triangle only."""
+        return self._P[np.maximum(rows, cols), np.minimum(rows, cols)]
+
+    def covariance_block(self, rows: Indices) -> FloatArray:
+        """P[rows][:, rows] (the joint covariance of a subset of the state's entries)."""
+        r = np.asarray(rows, dtype=int)
+        return self._lower_take(r[:, None], r[None, :])
+
+    def _columns(self, cols: NDArray[np.integer]) -> FloatArray:
+        """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
+        if not self._upper_stale:
+            return np.ascontiguousarray(self._P[: self._dim, cols])
+        return _columns_from_lower(self._P, self._dim, cols)
 
     @property
     def pose(self) -> FloatArray:
@@ -150,13 +177,21 @@ class JointState:
         """Marginal covariances (k, 2, 2) of features."""
         idx = np.arange(self.n_features) if indices is None else np.asarray(indices, dtype=int)
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        return self._P[rows[:, :, None], rows[:, None, :]]
+        return self._lower_take(rows[:, :, None], rows[:, None, :])
 
     def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
         idx = np.asarray(indices, dtype=int)
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
+
+    def robot_feature_blocks(self, indices: Indices) -> FloatArray:
+        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
+        idx = np.asarray(indices, dtype=int)
+        rows = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM), dtype=int)
+        rows[:, :POSE_DIM] = np.arange(POSE_DIM)
+        rows[:, POSE_DIM:] = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
+        return self._lower_take(rows[:, :, None], rows[:, None, :])
 
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
@@ -171,13 +206,8 @@ class JointState:
     def robot_and_features_covariance(self, indices: Indices) -> FloatArray:
         """The block of P (3 + 2k square) of the robot and the features at ``indices``."""
         idx = np.asarray(indices, dtype=int)
-        rows = np.concatenate(
-            [
-                np.arange(POSE_DIM),
-                (self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(2)).ravel(),
-            ]
-        ).astype(int)
-        return self._P[np.ix_(rows, rows)]
+        rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
+        return self.covariance_block(np.concatenate([np.arange(POSE_DIM), rows.ravel()]))
 
     # -- prediction -------------------------------------------------------------------------
 
@@ -203,12 +233,7 @@ class JointState:
         cap = self._x.shape[0]
         if dim <= cap:
             return
-        new_cap = max(dim, 2 * cap)
-        x = np.zeros(new_cap)
-        p = np.zeros((new_cap, new_cap))
-        x[: self._dim] = self.x
-        p[: self._dim, : self._dim] = self.P
-        self._x, self._P = x, p
+        self._x, self._P = _grown(self._x, self._P, self._dim, max(dim, 2 * cap))
 
     def augment(
         self,
@@ -232,17 +257,7 @@ class JointState:
         k = z.shape[0]
         if k == 0:
             return []
-        model = model_for(kind)
-        pose = self._x[:POSE_DIM].copy()
-        values = np.empty((k, FEATURE_DIM))
-        g_r = np.empty((k * FEATURE_DIM, POSE_DIM))
-        noise = np.zeros((k * FEATURE_DIM, k * FEATURE_DIM))
-        for i in range(k):
-            f, gr, gz = model.initialize(pose, z[i])
-            rows = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-            values[i] = f
-            g_r[rows] = gr
-            noise[rows, rows] = gz @ r[i] @ gz.T
+        values, g_r, noise = _initial_estimates(kind, self._x[:POSE_DIM].copy(), z, r)
         n = self._dim
         self._reserve(n + FEATURE_DIM * k)
         new = slice(n, n + FEATURE_DIM * k)
@@ -289,7 +304,8 @@ class JointState:
         innovations (m, 2), h_r (m, 2, 3) = ∂h/∂x_r, h_f (m, 2, 2) = ∂h/∂f_j, r (m, 2, 2).
         The stacked H (2m × N) is never formed: each of its row blocks touches the robot and
         one feature, so P Hᵀ costs O(m·N). With S = L Lᵀ (Cholesky) and W = P Hᵀ L⁻ᵀ:
-            x ← x + W L⁻¹ v,    P ← P − W Wᵀ    (= P − K S Kᵀ, a symmetric downdate), O(m·N²).
+            x ← x + W L⁻¹ v,    P ← P − W Wᵀ    (= P − K S Kᵀ, a symmetric downdate), O(m·N²),
+        the downdate by BLAS dsyrk on the lower triangle of P, in place.
         """
         idx = np.asarray(feature_indices, dtype=int)
         m = idx.shape[0]
@@ -301,23 +317,23 @@ class JointState:
         cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
         pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
-        p_f = np.ascontiguousarray(p[:, cols]).reshape(n, m, FEATURE_DIM).transpose(1, 0, 2)
-        pht += np.matmul(p_f, h_f.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(n, k)
+        # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
+        # BLAS call instead of m tiny ones.
+        pht += self._columns(cols) @ _block_diagonal(h_f.transpose(0, 2, 1))
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
-        for i in range(m):
-            b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-            s[b, b] += r[i]
-        s = 0.5 * (s + s.T)
-        chol, _ = cho_factor(s, lower=True, check_finite=False)
-        # L⁻¹ is only 2m × 2m: inverting it once is cheaper than a triangular solve per column.
-        l_inv = solve_triangular(np.tril(chol), np.eye(k), lower=True, check_finite=False)
-        w = pht @ l_inv.T  # (N, 2m) = P Hᵀ L⁻ᵀ
+        l_inv = _inverse_cholesky(s + _block_diagonal(r))
+        w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
         white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
-        # w @ w.T is computed by BLAS syrk, so it is exactly symmetric and P stays so.
-        p -= w @ w.T
+        syrk_lower_inplace(self._P, n, w, -1.0)
+        # Keep the robot rows and the robot block whole (predict and augment read them).
+        p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+        p[:POSE_DIM, :POSE_DIM] = (
+            np.tril(p[:POSE_DIM, :POSE_DIM]) + np.tril(p[:POSE_DIM, :POSE_DIM], -1).T
+        )
+        self._upper_stale = n > POSE_DIM
         self._canonicalize()
         return UpdateReport(float(white @ white), k)
 
@@ -343,19 +359,110 @@ class JointState:
     # -- removal ----------------------------------------------------------------------------
 
     def remove(self, feature_indices: Indices) -> None:
-        """Delete features: their entries of x and their rows and columns of P."""
-        drop = set(int(i) for i in feature_indices)
+        """Delete features: their entries of x and their rows and columns of P.
+
+        In place, no N×N temporary: the kept rows and columns slide up and left, run by run
+        (the runs between deleted features), in bands small enough for numpy's overlap copy.
+        """
+        drop = sorted(set(int(i) for i in feature_indices))
         if not drop:
             return
-        keep_features = [i for i in range(self.n_features) if i not in drop]
-        rows = np.concatenate(
-            [np.arange(POSE_DIM)] + [self.offset(i) + np.arange(FEATURE_DIM) for i in keep_features]
-        ).astype(int)
-        x = self._x[rows].copy()
-        p = self._P[np.ix_(rows, rows)]
-        self._dim = rows.shape[0]
-        self._x[: self._dim] = x
-        self._P[: self._dim, : self._dim] = p
+        # Runs [a, b) of kept state rows and how far each moves up.
+        runs: list[tuple[int, int, int]] = []
+        start, shift = self.offset(0), 0
+        for j in [*drop, self.n_features]:
+            if self.offset(j) > start and shift:
+                runs.append((start, self.offset(j), shift))
+            start, shift = self.offset(j + 1), shift + FEATURE_DIM
+        new_dim = self._dim - FEATURE_DIM * len(drop)
+        _compact(self._P, self._x, self._dim, new_dim, runs)
+        self._dim = new_dim
+        keep_features = np.setdiff1d(np.arange(self.n_features), drop).tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
+
+
+# -- the covariance buffer's lower-triangle storage ---------------------------------------------
+
+
+def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
+    """Copy the lower triangle of p[:n, :n] onto its upper one, a band of columns at a time."""
+    for j0 in range(0, n, block):
+        j1 = min(n, j0 + block)
+        p[:j0, j0:j1] = p[j0:j1, :j0].T
+        diag = p[j0:j1, j0:j1]
+        upper = np.triu_indices(j1 - j0, 1)
+        diag[upper] = diag.T[upper]
+
+
+def _columns_from_lower(p: FloatArray, n: int, cols: NDArray[np.integer]) -> FloatArray:
+    """Whole symmetric columns of p[:n, :n] (N, len(cols)) read from its lower triangle."""
+    out = np.empty((n, cols.shape[0]))
+    for i, c in enumerate(cols.tolist()):
+        out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
+        out[c:, i] = p[c:n, c]
+    return out
+
+
+def _compact(
+    p: FloatArray, x: FloatArray, n: int, new_dim: int, runs: list[tuple[int, int, int]]
+) -> None:
+    """Slide each run [a, b) of rows and columns (and entries of x) up and left by its shift,
+    in bands small enough for numpy's overlap copy (no N×N temporary)."""
+    band = 64
+    for a, b, sh in runs:
+        for c0 in range(a, b, band):
+            c1 = min(b, c0 + band)
+            x[c0 - sh : c1 - sh] = x[c0:c1]
+            p[:n, c0 - sh : c1 - sh] = p[:n, c0:c1]
+    for a, b, sh in runs:
+        for r0 in range(a, b, band):
+            r1 = min(b, r0 + band)
+            p[r0 - sh : r1 - sh, :new_dim] = p[r0:r1, :new_dim]
+
+
+def _block_diagonal(blocks: FloatArray) -> FloatArray:
+    """The block-diagonal matrix (2m × 2m) of m 2×2 blocks."""
+    m = blocks.shape[0]
+    out = np.zeros((FEATURE_DIM * m, FEATURE_DIM * m))
+    for i in range(m):
+        b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
+        out[b, b] = blocks[i]
+    return out
+
+
+def _inverse_cholesky(s: FloatArray) -> FloatArray:
+    """L⁻¹ for S = L Lᵀ (S symmetrized first). S is only 2m × 2m: inverting L once is cheaper
+    than a triangular solve per column of P Hᵀ."""
+    chol, _ = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
+    l_inv, info = dtrtri(chol, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+    return np.asarray(np.tril(l_inv))
+
+
+def _grown(x: FloatArray, p: FloatArray, dim: int, cap: int) -> tuple[FloatArray, FloatArray]:
+    """x and P's buffer with room for ``cap`` entries, the first ``dim`` kept."""
+    x_new, p_new = np.zeros(cap), np.zeros((cap, cap), order="F")
+    x_new[:dim] = x[:dim]
+    p_new[:dim, :dim] = p[:dim, :dim]
+    return x_new, p_new
+
+
+def _initial_estimates(
+    kind: FeatureKind, pose: FloatArray, z: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """New features g(x_r, z_i) (k, 2), G_r stacked (2k, 3), blockdiag(G_z,i R_i G_z,iᵀ)."""
+    k = z.shape[0]
+    model = model_for(kind)
+    values = np.empty((k, FEATURE_DIM))
+    g_r = np.empty((k * FEATURE_DIM, POSE_DIM))
+    noise = np.zeros((k * FEATURE_DIM, k * FEATURE_DIM))
+    for i in range(k):
+        f, gr, gz = model.initialize(pose, z[i])
+        rows = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
+        values[i] = f
+        g_r[rows] = gr
+        noise[rows, rows] = gz @ r[i] @ gz.T
+    return values, g_r, noise

@@ -56,6 +56,9 @@ from lineslam.slam.telemetry import (
 )
 from lineslam.slam.update import update_seen
 
+#: Truth records kept for interpolation when the run keeps no history.
+_TRUTH_KEPT = 256
+
 
 @dataclass
 class _Event:
@@ -88,17 +91,22 @@ class Slam:
         frontend: str = "lines",
         on_step: Callable[[StepOutput], None] | None = None,
         observer: ObserverLimits | None = None,
+        history: bool = True,
     ) -> None:
         """``frontend``: "lines" (line observations arrive as records, e.g. the simulator's)
         or "scan" (extracted here from scans). ``observer``: what that line observer can see,
         for deletion's visibility test; default: the extractor's limits with "scan", none
-        (every line in view counts) with "lines" — pass the simulator's limits for it."""
+        (every line in view counts) with "lines" — pass the simulator's limits for it.
+        ``history=False`` keeps no per-step history (``result()`` then has no trajectory) and
+        only recent truth, so memory stays flat over an unbounded run (a long-running node,
+        benchmarks/soak.py)."""
         if frontend not in ("lines", "scan"):
             raise ValueError(f"frontend must be 'lines' or 'scan', got {frontend!r}")
         self.config = config
         self.truth_map = truth_map
         self.frontend = frontend
         self.on_step = on_step
+        self.history = history
         self.state: JointState | None = None
         self.motion = MotionInput(config.motion, config.extraction)
         self.counts = AssociationCounts()
@@ -114,11 +122,16 @@ class Slam:
         self._pending: deque[_Event] = deque()
         self._scan_for_display: ScanRecord | None = None
         self._last_scan: ScanRecord | None = None
-        self._truth = TruthTrack()
+        self._truth = TruthTrack(keep=None if history else _TRUTH_KEPT)
         self._observed_truth: set[int] = set()
         self._history = History()
         self._step = 0
         self._last_stamp = -np.inf
+
+    @property
+    def steps_done(self) -> int:
+        """Filter steps taken so far."""
+        return self._step
 
     @property
     def icp_counts(self) -> Counter[str]:
@@ -328,7 +341,8 @@ class Slam:
             deleted_feature_ids=list(step.deleted),
             motion_source=motion_source,
         )
-        self._history.append(out, sum(1 for f in state.features if f.confirmed))
+        if self.history:
+            self._history.append(out, sum(1 for f in state.features if f.confirmed))
         self._step += 1
         self.latest = out
         if self.on_step is not None:

@@ -194,14 +194,18 @@ def empty_map() -> MapSnapshot:
 class TruthTrack:
     """Ground-truth poses as they arrive (at their own rate), interpolated at step instants."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep: int | None = None) -> None:
+        """``keep``: only about the latest ``keep`` records are kept (None: all)."""
         self._poses: list[tuple[float, FloatArray]] = []
+        self._keep = keep
 
     def __bool__(self) -> bool:
         return bool(self._poses)
 
     def add(self, stamp: float, pose: FloatArray) -> None:
         self._poses.append((stamp, np.asarray(pose, dtype=float)))
+        if self._keep is not None and len(self._poses) > 2 * self._keep:
+            del self._poses[: -self._keep]
 
     @property
     def latest(self) -> tuple[float, FloatArray]:
