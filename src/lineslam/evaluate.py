@@ -5,13 +5,14 @@ Pure functions on arrays and Results; nothing here reads or writes files.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import between, wrap_angle
+from lineslam.geometry import between, compose, inverse, line_direction, wrap_angle
 
 if TYPE_CHECKING:
     from lineslam.pipeline import MapSnapshot, Result
@@ -308,3 +309,173 @@ def run_metrics(result: Result) -> dict[str, Any]:
     if step is not None and step.size:
         metrics["step_time_ms"] = {"mean": float(step.mean() * 1e3), "max": float(step.max() * 1e3)}
     return metrics
+
+
+# -- revisits: drift over distance, consistency, duplicate walls, loop closures ---------------
+
+
+def path_lengths(poses: FloatArray) -> FloatArray:
+    """Cumulative path length at each pose (0 at the first)."""
+    steps = np.hypot(*np.diff(np.asarray(poses, dtype=float)[:, :2], axis=0).T)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def rpe_over_distance(
+    estimate: FloatArray, reference: FloatArray, distance_m: float = 10.0
+) -> dict[str, float | int]:
+    """Relative pose error over ``distance_m`` of reference path (Geiger et al.'s KITTI metric
+    with one segment length): for every pose i, the first j whose reference path length from
+    i reaches ``distance_m``, ε = ⊖δ_ref ⊕ δ_est with δ = ⊖x_i ⊕ x_j. Returns the RMSE of
+    |ε_trans| (m) and |ε_rot| (deg) and the number of pairs. Rows with a NaN reference skip."""
+    est = np.asarray(estimate, dtype=float)
+    ref = np.asarray(reference, dtype=float)
+    ok = np.all(np.isfinite(ref), axis=1) & np.all(np.isfinite(est), axis=1)
+    est, ref = est[ok], ref[ok]
+    nan = {"rpe_trans_m": float("nan"), "rpe_rot_deg": float("nan"), "pairs": 0}
+    if est.shape[0] < 2:
+        return nan
+    s = path_lengths(ref)
+    ends = np.searchsorted(s, s + distance_m, side="left")
+    trans, rot = [], []
+    for i, j in enumerate(ends):
+        if j >= s.size:
+            break
+        err = between(between(ref[i], ref[j]), between(est[i], est[j]))
+        trans.append(float(np.hypot(err[0], err[1])))
+        rot.append(float(wrap_angle(err[2])))
+    if not trans:
+        return nan
+    return {
+        "rpe_trans_m": float(np.sqrt(np.mean(np.square(trans)))),
+        "rpe_rot_deg": float(np.rad2deg(np.sqrt(np.mean(np.square(rot))))),
+        "pairs": len(trans),
+    }
+
+
+def anchor_to_start(reference: FloatArray, start: FloatArray) -> FloatArray:
+    """The reference moved rigidly so that its first valid pose is ``start`` (no fitting: for
+    references in another frame than the run, such as GMapping's, whose first pose differs)."""
+    ref = np.asarray(reference, dtype=float)
+    ok = np.flatnonzero(np.all(np.isfinite(ref), axis=1))
+    if ok.size == 0:
+        return ref.copy()
+    offset = compose(np.asarray(start, dtype=float), inverse(ref[ok[0]])[0])
+    out = np.full_like(ref, np.nan)
+    for k in ok:
+        out[k] = compose(offset, ref[k])
+    return out
+
+
+def nees_inside_fraction(
+    estimate: FloatArray, covariances: FloatArray, reference: FloatArray, confidence: float = 0.99
+) -> dict[str, float | int]:
+    """Fraction of steps whose pose NEES against the reference is inside the ``confidence``
+    χ²(3) bound (unaligned: the reference must be in the run's frame), and the mean NEES.
+    Steps with a NaN reference or a singular covariance do not count."""
+    est = np.asarray(estimate, dtype=float)
+    cov = np.asarray(covariances, dtype=float)
+    ref = np.asarray(reference, dtype=float)
+    ok = np.all(np.isfinite(ref), axis=1) & (np.linalg.det(cov) > 1e-300)
+    if not ok.any():
+        return {"inside_fraction": float("nan"), "mean_nees": float("nan"), "steps": 0}
+    values = nees(pose_errors(est[ok], ref[ok]), cov[ok])
+    bound = float(chi2.ppf(confidence, 3))
+    return {
+        "inside_fraction": float(np.mean(values <= bound)),
+        "mean_nees": float(np.mean(values)),
+        "steps": int(values.size),
+    }
+
+
+def _extent_interval(extent: FloatArray, direction: FloatArray) -> tuple[float, float]:
+    t = np.asarray(extent, dtype=float) @ direction
+    return float(t.min()), float(t.max())
+
+
+def duplicate_walls(
+    snapshot: MapSnapshot,
+    sigmas: float = 2.0,
+    min_overlap_m: float = 0.0,
+    floor: tuple[float, float] | None = None,
+) -> list[tuple[int, int]]:
+    """Pairs of confirmed line features (ids) that look like two copies of one wall.
+
+    Two lines are copies when their difference (ρ, φ) is within ``sigmas`` standard deviations
+    of each other — Mahalanobis distance under the sum of their marginal covariances
+    (cross-correlations ignored), optionally plus a per-axis σ ``floor``² (m, rad) so that
+    overconfident features cannot hide an obvious copy — and when their observed extents,
+    projected on the first line, overlap by more than ``min_overlap_m``. Lines whose normals
+    point opposite ways (two faces of a thin wall, or ρ ≈ 0) are compared in one chart."""
+    is_line = snapshot.kinds == FeatureKind.LINE
+    idx = np.flatnonzero(is_line & np.all(np.isfinite(snapshot.extents), axis=(1, 2)))
+    out: list[tuple[int, int]] = []
+    limit = sigmas**2
+    extra = np.zeros((2, 2)) if floor is None else np.diag(np.square(floor))
+    for a_pos, a in enumerate(idx):
+        rho_a, phi_a = snapshot.values[a]
+        direction = line_direction([rho_a, phi_a])
+        span_a = _extent_interval(snapshot.extents[a], direction)
+        for b in idx[a_pos + 1 :]:
+            rho_b, phi_b = snapshot.values[b]
+            dphi = float(wrap_angle(phi_b - phi_a))
+            if abs(dphi) > np.pi / 2:  # the same line in the other chart: (−ρ, φ + π)
+                rho_b, dphi = -rho_b, float(wrap_angle(dphi - np.pi))
+            diff = np.array([rho_b - rho_a, dphi])
+            s = snapshot.covariances[a] + snapshot.covariances[b] + extra
+            try:
+                d2 = float(diff @ np.linalg.solve(s, diff))
+            except np.linalg.LinAlgError:
+                continue
+            if d2 > limit:
+                continue
+            lo_b, hi_b = _extent_interval(snapshot.extents[b], direction)
+            overlap = min(span_a[1], hi_b) - max(span_a[0], lo_b)
+            if overlap > min_overlap_m:
+                out.append((int(snapshot.ids[a]), int(snapshot.ids[b])))
+    return out
+
+
+def duplicate_fraction(snapshot: MapSnapshot, pairs: list[tuple[int, int]]) -> float:
+    """Share of the map's lines that are a redundant copy: lines in duplicate pairs, minus one
+    per group of mutually connected copies, over the number of confirmed lines."""
+    n_lines = int(np.sum(snapshot.kinds == FeatureKind.LINE))
+    if n_lines == 0:
+        return 0.0
+    parent: dict[int, int] = {}
+
+    def root(i: int) -> int:
+        while parent.setdefault(i, i) != i:
+            i = parent[i]
+        return i
+
+    for a, b in pairs:
+        parent[root(a)] = root(b)
+    members = set(parent)
+    groups = {root(i) for i in members}
+    return (len(members) - len(groups)) / n_lines
+
+
+class LoopClosureCounter:
+    """Associations to a feature last seen more than ``gap_s`` before (a revisit).
+
+    Feed it every step's stamp and the ids of the features the step's observations were paired
+    with (StepOutput.associations[:, 1]); ``closures`` counts such associations and ``steps``
+    the steps with at least one."""
+
+    def __init__(self, gap_s: float = 30.0) -> None:
+        self.gap_s = gap_s
+        self.last_seen: dict[int, float] = {}
+        self.closures = 0
+        self.steps = 0
+
+    def add(self, stamp: float, feature_ids: Iterable[int]) -> int:
+        """Count this step's revisits; returns how many of its associations were revisits."""
+        found = 0
+        for fid in {int(f) for f in feature_ids}:
+            last = self.last_seen.get(fid)
+            if last is not None and stamp - last > self.gap_s:
+                found += 1
+            self.last_seen[fid] = stamp
+        self.closures += found
+        self.steps += int(found > 0)
+        return found

@@ -1,0 +1,242 @@
+"""Accuracy over buildings: the default config on every development building, three ways.
+
+    python benchmarks/buildings.py [--data DIR] [--buildings orebro,csail] [--max-scans N]
+        [--jobs 2] [--out DIR] [--set motion.model=icp ...] [--json FILE]
+
+For each building: wheel odometry only (``motion.model odometry``, stage predict), the motion
+input alone (the default motion model, stage predict: its dead reckoning) and SLAM (default).
+Columns: SE(2)-aligned ATE (m); RPE over 10 m of reference path (m, deg); the share of steps
+whose pose NEES against the reference lies inside the 99% χ²(3) bound (unaligned: the
+reference anchored at the run's first pose, which the drift logs share with the reference);
+features; duplicate walls (lines within 2σ of each other whose extents overlap, as a share of
+the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies show too); loop
+closures (associations to a line last seen more than 30 s before); run time. Intel adds
+Kümmerle's relation error (m). The references are grid-SLAM results, not truth: on Intel
+GMapping's own relation error is 0.036 m.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+WAYS = ("wheel", "motion", "slam")
+
+
+@dataclass(frozen=True)
+class Building:
+    name: str
+    log: str  # relative to the data folder
+    reference: str | None = None
+    relations: str | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)  # source options only
+
+
+BUILDINGS = (
+    Building("belgioioso", "radish/belgioioso-drift.clf", "radish/belgioioso-reference.tum"),
+    Building("csail", "radish/csail-drift.clf", "radish/csail-reference.tum"),
+    Building(
+        "freiburg-campus",
+        "radish/freiburg-campus-drift.clf",
+        "radish/freiburg-campus-reference.tum",
+    ),
+    Building(
+        "infinite-corridor",
+        "radish/infinite-corridor-drift.clf",
+        "radish/infinite-corridor-reference.tum",
+    ),
+    Building("orebro", "radish/orebro-drift.clf", "radish/orebro-reference.tum"),
+    Building(
+        "intel",
+        "intel-lab/intel-raw.clf",
+        "intel-lab/intel-reference.tum",
+        "intel-lab/intel.relations",
+    ),
+    # A corrected log: the source keeps its poses as the reference and adds odometry noise.
+    Building(
+        "freiburg-079",
+        "freiburg-079/freiburg-079-corrected.log.gz",
+        overrides={"source": {"add_odometry_noise": {"seed": 7}}},
+    ),
+)
+
+WAY_OVERRIDES: dict[str, dict[str, Any]] = {
+    "wheel": {"stage": "predict", "motion": {"model": "odometry"}},
+    "motion": {"stage": "predict"},
+    "slam": {},
+}
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    import yaml
+
+    from lineslam.config import merge_overrides
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        node: dict[str, Any] = {}
+        cursor = node
+        parts = key.split(".")
+        for part in parts[:-1]:
+            cursor = cursor.setdefault(part, {})
+        cursor[parts[-1]] = yaml.safe_load(value)
+        out = merge_overrides(out, node)
+    return out
+
+
+def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | None]) -> dict:
+    """One building, one way: the metrics row (runs in a worker process)."""
+    import numpy as np
+
+    from lineslam.config import load_config, merge_overrides
+    from lineslam.evaluate import (
+        LoopClosureCounter,
+        anchor_to_start,
+        ate_rmse_aligned,
+        duplicate_fraction,
+        duplicate_walls,
+        interpolate_poses,
+        nees_inside_fraction,
+        relation_errors,
+        rpe_over_distance,
+        truth_at_steps,
+    )
+    from lineslam.runner import run_source
+    from lineslam.sources import guess_kind
+    from lineslam.sources.recommended import recommended_config
+    from lineslam.sources.tum import read_relations, read_tum
+
+    building, way, data, extra, max_scans, out_dir = task
+    try:
+        os.nice(5)
+    except OSError:
+        pass
+    path = data / building.log
+    kind = guess_kind(path)
+    overrides = merge_overrides(building.overrides, WAY_OVERRIDES[way])
+    overrides = merge_overrides(overrides, extra)
+    if max_scans is not None:
+        overrides = merge_overrides(overrides, {"source": {"max_scans": max_scans}})
+    config = load_config(None, overrides, base=recommended_config(kind, path))
+    counter = LoopClosureCounter(30.0)
+
+    def on_step(step: Any) -> None:
+        counter.add(step.stamp, step.associations[:, 1])
+
+    started = time.perf_counter()
+    result = run_source(path, kind, config, on_step=on_step)
+    elapsed = time.perf_counter() - started
+    poses = result.poses if way == "slam" else result.odometry_poses
+    if building.reference is not None:
+        stamps, ref_poses = read_tum(data / building.reference)
+        ref = interpolate_poses(stamps, ref_poses, result.stamps, max_gap_s=1.0)
+    else:
+        ref = truth_at_steps(result)
+    anchored = anchor_to_start(ref, result.poses[0])
+    row: dict[str, Any] = {
+        "building": building.name,
+        "way": way,
+        "steps": result.steps,
+        "ate_m": ate_rmse_aligned(poses, ref),
+        **rpe_over_distance(poses, ref, 10.0),
+        **nees_inside_fraction(result.poses, result.covariances, anchored, 0.99),
+        "features": len(result.map),
+        "duplicates": duplicate_fraction(result.map, duplicate_walls(result.map, 2.0)),
+        "duplicates_floor": duplicate_fraction(
+            result.map, duplicate_walls(result.map, 2.0, floor=(0.1, np.deg2rad(2.0)))
+        ),
+        "loop_closures": counter.closures,
+        "loop_closure_steps": counter.steps,
+        "time_s": elapsed,
+    }
+    if building.relations is not None:
+        rel = read_relations(data / building.relations)
+        table = np.column_stack([rel.t1, rel.t2, rel.delta])
+        row["relation_m"] = relation_errors(result.stamps, poses, table)["trans_mean_m"]
+    if out_dir is not None and way == "slam":
+        from lineslam.evaluate import run_metrics
+        from lineslam.output import write_results
+
+        write_results(result, out_dir / building.name, run_metrics(result) | row, plots=True)
+    return row
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return "nan" if value != value else f"{value:.{digits}g}"
+    return str(value)
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """One markdown table: a row per building and way."""
+    head = (
+        "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES | features | dup |"
+        " dup+ | loops | rel m | time s |"
+    )
+    lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
+    for r in rows:
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["building"],
+                    r["way"],
+                    _fmt(r["ate_m"]),
+                    _fmt(r["rpe_trans_m"]),
+                    _fmt(r["rpe_rot_deg"]),
+                    _fmt(r["inside_fraction"], 2),
+                    _fmt(r["mean_nees"]),
+                    _fmt(r["features"]),
+                    _fmt(r["duplicates"], 2),
+                    _fmt(r["duplicates_floor"], 2),
+                    _fmt(r["loop_closures"]),
+                    _fmt(r.get("relation_m")),
+                    _fmt(r["time_s"], 3),
+                ]
+            )
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    default_data = os.environ.get("LINESLAM_DATA", str(Path(__file__).parents[2] / "shared/data"))
+    parser.add_argument("--data", type=Path, default=Path(default_data))
+    parser.add_argument("--buildings", default=",".join(b.name for b in BUILDINGS))
+    parser.add_argument("--ways", default=",".join(WAYS))
+    parser.add_argument("--max-scans", type=int, default=None)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None, help="write each SLAM run's folder")
+    parser.add_argument("--set", action="append", default=[], help="config key=value")
+    parser.add_argument("--json", type=Path, default=None, help="write the rows as JSON")
+    args = parser.parse_args()
+    chosen = [b for b in BUILDINGS if b.name in args.buildings.split(",")]
+    ways = [w for w in WAYS if w in args.ways.split(",")]
+    extra = _parse_set(args.set)
+    tasks = [(b, w, args.data, extra, args.max_scans, args.out) for b in chosen for w in ways]
+    if args.jobs > 1:
+        from multiprocessing import get_context
+
+        with get_context("spawn").Pool(args.jobs) as pool:
+            rows = pool.map(run_one, tasks, chunksize=1)
+    else:
+        rows = [run_one(t) for t in tasks]
+    print(table(rows))
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
