@@ -116,7 +116,7 @@ def run(
     min_observations: MinObsOpt = None,
     confidence: ConfidenceOpt = None,
     association: Annotated[str | None, typer.Option(help="nn | jcbb.")] = None,
-    motion: Annotated[str | None, typer.Option(help="odometry | icp.")] = None,
+    motion: Annotated[str | None, typer.Option(help="odometry | icp | scan_to_map.")] = None,
     known_association: Annotated[
         bool | None,
         typer.Option(

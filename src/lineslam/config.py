@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from lineslam.errors import ConfigError
 from lineslam.frontend.icp import IcpParams
 from lineslam.frontend.line_extraction import LineExtractionParams
+from lineslam.frontend.scan_to_map import ScanToMapParams
 from lineslam.sim.robot import SimConfig
 from lineslam.sources.base import SourceOptions
 
@@ -37,9 +38,11 @@ class MotionConfig(_Section):
     xy_per_m: float = Field(0.0, ge=0.0)
     theta_per_rad_deg: float = Field(0.0, ge=0.0)
     theta_per_m_deg: float = Field(0.0, ge=0.0)
-    model: Literal["odometry", "icp"] = "odometry"
+    model: Literal["odometry", "icp", "scan_to_map"] = "odometry"
     #: Scan matching when ``model`` is "icp" (see lineslam.frontend.icp).
     icp: IcpParams = IcpParams()
+    #: Scan-to-map matching when ``model`` is "scan_to_map" (lineslam.frontend.scan_to_map).
+    scan_to_map: ScanToMapParams = ScanToMapParams()
     #: ICP: use the odometry increment and its Q (above) as a prior, not only as the seed, so
     #: directions the scans leave unconstrained (corridors) follow the odometry.
     icp_prior: bool = True
@@ -77,6 +80,11 @@ class AssociationConfig(_Section):
     #: as in the lab). Distinct collinear walls (pillars in a row, the two sides of a corridor
     #: seen far apart) otherwise merge into one feature whose extent spans the building.
     max_segment_gap_m: float | None = Field(1.0, gt=0.0)
+    #: Lines: model error of a wall, added (as σ², independent of the fit) to the covariance
+    #: of every observed line. The fit's covariance treats beams as independent and shrinks
+    #: like 1/n, but real walls are not planes and neighbouring beams' errors are correlated.
+    line_sigma_rho_m: float = Field(0.0, ge=0.0)
+    line_sigma_phi_deg: float = Field(0.0, ge=0.0)
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are

@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -57,6 +57,7 @@ from lineslam.visibility import lines_in_view, points_in_view
 
 if TYPE_CHECKING:
     from lineslam.frontend.icp import ReferenceScan
+    from lineslam.frontend.scan_to_map import ScanToMapMatcher
 
 TIMING_KEYS = ("predict", "associate", "update", "augment", "step")
 
@@ -198,6 +199,7 @@ class Slam:
         self.counts = AssociationCounts()
         self._observed_truth: set[int] = set()
         self._icp_reference: ReferenceScan | None = None
+        self._matcher: ScanToMapMatcher | None = None
         self._last_scan: ScanRecord | None = None
         #: ICP outcomes: "icp" for used matches, else the reason of the fallback.
         self.icp_counts: Counter[str] = Counter()
@@ -378,6 +380,8 @@ class Slam:
             u, q = self._motion_since_last_step(odom)
             if self.config.motion.model == "icp":
                 u, q, motion_source = self._icp_motion(event.scan, u, q)
+            elif self.config.motion.model == "scan_to_map":
+                u, q, motion_source = self._scan_to_map_motion(event.scan, u, q)
             self.state.predict(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
@@ -385,7 +389,7 @@ class Slam:
         # else: another record of the same instant — no time passed, nothing to predict.
         if odom is not None:
             self._odom_at_last_step = odom
-        lines = event.lines
+        lines = self._with_model_error(event.lines)
         points = event.points
         if lines is not None and lines.truth_ids is not None:
             self._observed_truth.update(int(t) for t in lines.truth_ids if t >= 0)
@@ -422,6 +426,14 @@ class Slam:
             self._drop_stale_tentatives()
         timings["step"] = time.perf_counter() - t_start
         self._record(event, timings, pairs_out, new_ids, nis, nis_dof, deleted, motion_source)
+
+    def _with_model_error(self, lines: LineObservations | None) -> LineObservations | None:
+        """Lines with the wall model error (association.line_sigma_*) added to their covariance."""
+        cfg = self.config.association
+        if lines is None or (cfg.line_sigma_rho_m == 0.0 and cfg.line_sigma_phi_deg == 0.0):
+            return lines
+        extra = np.diag([cfg.line_sigma_rho_m**2, np.deg2rad(cfg.line_sigma_phi_deg) ** 2])
+        return replace(lines, covariances=lines.covariances + extra)
 
     def _associate(
         self, kind: FeatureKind, obs: LineObservations | PointObservations | None
@@ -554,6 +566,12 @@ class Slam:
     def _keep_icp_reference(self, scan: ScanRecord | None) -> None:
         """Prepare this step's scan as the next ICP target (None when the step has no scan:
         the next step then uses odometry, since its scan cannot be matched to this instant)."""
+        if self.config.motion.model == "scan_to_map" and self._matcher is None and scan is not None:
+            from lineslam.frontend.line_extraction import scan_points
+            from lineslam.frontend.scan_to_map import ScanToMapMatcher
+
+            self._matcher = ScanToMapMatcher(self.config.motion.scan_to_map)
+            self._matcher.start(scan_points(scan, self.config.extraction)[0])
         if self.config.motion.model != "icp":
             return
         if scan is None:
@@ -588,6 +606,26 @@ class Slam:
             return u_odom, q_odom, "odometry"
         self.icp_counts["icp"] += 1
         return result.delta, result.covariance, "icp"
+
+    def _scan_to_map_motion(
+        self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray
+    ) -> tuple[FloatArray, FloatArray, str]:
+        """The increment by registering this scan against the local map of the recent ones
+        (lineslam.frontend.scan_to_map), fused with the odometry; the odometry when poor."""
+        from lineslam.frontend.line_extraction import scan_points
+
+        if scan is None or self._matcher is None:
+            self._keep_icp_reference(scan)
+            self.icp_counts["no scan"] += 1
+            return u_odom, q_odom, "odometry"
+        points, _ = scan_points(scan, self.config.extraction)
+        has_odometry = bool(self._odom or self._saw_motion)
+        result = self._matcher.match(points, u_odom, q_odom if has_odometry else None)
+        if not result.ok:
+            self.icp_counts[result.reason] += 1
+            return u_odom, q_odom, "odometry"
+        self.icp_counts["scan_to_map"] += 1
+        return result.delta, result.covariance, "scan_to_map"
 
     # -- deletion ---------------------------------------------------------------------------
 
