@@ -110,7 +110,7 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
         rpe_over_distance,
         truth_at_steps,
     )
-    from lineslam.runner import run_source
+    from lineslam.jobs.runner import run_source
     from lineslam.sources import guess_kind
     from lineslam.sources.recommended import recommended_config
     from lineslam.sources.tum import read_relations, read_tum
