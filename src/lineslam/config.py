@@ -85,6 +85,16 @@ class AssociationConfig(_Section):
     #: like 1/n, but real walls are not planes and neighbouring beams' errors are correlated.
     line_sigma_rho_m: float = Field(0.0, ge=0.0)
     line_sigma_phi_deg: float = Field(0.0, ge=0.0)
+    #: Lines: at a revisit, search the scan's unmatched lines again among the old lines near
+    #: the robot (last seen ≥ ``revisit_after_steps`` ago) with the pose covariance inflated by
+    #: these σ, accepting a jointly compatible set of ≥ ``revisit_min_pairs`` pairings whose
+    #: walls span ≥ ``revisit_min_spread_deg`` (lineslam.slam.revisit).
+    revisit: bool = False
+    revisit_after_steps: int = Field(50, ge=1)
+    revisit_sigma_xy_m: float = Field(0.5, ge=0.0)
+    revisit_sigma_theta_deg: float = Field(5.0, ge=0.0)
+    revisit_min_pairs: int = Field(3, ge=1)
+    revisit_min_spread_deg: float = Field(30.0, ge=0.0, le=90.0)
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are

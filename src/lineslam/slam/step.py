@@ -36,9 +36,10 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.slam.associate import associate_observations
+from lineslam.slam.associate import Association, associate_observations, compatibility
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
+from lineslam.slam.revisit import revisit_search
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
     TIMING_KEYS,
@@ -118,6 +119,8 @@ class Slam:
         self._history = History()
         self._step = 0
         self._last_stamp = -np.inf
+        #: Steps at which the revisit search closed a loop (slam/revisit.py).
+        self.revisits = 0
 
     @property
     def icp_counts(self) -> Counter[str]:
@@ -262,6 +265,8 @@ class Slam:
         out = self._update(line_assoc, point_assoc, lines)
         timings["update"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        if lines is not None and line_assoc is not None and self.config.association.revisit:
+            self._close_loops(lines, line_assoc[0], out)
         if lines is not None and line_assoc is not None:
             if lines.truth_ids is not None:
                 self.counts.score(state, *line_assoc, lines.truth_ids, mapped_truth(state), False)
@@ -279,6 +284,27 @@ class Slam:
             )
         self.mapper.drop_stale_tentatives(state, self._step)
         return out
+
+    def _close_loops(self, lines: LineObservations, assoc: Association, out: _StepResult) -> None:
+        """The revisit search (slam/revisit.py) on the lines no feature took: its pairings are
+        one more update, and those lines are no longer new."""
+        assert self.state is not None
+        state = self.state
+        found = revisit_search(state, lines, assoc.new, self._step, self.config)
+        if not found.pairs:
+            return
+        rows = np.array([i for i, _ in found.pairs], dtype=int)
+        features = np.array([j for _, j in found.pairs], dtype=int)
+        compat = compatibility(
+            state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], features
+        )
+        feat, _ = update_with_pairs(state, [(compat, [(k, k) for k in range(rows.size)])])
+        state.mark_seen(feat, self._step)
+        grow_extents(state, lines, found.pairs)
+        taken = set(rows.tolist())
+        assoc.new = [i for i in assoc.new if i not in taken]
+        out.pairs += [(i, state.features[j].id) for i, j in found.pairs]
+        self.revisits += 1
 
     def _associate(
         self, obs: LineObservations | PointObservations | None

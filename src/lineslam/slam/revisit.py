@@ -1,0 +1,94 @@
+"""Recognizing mapped walls on return: a wider joint-compatibility search at revisits.
+
+When the robot comes back to a place it mapped long ago, its pose error has grown, but the
+filter's pose covariance — optimistic after hundreds of steps of correlated scan-matching and
+line errors — has not grown as much: the old walls fall outside their χ² gates, the scan's
+lines are augmented as new features, and the map gets a second copy of the corridor.
+
+Following the relocation step of Tardós et al. (2002) and JCBB (Neira & Tardós 2001), the scan's
+unmatched lines are searched again among the *old* confirmed lines near the robot (last seen
+more than ``revisit_after_steps`` steps ago), with the robot's covariance inflated by
+``revisit_sigma_*`` (a pose error the filter may not know about), and accepted only as a
+jointly compatible hypothesis of at least ``revisit_min_pairs`` pairings whose walls are not
+all parallel (one direction alone cannot fix a pose). The accepted pairings are then applied
+as an ordinary update with the filter's real covariance: the loop is closed by the EKF, and
+the correlations carry the correction to the recent part of the map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lineslam.config import Config
+from lineslam.features.base import FeatureKind
+from lineslam.records import LineObservations
+from lineslam.slam.associate import compatibility, gate_by_extent, jcbb_search
+from lineslam.slam.state import JointState
+
+
+@dataclass(frozen=True)
+class Revisit:
+    """Pairs (observation index, feature state index) found by the revisit search."""
+
+    pairs: list[tuple[int, int]]
+
+
+def _spread_deg(phis: np.ndarray) -> float:
+    """Largest angle between two of the lines' directions (0 … 90°)."""
+    if phis.size < 2:
+        return 0.0
+    d = np.abs(np.angle(np.exp(2j * (phis[:, None] - phis[None, :])))) / 2.0
+    return float(np.rad2deg(d.max()))
+
+
+def old_lines_near(state: JointState, step: int, after_steps: int, radius_m: float) -> np.ndarray:
+    """Confirmed lines last seen ``after_steps`` or more steps ago whose observed extent comes
+    within ``radius_m`` of the robot."""
+    idx = state.indices_of_kind(FeatureKind.LINE, confirmed=True)
+    keep = []
+    xy = state.pose[:2]
+    for j in idx:
+        info = state.features[int(j)]
+        if step - info.last_seen_step < after_steps or info.extent is None:
+            continue
+        a, b = np.asarray(info.extent, dtype=float)
+        ab = b - a
+        t = float(np.clip(np.dot(xy - a, ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+        if float(np.hypot(*(a + t * ab - xy))) <= radius_m:
+            keep.append(int(j))
+    return np.asarray(keep, dtype=int)
+
+
+def revisit_search(
+    state: JointState, lines: LineObservations, unmatched: list[int], step: int, config: Config
+) -> Revisit:
+    """Pairs of unmatched observations with old lines that are jointly compatible under an
+    inflated pose covariance (see the module docstring); empty when none is convincing."""
+    cfg = config.association
+    if len(unmatched) < cfg.revisit_min_pairs:
+        return Revisit([])
+    old = old_lines_near(state, step, cfg.revisit_after_steps, config.map.view_range_m)
+    if old.size < cfg.revisit_min_pairs:
+        return Revisit([])
+    probe = state.copy()
+    s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
+    probe.P[:3, :3] += np.diag([s_xy**2, s_xy**2, s_th**2])
+    rows = np.asarray(unmatched, dtype=int)
+    compat = compatibility(
+        probe, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], feature_indices=old
+    )
+    if cfg.max_segment_gap_m is not None:
+        # The extents are placed with the pose error too: allow the inflated σ on top.
+        compat = gate_by_extent(
+            compat, probe, lines.endpoints[rows], cfg.max_segment_gap_m + 2.0 * s_xy
+        )
+    search = jcbb_search(compat, probe, cfg.confidence, cfg.jcbb_max_nodes)
+    if search.exhausted or len(search.pairs) < cfg.revisit_min_pairs:
+        return Revisit([])
+    cols = np.array([c for _, c in search.pairs], dtype=int)
+    phis = state.feature_values(compat.feature_indices[cols])[:, 1]
+    if _spread_deg(phis) < cfg.revisit_min_spread_deg:
+        return Revisit([])
+    return Revisit([(int(rows[i]), int(compat.feature_indices[c])) for i, c in search.pairs])
