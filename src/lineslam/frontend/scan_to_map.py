@@ -60,10 +60,10 @@ class ScanToMapParams(BaseModel):
     max_deviation_m: float = Field(1.0, gt=0.0, description="farther from the seed: poor (m)")
     max_deviation_deg: float = Field(25.0, gt=0.0, description="turned away from the seed: poor")
     hessian_scale: float = Field(
-        10.0, gt=0.0, description="the covariance is hessian_scale · H⁻¹ (H is optimistic)"
+        1.0, gt=0.0, description="the covariance is hessian_scale · H⁻¹ + the floor below"
     )
-    sigma_xy_m: float = Field(0.005, ge=0.0, description="σ floor per step (m)")
-    sigma_theta_deg: float = Field(0.1, ge=0.0, description="σ floor per step (deg)")
+    sigma_xy_m: float = Field(0.01, ge=0.0, description="σ floor per step (m)")
+    sigma_theta_deg: float = Field(0.25, ge=0.0, description="σ floor per step (deg)")
     xy_per_m: float = Field(0.01, ge=0.0, description="σ floor growth per metre moved")
     theta_per_rad_deg: float = Field(0.5, ge=0.0, description="σ floor growth per radian turned")
     fuse_odometry: bool = Field(

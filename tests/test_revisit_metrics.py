@@ -1,0 +1,134 @@
+"""The over-buildings benchmark's metrics on hand-made cases: RPE over distance, the share of
+steps inside the NEES bound, duplicate walls (a known copy), loop closures (a known revisit)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from lineslam.evaluate import (
+    LoopClosureCounter,
+    anchor_to_start,
+    duplicate_fraction,
+    duplicate_walls,
+    nees_inside_fraction,
+    path_lengths,
+    rpe_over_distance,
+)
+from lineslam.features.base import FeatureKind
+from lineslam.geometry import compose
+from lineslam.slam.telemetry import MapSnapshot
+
+
+def _straight(n: int, step: float) -> np.ndarray:
+    return np.column_stack([np.arange(n) * step, np.zeros(n), np.zeros(n)])
+
+
+def _lines_map(values: list[tuple[float, float]], extents: list[tuple[float, float]], sigma: float):
+    """Lines (ρ, φ) with observed extents given as (t0, t1) along each line's direction."""
+    vals = np.array(values, dtype=float)
+    ext = []
+    for (rho, phi), (t0, t1) in zip(vals, extents, strict=True):
+        n = np.array([np.cos(phi), np.sin(phi)])
+        d = np.array([-np.sin(phi), np.cos(phi)])
+        ext.append([rho * n + t0 * d, rho * n + t1 * d])
+    k = len(values)
+    return MapSnapshot(
+        ids=np.arange(10, 10 + k),
+        kinds=np.full(k, int(FeatureKind.LINE)),
+        values=vals,
+        covariances=np.tile(np.diag([sigma**2, (sigma / 5.0) ** 2]), (k, 1, 1)),
+        extents=np.array(ext),
+        observed=np.full(k, 3),
+        truth_ids=np.full(k, -1),
+    )
+
+
+def test_path_lengths_accumulate_steps() -> None:
+    np.testing.assert_allclose(path_lengths(_straight(4, 0.5)), [0.0, 0.5, 1.0, 1.5])
+
+
+def test_rpe_is_zero_for_a_rigidly_moved_trajectory() -> None:
+    ref = _straight(50, 0.5)
+    moved = np.array([compose([3.0, -1.0, 0.7], p) for p in ref])
+    out = rpe_over_distance(moved, ref, 10.0)
+    assert out["rpe_trans_m"] == pytest.approx(0.0, abs=1e-9)
+    assert out["pairs"] == 30  # pose i pairs with i + 20 (10 m at 0.5 m a step)
+
+
+def test_rpe_of_a_scale_error_is_the_scale_times_the_distance() -> None:
+    ref = _straight(50, 0.5)
+    est = _straight(50, 0.5 * 1.02)  # 2 % too long: 0.2 m over every 10 m
+    out = rpe_over_distance(est, ref, 10.0)
+    assert out["rpe_trans_m"] == pytest.approx(0.2, rel=1e-6)
+    assert out["rpe_rot_deg"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_rpe_without_a_long_enough_path_has_no_pairs() -> None:
+    out = rpe_over_distance(_straight(5, 0.5), _straight(5, 0.5), 10.0)
+    assert out["pairs"] == 0 and np.isnan(out["rpe_trans_m"])
+
+
+def test_nees_inside_fraction_counts_steps_under_the_bound() -> None:
+    ref = np.zeros((4, 3))
+    cov = np.tile(np.eye(3), (4, 1, 1))
+    bound = chi2.ppf(0.99, 3)
+    # NEES = |e|²: two steps inside the bound, one just outside, one far outside.
+    est = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.sqrt(bound) + 0.01, 0, 0], [10, 0, 0]])
+    out = nees_inside_fraction(est, cov, ref, 0.99)
+    assert out["inside_fraction"] == pytest.approx(0.5)
+    assert out["steps"] == 4
+
+
+def test_anchor_to_start_moves_the_reference_onto_the_first_pose() -> None:
+    ref = _straight(5, 1.0)
+    start = np.array([2.0, 3.0, np.pi / 2])
+    out = anchor_to_start(ref, start)
+    np.testing.assert_allclose(out[0], start, atol=1e-12)
+    np.testing.assert_allclose(out[-1], [2.0, 7.0, np.pi / 2], atol=1e-12)
+
+
+def test_a_known_duplicate_is_found_and_distinct_walls_are_not() -> None:
+    snap = _lines_map(
+        [
+            (2.0, 0.0),  # a wall ...
+            (2.01, 0.0),  # ... its copy, 1 cm away, overlapping: a duplicate
+            (2.01, 0.0),  # the same line, but a different stretch (no overlap): not one
+            (3.0, 0.0),  # a parallel wall 1 m away: not one
+            (2.0, np.pi / 2),  # a perpendicular wall: not one
+        ],
+        [(0.0, 4.0), (1.0, 3.0), (10.0, 12.0), (0.0, 4.0), (0.0, 4.0)],
+        sigma=0.02,
+    )
+    assert duplicate_walls(snap, 2.0) == [(10, 11)]
+    assert duplicate_fraction(snap, duplicate_walls(snap, 2.0)) == pytest.approx(1 / 5)
+
+
+def test_a_duplicate_across_the_two_charts_of_a_line_is_found() -> None:
+    # ρ ≈ 0: (0.01, 0) and (0.005, π) are the same line seen with opposite normals.
+    snap = _lines_map([(0.01, 0.0), (0.005, np.pi)], [(0.0, 2.0), (-2.0, 0.0)], sigma=0.02)
+    assert duplicate_walls(snap, 2.0) == [(10, 11)]
+
+
+def test_an_overconfident_copy_shows_only_with_a_floor() -> None:
+    snap = _lines_map([(2.0, 0.0), (2.08, 0.0)], [(0.0, 4.0), (0.0, 4.0)], sigma=0.005)
+    assert duplicate_walls(snap, 2.0) == []
+    assert duplicate_walls(snap, 2.0, floor=(0.1, np.deg2rad(2.0))) == [(10, 11)]
+
+
+def test_a_group_of_three_copies_counts_two_redundant_lines() -> None:
+    snap = _lines_map([(2.0, 0.0)] * 3 + [(5.0, 0.0)], [(0.0, 4.0)] * 4, sigma=0.02)
+    pairs = duplicate_walls(snap, 2.0)
+    assert len(pairs) == 3
+    assert duplicate_fraction(snap, pairs) == pytest.approx(2 / 4)
+
+
+def test_a_known_loop_closure_is_counted_once() -> None:
+    counter = LoopClosureCounter(gap_s=30.0)
+    assert counter.add(0.0, [1, 2]) == 0
+    for t in np.arange(1.0, 40.0):  # feature 2 stays in view, feature 1 leaves
+        assert counter.add(float(t), [2]) == 0
+    assert counter.add(45.0, [1, 2]) == 1  # feature 1 last seen 45 s ago: a revisit
+    assert counter.add(46.0, [1]) == 0  # seen 1 s ago: no longer a revisit
+    assert (counter.closures, counter.steps) == (1, 1)
