@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,6 +67,11 @@ class ScanToMapParams(BaseModel):
     sigma_theta_deg: float = Field(0.25, ge=0.0, description="σ floor per step (deg)")
     xy_per_m: float = Field(0.01, ge=0.0, description="σ floor growth per metre moved")
     theta_per_rad_deg: float = Field(0.5, ge=0.0, description="σ floor growth per radian turned")
+    seed: Literal["odometry", "icp"] = Field(
+        "odometry",
+        description="seed of the match: the odometry increment, or lineslam's scan-to-scan ICP "
+        "(itself seeded by the odometry) for logs with large motions between scans",
+    )
     fuse_odometry: bool = Field(
         True, description="fuse with the odometry increment (degenerate directions follow it)"
     )
@@ -148,15 +154,20 @@ class ScanToMapMatcher:
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
     def match(
-        self, points: FloatArray, u_odom: FloatArray, q_odom: FloatArray | None
+        self,
+        points: FloatArray,
+        u_odom: FloatArray,
+        q_odom: FloatArray | None,
+        u_seed: FloatArray | None = None,
     ) -> MatchResult:
-        """Register ``points`` (base frame) seeded by the odometry increment ``u_odom``."""
+        """Register ``points`` (base frame) seeded by ``u_seed`` (default: the odometry
+        increment ``u_odom``), fused with the odometry increment when it has a covariance."""
         if self.pose is None:
             self.start(points)
             return MatchResult(np.asarray(u_odom, float), np.full((3, 3), np.nan), False, "first", 0)
         p = self.params
         u_odom = np.asarray(u_odom, dtype=float)
-        seed = compose(self.pose, u_odom)
+        seed = compose(self.pose, u_odom if u_seed is None else np.asarray(u_seed, dtype=float))
         if len(points) < p.min_inliers or self._map.size() == 0:
             return self._fallback(u_odom, "too few points", 0)
         cloud = self._cloud(points)
@@ -172,7 +183,7 @@ class ScanToMapMatcher:
             return self._fallback(u_odom, "too few inliers", inliers)
         matched = _se2_of(np.asarray(result.T_target_source))
         u_match = between(self.pose, matched)
-        dev = between(u_odom, u_match)
+        dev = between(u_odom if u_seed is None else np.asarray(u_seed, dtype=float), u_match)
         if float(np.hypot(dev[0], dev[1])) > p.max_deviation_m or abs(
             float(wrap_angle(dev[2]))
         ) > math.radians(p.max_deviation_deg):

@@ -178,6 +178,9 @@ class ScanToMapMotion:
         self.extraction = extraction
         self.enabled = motion.model == "scan_to_map"
         self._matcher: ScanToMapMatcher | None = None
+        # Scan-to-scan ICP as the seed, for logs with large motions between scans.
+        self._icp = IcpMotion(motion, extraction)
+        self._icp.enabled = self.enabled and motion.scan_to_map.seed == "icp"
         #: Outcomes: "scan_to_map" for used matches, else the reason of the fallback.
         self.counts: Counter[str] = Counter()
 
@@ -190,6 +193,7 @@ class ScanToMapMotion:
 
         self._matcher = ScanToMapMatcher(self.motion.scan_to_map)
         self._matcher.start(scan_points(scan, self.extraction)[0])
+        self._icp.keep_reference(scan)
 
     def increment(
         self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
@@ -202,7 +206,10 @@ class ScanToMapMotion:
             self.counts["no scan"] += 1
             return u_odom, q_odom, "odometry"
         points, _ = scan_points(scan, self.extraction)
-        result = self._matcher.match(points, u_odom, q_odom if has_odometry else None)
+        u_seed = None
+        if self._icp.enabled:
+            u_seed, _, _ = self._icp.increment(scan, u_odom, q_odom, has_odometry)
+        result = self._matcher.match(points, u_odom, q_odom if has_odometry else None, u_seed)
         if not result.ok:
             self.counts[result.reason] += 1
             return u_odom, q_odom, "odometry"
