@@ -1,0 +1,71 @@
+"""The revisit search (slam/revisit.py): old walls found again despite a pose error the filter
+does not know about, and no closure from walls that are all parallel."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lineslam.config import load_config
+from lineslam.features.base import FeatureKind
+from lineslam.features.lines import LineModel
+from lineslam.records import LineObservations
+from lineslam.slam.associate import chi2_threshold, compatibility
+from lineslam.slam.revisit import revisit_search
+from lineslam.slam.state import JointState
+
+TRUE_POSE = np.zeros(3)
+ERROR = np.array([0.4, -0.3, np.deg2rad(3.0)])  # the estimate's error, ≫ its covariance
+
+
+def _segment(line: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    rho, phi = line
+    n, d = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
+    return np.array([rho * n + t0 * d, rho * n + t1 * d])
+
+
+def _mapped_state(world: np.ndarray) -> JointState:
+    """Walls mapped long ago (step 0) from the true pose; now the estimate is off by ERROR."""
+    state = JointState(TRUE_POSE, np.diag([1e-4, 1e-4, 1e-6]))
+    r = np.tile(np.diag([0.01**2, np.deg2rad(0.3) ** 2]), (len(world), 1, 1))
+    extents = [_segment(w, -2.0, 2.0) for w in world]
+    state.augment(world, r, FeatureKind.LINE, step=0, extents=extents)
+    state.x[:3] = TRUE_POSE + ERROR
+    state.P[:3, :3] = np.diag([0.05**2, 0.05**2, np.deg2rad(1.0) ** 2])
+    return state
+
+
+def _observed(world: np.ndarray) -> LineObservations:
+    """The same walls seen from the true pose (robot frame = world frame here)."""
+    z, _, _ = LineModel().predict(TRUE_POSE, world)
+    return LineObservations(
+        stamp=100.0,
+        lines=z,
+        covariances=np.tile(np.diag([0.01**2, np.deg2rad(0.3) ** 2]), (len(world), 1, 1)),
+        endpoints=np.array([_segment(w, -1.5, 1.5) for w in world]),
+    )
+
+
+def _config():
+    return load_config(None, {"association": {"revisit": True, "revisit_after_steps": 50}})
+
+
+def test_old_walls_outside_their_gates_are_found_again_jointly() -> None:
+    world = np.array([[2.0, 0.0], [3.0, np.pi / 2], [1.5, np.pi]])
+    state, obs = _mapped_state(world), _observed(world)
+    compat = compatibility(state, FeatureKind.LINE, obs.lines, obs.covariances)
+    # Each wall is far outside its ordinary gate: nearest neighbour would map copies.
+    assert np.all(np.diag(compat.d2) > chi2_threshold(0.999, 2))
+    found = revisit_search(state, obs, [0, 1, 2], step=100, config=_config())
+    assert sorted(found.pairs) == [(0, 0), (1, 1), (2, 2)]
+
+
+def test_recently_seen_walls_are_not_searched_again() -> None:
+    world = np.array([[2.0, 0.0], [3.0, np.pi / 2], [1.5, np.pi]])
+    state, obs = _mapped_state(world), _observed(world)
+    assert revisit_search(state, obs, [0, 1, 2], step=10, config=_config()).pairs == []
+
+
+def test_parallel_walls_alone_do_not_close_a_loop() -> None:
+    world = np.array([[2.0, 0.0], [1.5, np.pi], [4.0, 0.0]])  # all along y: x is fixed only
+    state, obs = _mapped_state(world), _observed(world)
+    assert revisit_search(state, obs, [0, 1, 2], step=100, config=_config()).pairs == []
