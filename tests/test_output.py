@@ -15,7 +15,6 @@ from lineslam.files import atomic_write, prepare_folder
 from lineslam.jobs.runner import run
 from lineslam.output import map_to_json, write_results
 from lineslam.sim.source import SimulatedSource
-from lineslam.slam.step import run
 
 
 @pytest.fixture(scope="module")

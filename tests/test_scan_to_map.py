@@ -3,6 +3,8 @@ in a room, follows the odometry along a featureless corridor, and flags a scan i
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -49,7 +51,7 @@ def test_matching_recovers_the_motion_in_a_room() -> None:
     matcher = ScanToMapMatcher(ScanToMapParams())
     matcher.start(_scan(world, poses[0], 8.0, rng))
     q = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
-    for prev, pose in zip(poses, poses[1:], strict=False):
+    for prev, pose in itertools.pairwise(poses):
         true = between(prev, pose)
         seed = true + np.array([0.08, -0.06, np.deg2rad(1.5)])  # a poor odometry increment
         result = matcher.match(_scan(world, pose, 8.0, rng), seed, q)

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -106,7 +106,7 @@ def _body_jacobian(u: FloatArray) -> FloatArray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _small_gicp():  # type: ignore[no-untyped-def]
+def _small_gicp() -> Any:
     try:
         import small_gicp
     except ImportError as err:  # pragma: no cover - small-gicp is a dependency
@@ -126,11 +126,14 @@ class ScanToMapMatcher:
         self._map.set_lru(self.params.horizon_scans, 10)
         self.pose: FloatArray | None = None  # the matcher's own dead reckoning
 
-    def _cloud(self, points: FloatArray):  # type: ignore[no-untyped-def]
+    def _cloud(self, points: FloatArray) -> Any:
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         z = self.params.layer_offset_m
         layered = np.vstack(
-            [np.column_stack([pts, np.full(len(pts), -z)]), np.column_stack([pts, np.full(len(pts), z)])]
+            [
+                np.column_stack([pts, np.full(len(pts), -z)]),
+                np.column_stack([pts, np.full(len(pts), z)]),
+            ]
         )
         cloud, _ = self._lib.preprocess_points(
             layered,
@@ -164,7 +167,9 @@ class ScanToMapMatcher:
         increment ``u_odom``), fused with the odometry increment when it has a covariance."""
         if self.pose is None:
             self.start(points)
-            return MatchResult(np.asarray(u_odom, float), np.full((3, 3), np.nan), False, "first", 0)
+            return MatchResult(
+                np.asarray(u_odom, float), np.full((3, 3), np.nan), False, "first", 0
+            )
         p = self.params
         u_odom = np.asarray(u_odom, dtype=float)
         seed = compose(self.pose, u_odom if u_seed is None else np.asarray(u_seed, dtype=float))
