@@ -3,7 +3,10 @@
 The filter's default odometry noise (0.025 m, 2° per step) is the simulated world's. Real logs
 step at the scan rate with very different distances per step, so their noise grows with the
 distance and rotation travelled instead (issue: "noise scaled by distance and rotation").
-Laser logs (CARMEN, bags) use ICP odometry between consecutive scans as the motion input.
+Laser logs (CARMEN, bags) use ICP odometry between consecutive scans as the motion input, a
+wall model error on every line and the revisit search; the measurements that chose them over the
+development buildings are next to each value (benchmarks/buildings.py prints the whole table).
+The ROS node's ``rosbag`` profile is this same entry.
 
 MRCLAM (UTIAS, dataset 6, robot 1, against Vicon): the odometry is the commanded (v, ω) at
 ≈ 67 Hz, accumulated between the measurement instants (median 0.24 s, 1.7 cm, 0.4° apart), and
@@ -34,6 +37,12 @@ _REAL_ODOMETRY: dict[str, Any] = {
         "theta_per_m_deg": 1.0,
         # Scan matching seeded (and weakly regularized) by that odometry: on Intel it takes the
         # motion input's relation error from 3.3 m / 17° to 0.18 m / 0.6° (lineslam.frontend.icp).
+        # Scan-to-map matching (model "scan_to_map", frontend/scan_to_map.py) is a far better
+        # dead reckoning where scans are dense (ATE m, ICP → scan-to-map: Belgioioso 1.47 →
+        # 0.60, CSAIL 0.87 → 0.25, Örebro 1.24 → 0.54, Infinite Corridor 32.5 → 20.5 (5.8
+        # unfused), Freiburg campus 24.3 → 6.3; its SLAM: Infinite Corridor 2.76 m) but fails
+        # on Intel's sparse scans (2.9 s apart: relation error 1.65 m, 0.67 m seeded by ICP),
+        # so it is not the default for every laser log.
         "model": "icp",
     },
     # Real scans hold clutter (people, chairs, glass): a line must be seen three times before it
@@ -45,7 +54,20 @@ _REAL_ODOMETRY: dict[str, Any] = {
     "extraction": {"range_sigma_m": 0.04},
     # Real lines have outliers the simulator's do not: the tighter 95% gate (Intel: relation
     # error 0.039 m at 0.95, 0.060 m at 0.999).
-    "association": {"confidence": 0.95},
+    # Wall model error 2 cm / 0.5° on every observed line, and the revisit search (slam/
+    # revisit.py): chosen on six development buildings (issue 11, benchmarks/buildings.py),
+    # SLAM ATE in m, before → after: Belgioioso 0.106 → 0.121, CSAIL 0.78 → 0.45, Örebro
+    # 1.26 → 0.40, Infinite Corridor 19.4 → 16.8, Freiburg campus 1.03 → 3.06 (worse:
+    # outdoors, few long walls), Intel relation error 0.057 → 0.046 m. A 5 cm / 2° floor is
+    # better on Intel (0.041) and Örebro (0.33) but worse on CSAIL (0.68), Infinite Corridor
+    # (24.3) and Freiburg campus (4.2); the revisit search alone changes little (16.7 m on the
+    # Infinite Corridor, the rest within ±5%).
+    "association": {
+        "confidence": 0.95,
+        "line_sigma_rho_m": 0.02,
+        "line_sigma_phi_deg": 0.5,
+        "revisit": True,
+    },
 }
 
 _MRCLAM: dict[str, Any] = {
