@@ -51,5 +51,7 @@ def test_slam_removes_the_drift_of_its_motion_input(data_dir: Path, building: st
     inside = nees_inside_fraction(
         result.poses, result.covariances, anchor_to_start(ref, result.poses[0]), 0.99
     )
-    assert inside["steps"] == result.steps
+    # Every step but the first (whose covariance is zero) is judged, with a finite NEES. The
+    # issue's ≥ 90% inside the 99% bound is not reached (Örebro 9%, Belgioioso 21%).
+    assert inside["steps"] == result.steps - 1
     assert np.isfinite(inside["mean_nees"])
