@@ -7,7 +7,9 @@ Three ways to get them, in order of preference of the configured motion model:
 - motion increments (v, ω integrated by the reader, or increments with their own covariance),
   compounded between steps (:class:`MotionAccumulator`);
 - scan matching (:class:`IcpMotion`, owning the reference scan): ICP between the previous
-  step's scan and this one, seeded and regularized by the odometry increment.
+  step's scan and this one, seeded and regularized by the odometry increment;
+- scan-to-map matching (:class:`ScanToMapMotion`): each scan against a local map of the
+  recent ones (small_gicp), fused with the odometry increment.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ if TYPE_CHECKING:
     from lineslam.config import MotionConfig
     from lineslam.frontend.icp import ReferenceScan
     from lineslam.frontend.line_extraction import LineExtractionParams
+    from lineslam.frontend.scan_to_map import ScanToMapMatcher
 
 
 class OdometryBuffer:
@@ -169,6 +172,54 @@ class IcpMotion:
         return result.delta, result.covariance, "icp"
 
 
+class ScanToMapMotion:
+    """Scan-to-map matching (lineslam.frontend.scan_to_map): each step's scan registered
+    against a local map of the recent scans, fused with the odometry increment."""
+
+    def __init__(self, motion: MotionConfig, extraction: LineExtractionParams) -> None:
+        self.motion = motion
+        self.extraction = extraction
+        self.enabled = motion.model == "scan_to_map"
+        self._matcher: ScanToMapMatcher | None = None
+        # Scan-to-scan ICP as the seed, for logs with large motions between scans.
+        self._icp = IcpMotion(motion, extraction)
+        self._icp.enabled = self.enabled and motion.scan_to_map.seed == "icp"
+        #: Outcomes: "scan_to_map" for used matches, else the reason of the fallback.
+        self.counts: Counter[str] = Counter()
+
+    def start(self, scan: ScanRecord | None) -> None:
+        """The first scan founds the local map."""
+        if not self.enabled or scan is None:
+            return
+        from lineslam.frontend.line_extraction import scan_points
+        from lineslam.frontend.scan_to_map import ScanToMapMatcher
+
+        self._matcher = ScanToMapMatcher(self.motion.scan_to_map)
+        self._matcher.start(scan_points(scan, self.extraction)[0])
+        self._icp.keep_reference(scan)
+
+    def increment(
+        self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
+    ) -> tuple[FloatArray, FloatArray, str]:
+        """(u, Q, "scan_to_map" or "odometry"): the odometry itself when the match is poor."""
+        from lineslam.frontend.line_extraction import scan_points
+
+        if scan is None or self._matcher is None:
+            self.start(scan)
+            self.counts["no scan"] += 1
+            return u_odom, q_odom, "odometry"
+        points, _ = scan_points(scan, self.extraction)
+        u_seed = None
+        if self._icp.enabled:
+            u_seed, _, _ = self._icp.increment(scan, u_odom, q_odom, has_odometry)
+        result = self._matcher.match(points, u_odom, q_odom if has_odometry else None, u_seed)
+        if not result.ok:
+            self.counts[result.reason] += 1
+            return u_odom, q_odom, "odometry"
+        self.counts["scan_to_map"] += 1
+        return result.delta, result.covariance, "scan_to_map"
+
+
 class MotionInput:
     """Everything predict needs between two steps, from whichever motion records arrive."""
 
@@ -177,6 +228,7 @@ class MotionInput:
         self.odometry = OdometryBuffer()
         self.accumulated = MotionAccumulator()
         self.icp = IcpMotion(motion, extraction)
+        self.scan_to_map = ScanToMapMotion(motion, extraction)
         #: The odometry pose at the last step (None until a step had odometry).
         self.odometry_at_last_step: FloatArray | None = None
 
@@ -184,6 +236,7 @@ class MotionInput:
         """The first step: nothing to predict; its scan is the first ICP reference."""
         self.accumulated.restart()
         self.icp.keep_reference(scan)
+        self.scan_to_map.start(scan)
 
     def increment(
         self, odom: FloatArray | None, scan: ScanRecord | None
@@ -194,9 +247,11 @@ class MotionInput:
             q = self.config.covariance(u)
         else:
             u, q = self.accumulated.take(self.config)
+        has_odometry = bool(self.odometry) or self.accumulated.saw_motion
         if self.config.model == "icp":
-            has_odometry = bool(self.odometry) or self.accumulated.saw_motion
             return self.icp.increment(scan, u, q, has_odometry)
+        if self.config.model == "scan_to_map":
+            return self.scan_to_map.increment(scan, u, q, has_odometry)
         return u, q, "odometry"
 
     def stepped(self, odom: FloatArray | None) -> None:

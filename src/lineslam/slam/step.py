@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -36,9 +36,10 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.slam.associate import associate_observations
+from lineslam.slam.associate import Association, associate_observations, compatibility
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
+from lineslam.slam.revisit import revisit_search
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
     TIMING_KEYS,
@@ -79,6 +80,15 @@ class _StepResult:
     deleted: list[int]
     nis: float = np.nan
     nis_dof: int = 0
+
+
+def with_model_error(lines: LineObservations | None, config: Config) -> LineObservations | None:
+    """Lines with the wall model error (association.line_sigma_*) added to their covariance."""
+    cfg = config.association
+    if lines is None or (cfg.line_sigma_rho_m == 0.0 and cfg.line_sigma_phi_deg == 0.0):
+        return lines
+    extra = np.diag([cfg.line_sigma_rho_m**2, np.deg2rad(cfg.line_sigma_phi_deg) ** 2])
+    return replace(lines, covariances=lines.covariances + extra)
 
 
 class Slam:
@@ -127,6 +137,8 @@ class Slam:
         self._history = History()
         self._step = 0
         self._last_stamp = -np.inf
+        #: Steps at which the revisit search closed a loop (slam/revisit.py).
+        self.revisits = 0
 
     @property
     def steps_done(self) -> int:
@@ -135,8 +147,9 @@ class Slam:
 
     @property
     def icp_counts(self) -> Counter[str]:
-        """ICP outcomes: "icp" for used matches, else the reason of the fallback."""
-        return self.motion.icp.counts
+        """Scan-matching outcomes: "icp" / "scan_to_map" for used matches, else the reason of
+        the fallback."""
+        return self.motion.icp.counts + self.motion.scan_to_map.counts
 
     @property
     def deleted(self) -> list[int]:
@@ -242,7 +255,7 @@ class Slam:
     def _slam_step(self, event: _Event, timings: dict[str, float]) -> _StepResult:
         """associate → one batched update → new features → deletion."""
         assert self.state is not None
-        state, lines, points = self.state, event.lines, event.points
+        state, lines, points = self.state, with_model_error(event.lines, self.config), event.points
         t0 = time.perf_counter()
         line_assoc = self._associate(lines)
         point_assoc = self._associate(points)
@@ -251,6 +264,8 @@ class Slam:
         out = self._update(line_assoc, point_assoc, lines)
         timings["update"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        if lines is not None and line_assoc is not None and self.config.association.revisit:
+            self._close_loops(lines, line_assoc[0], out)
         if lines is not None and line_assoc is not None:
             if lines.truth_ids is not None:
                 self.counts.score(state, *line_assoc, lines.truth_ids, mapped_truth(state), False)
@@ -268,6 +283,26 @@ class Slam:
             )
         self.mapper.drop_stale_tentatives(state, self._step)
         return out
+
+    def _close_loops(self, lines: LineObservations, assoc: Association, out: _StepResult) -> None:
+        """The revisit search (slam/revisit.py) on the lines no feature took: its pairings are
+        one more update, and those lines are no longer new."""
+        assert self.state is not None
+        state = self.state
+        found = revisit_search(state, lines, assoc.new, self._step, self.config)
+        if not found.pairs:
+            return
+        rows = np.array([i for i, _ in found.pairs], dtype=int)
+        features = np.array([j for _, j in found.pairs], dtype=int)
+        compat = compatibility(
+            state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], features
+        )
+        update_seen(state, [(compat, [(k, k) for k in range(rows.size)])], self._step)
+        grow_extents(state, lines, found.pairs)
+        taken = set(rows.tolist())
+        assoc.new = [i for i in assoc.new if i not in taken]
+        out.pairs += [(i, state.features[j].id) for i, j in found.pairs]
+        self.revisits += 1
 
     def _associate(
         self, obs: LineObservations | PointObservations | None
