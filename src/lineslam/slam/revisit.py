@@ -24,8 +24,10 @@ import numpy as np
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind
 from lineslam.records import LineObservations
-from lineslam.slam.associate import compatibility, gate_by_extent, jcbb_search
+from lineslam.slam.associate import Association, compatibility, gate_by_extent, jcbb_search
+from lineslam.slam.map import grow_extents
 from lineslam.slam.state import JointState
+from lineslam.slam.update import update_seen
 
 
 @dataclass(frozen=True)
@@ -92,3 +94,24 @@ def revisit_search(
     if _spread_deg(phis) < cfg.revisit_min_spread_deg:
         return Revisit([])
     return Revisit([(int(rows[i]), int(compat.feature_indices[c])) for i, c in search.pairs])
+
+
+def close_loops(
+    state: JointState, lines: LineObservations, assoc: Association, step: int, config: Config
+) -> list[tuple[int, int]]:
+    """The revisit search on the lines no feature took: its pairings are one more update, and
+    those lines are no longer new (removed from ``assoc.new``). Returns the pairs as
+    (observation index, feature id); empty when no loop was closed."""
+    found = revisit_search(state, lines, assoc.new, step, config)
+    if not found.pairs:
+        return []
+    rows = np.array([i for i, _ in found.pairs], dtype=int)
+    features = np.array([j for _, j in found.pairs], dtype=int)
+    compat = compatibility(
+        state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], features
+    )
+    update_seen(state, [(compat, [(k, k) for k in range(rows.size)])], step)
+    grow_extents(state, lines, found.pairs)
+    taken = set(rows.tolist())
+    assoc.new = [i for i in assoc.new if i not in taken]
+    return [(i, state.features[j].id) for i, j in found.pairs]

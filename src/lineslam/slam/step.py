@@ -36,10 +36,10 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.slam.associate import Association, associate_observations, compatibility
+from lineslam.slam.associate import associate_observations
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
-from lineslam.slam.revisit import revisit_search
+from lineslam.slam.revisit import close_loops
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
     TIMING_KEYS,
@@ -265,7 +265,10 @@ class Slam:
         timings["update"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if lines is not None and line_assoc is not None and self.config.association.revisit:
-            self._close_loops(lines, line_assoc[0], out)
+            closed = close_loops(state, lines, line_assoc[0], self._step, self.config)
+            if closed:
+                out.pairs += closed
+                self.revisits += 1
         if lines is not None and line_assoc is not None:
             if lines.truth_ids is not None:
                 self.counts.score(state, *line_assoc, lines.truth_ids, mapped_truth(state), False)
@@ -283,26 +286,6 @@ class Slam:
             )
         self.mapper.drop_stale_tentatives(state, self._step)
         return out
-
-    def _close_loops(self, lines: LineObservations, assoc: Association, out: _StepResult) -> None:
-        """The revisit search (slam/revisit.py) on the lines no feature took: its pairings are
-        one more update, and those lines are no longer new."""
-        assert self.state is not None
-        state = self.state
-        found = revisit_search(state, lines, assoc.new, self._step, self.config)
-        if not found.pairs:
-            return
-        rows = np.array([i for i, _ in found.pairs], dtype=int)
-        features = np.array([j for _, j in found.pairs], dtype=int)
-        compat = compatibility(
-            state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], features
-        )
-        update_seen(state, [(compat, [(k, k) for k in range(rows.size)])], self._step)
-        grow_extents(state, lines, found.pairs)
-        taken = set(rows.tolist())
-        assoc.new = [i for i in assoc.new if i not in taken]
-        out.pairs += [(i, state.features[j].id) for i, j in found.pairs]
-        self.revisits += 1
 
     def _associate(
         self, obs: LineObservations | PointObservations | None
