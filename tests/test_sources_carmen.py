@@ -260,23 +260,70 @@ def test_late_laser_is_an_error(tmp_path: Path) -> None:
 # -- bad input -----------------------------------------------------------------------------
 
 
-def test_truncated_copy_of_intel_names_the_line(data_dir: Path, tmp_path: Path) -> None:
+def test_log_cut_short_keeps_every_complete_line_with_a_warning(
+    data_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """`head -c -500 intel-raw.clf`: the robot lost power; the last, partial FLASER is skipped
+    with a warning naming the line, and every complete scan is read."""
     data = dataset(data_dir, INTEL).read_bytes()
     cut = tmp_path / "intel-raw.clf"
-    cut.write_bytes(data[: len(data) // 2])
-    lineno = cut.read_bytes().count(b"\n") + 1
+    cut.write_bytes(data[:-500])
+    complete = cut.read_bytes().count(b"\n")
+    full_scans = len(scans(read(dataset(data_dir, INTEL))))
+    with caplog.at_level("WARNING"):
+        got = scans(read(cut))
+    assert len(got) == full_scans - 1
+    assert any(f"intel-raw.clf:{complete + 1}:" in r.getMessage() for r in caplog.records)
+
+
+def test_corrupt_line_in_the_middle_names_the_line_or_is_skipped(
+    data_dir: Path, tmp_path: Path
+) -> None:
+    lines = dataset(data_dir, INTEL).read_bytes().splitlines(keepends=True)
+    bad = 20  # a FLASER line, 0-based
+    assert lines[bad].startswith(b"FLASER")
+    lines[bad] = b" ".join(lines[bad].split()[:-30]) + b"\n"
+    path = tmp_path / "intel-raw.clf"
+    path.write_bytes(b"".join(lines))
     with pytest.raises(SourceError) as err:
-        read(cut)
-    assert_one_line_error(err, f"intel-raw.clf:{lineno}:", "FLASER has", "header says 180")
+        read(path)
+    assert_one_line_error(err, f"intel-raw.clf:{bad + 1}:", "FLASER has", "header says 180")
+    source = CarmenSource(path, SourceOptions(skip_bad_records=True))
+    with source:
+        got = scans(list(source))
+    assert len(got) == len(scans(read(dataset(data_dir, INTEL)))) - 1
+    assert source.skipped["bad FLASER record"] == 1
 
 
-def test_truncated_gzip_is_a_source_error(data_dir: Path, tmp_path: Path) -> None:
+def test_truncated_gzip_keeps_what_was_read(data_dir: Path, tmp_path: Path) -> None:
     data = dataset(data_dir, FREIBURG).read_bytes()
     cut = tmp_path / "freiburg.log.gz"
     cut.write_bytes(data[:50_000])
+    source = CarmenSource(cut)
+    with source:
+        got = scans(list(source))
+    assert got, "the scans before the cut are kept"
+    assert source.skipped["truncated end of the log"] == 1
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [(2, "inf"), (2, "-inf"), (4, "-inf"), (4, "0"), (4, "nan"), (5, "nan")],
+)
+def test_rawlaser_header_that_is_not_finite_is_refused_with_the_line(
+    tmp_path: Path, field: int, value: str
+) -> None:
+    tokens = "RAWLASER1 0 -1.5708 3.1416 0.0175 81.9 0.01 0 3 1.0 2.0 3.0 0 5.0 host 5.0".split()
+    tokens[field] = value
+    path = tmp_path / "raw.clf"
+    path.write_text(
+        "RAWLASER1 0 -1.5708 3.1416 0.0175 81.9 0.01 0 3 1.0 2.0 3.0 0 4.0 h 4.0\n"
+        + " ".join(tokens)
+        + "\n"
+    )
     with pytest.raises(SourceError) as err:
-        read(cut)
-    assert_one_line_error(err, "freiburg.log.gz:")
+        read(path)
+    assert_one_line_error(err, "raw.clf:2:", "RAWLASER1")
 
 
 def test_not_gzip_at_all(tmp_path: Path) -> None:

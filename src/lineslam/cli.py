@@ -145,6 +145,22 @@ def run(
     relations: Annotated[
         Path | None, typer.Option(help="Kümmerle relations file to evaluate against.")
     ] = None,
+    t_max_diff: Annotated[
+        float,
+        typer.Option(
+            "--t-max-diff",
+            help="Largest stamp difference [s] for matching poses to --reference and "
+            "--relations (like evo's --t_max_diff; 0.5 ms matches stamps rounded to ms).",
+        ),
+    ] = 0.0005,
+    skip_bad_records: Annotated[
+        bool | None,
+        typer.Option(
+            "--skip-bad-records",
+            help="Skip and count corrupt records in the middle of a log instead of stopping "
+            "(a record cut off at the end is always skipped with a warning).",
+        ),
+    ] = None,
     sets: SetOpt = None,
     plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
@@ -168,6 +184,8 @@ def run(
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
+    if not (t_max_diff >= 0.0 and t_max_diff < float("inf")):
+        fail(f"--t-max-diff {t_max_diff!r}: expected a finite number of seconds ≥ 0")
     try:
         config, kind = build_config(
             config_file,
@@ -188,6 +206,7 @@ def run(
                 "source.odom_topic": odom_topic,
                 "source.robot": robot,
                 "source.max_scans": max_scans,
+                "source.skip_bad_records": skip_bad_records,
                 # The simulator's scans are only drawn (the filter uses its line observations).
                 "sim.scans": True if source is None and (view or video or rerun) else None,
             },
@@ -217,6 +236,7 @@ def run(
                 out,
                 reference=reference,
                 relations=relations,
+                t_max_diff_s=t_max_diff,
                 progress=not quiet,
                 console=console,
                 on_step=observers,

@@ -22,7 +22,7 @@ Stage = Literal["predict", "augment", "slam"]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class MotionConfig(_Section):
@@ -167,6 +167,23 @@ def merge_overrides(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, An
     return _merge(base, extra)
 
 
+def _first_line(err: BaseException) -> str:
+    lines = str(err).splitlines()
+    return (lines[0] if lines else type(err).__name__)[:200]
+
+
+def _require_config_file(path: Path) -> None:
+    """A regular file (a FIFO or /dev/zero would be read forever)."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config: {err.strerror or err}") from err
+    if not stat.S_ISREG(mode):
+        raise ConfigError(f"{path}: the config is not a regular file (a folder, FIFO or device)")
+
+
 def _describe(err: ValidationError, origin: str) -> str:
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or "config"
@@ -187,6 +204,7 @@ def load_config(
     origin = "config"
     if path is not None:
         origin = str(path)
+        _require_config_file(Path(path))
         try:
             loaded = yaml.safe_load(Path(path).read_text()) or {}
         except OSError as err:
@@ -194,7 +212,11 @@ def load_config(
         except UnicodeDecodeError as err:
             raise ConfigError(f"{path}: not a text (YAML) file") from err
         except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from err
+            raise ConfigError(f"{path}: not valid YAML: {_first_line(err)}") from err
+        except (ValueError, TypeError, OverflowError) as err:  # PyYAML constructors: !!int 3.5
+            raise ConfigError(f"{path}: not valid YAML: {_first_line(err)}") from err
+        except RecursionError as err:
+            raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: a config file must hold a mapping of sections")
         data = _merge(data, loaded)
@@ -205,6 +227,8 @@ def load_config(
         return Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_describe(err, origin)) from err
+    except RecursionError as err:
+        raise ConfigError(f"{origin}: nested too deeply") from err
 
 
 def dump_config(config: Config) -> str:

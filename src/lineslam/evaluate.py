@@ -12,6 +12,7 @@ from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import between, wrap_angle
+from lineslam.records import IntArray
 
 if TYPE_CHECKING:
     from lineslam.pipeline import MapSnapshot, Result
@@ -46,6 +47,44 @@ def interpolate_poses(
     interp[:, 2] = wrap_angle(interp[:, 2])
     interp[~ok] = np.nan
     out[inside] = interp
+    return out
+
+
+#: Default largest stamp difference for matching poses to a reference or to relations (s), like
+#: evo's ``--t_max_diff`` but tighter than evo's 10 ms: it covers stamps rounded to milliseconds
+#: (error ≤ 0.5 ms), while Intel's scans can be 5.3 ms apart, and at 10 ms 58 of Intel's
+#: relations would pair with scans they were not measured at (148 matched instead of 90).
+T_MAX_DIFF_S = 5e-4
+
+
+def match_stamps(stamps: FloatArray, query: FloatArray, t_max_diff_s: float) -> IntArray:
+    """For each ``query`` stamp, the index of the nearest of ``stamps`` within ``t_max_diff_s``
+    (−1 when none is that close). ``stamps`` need not be sorted."""
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    q = np.asarray(query, dtype=float).reshape(-1)
+    out = np.full(q.shape[0], -1, dtype=np.int64)
+    if stamps.size == 0 or q.size == 0:
+        return out
+    order = np.argsort(stamps, kind="stable")
+    s = stamps[order]
+    k = np.searchsorted(s, q)
+    lo = np.clip(k - 1, 0, s.size - 1)
+    hi = np.clip(k, 0, s.size - 1)
+    pick = np.where(np.abs(s[hi] - q) < np.abs(s[lo] - q), hi, lo)
+    close = np.abs(s[pick] - q) <= t_max_diff_s * (1.0 + 1e-9) + 1e-12  # rounding of the bound
+    out[close] = order[pick[close]]
+    return out
+
+
+def matched_reference(
+    stamps: FloatArray, poses: FloatArray, query: FloatArray, t_max_diff_s: float = T_MAX_DIFF_S
+) -> FloatArray:
+    """Reference poses (n, 3) at ``query`` stamps by nearest stamp within ``t_max_diff_s`` (evo's
+    association), NaN rows where no reference pose is that close."""
+    idx = match_stamps(stamps, query, t_max_diff_s)
+    out = np.full((idx.shape[0], 3), np.nan)
+    ok = idx >= 0
+    out[ok] = np.asarray(poses, dtype=float)[idx[ok]]
     return out
 
 
@@ -86,40 +125,36 @@ def ate_rmse_aligned(estimate: FloatArray, reference: FloatArray) -> float:
 
 
 def relation_errors(
-    stamps: FloatArray, poses: FloatArray, relations: FloatArray, tolerance_s: float = 1e-6
-) -> dict[str, float | int]:
+    stamps: FloatArray,
+    poses: FloatArray,
+    relations: FloatArray,
+    tolerance_s: float = T_MAX_DIFF_S,
+) -> dict[str, float | int | None]:
     """The relation-based metric of Kümmerle et al. (2009).
 
     ``relations`` rows are (t1, t2, dx, dy, dθ): the reference motion from t1 to t2 in the frame
-    of t1. For each relation whose two stamps match poses, ε = ⊖δ_ref ⊕ δ_est with
-    δ_est = ⊖x(t1) ⊕ x(t2); reported are mean and std of |ε_trans| (m) and |ε_rot| (deg).
+    of t1. For each relation whose two stamps match poses (nearest within ``tolerance_s``),
+    ε = ⊖δ_ref ⊕ δ_est with δ_est = ⊖x(t1) ⊕ x(t2); reported are ``count`` (relations
+    matched) and mean and std of |ε_trans| (m) and |ε_rot| (deg) — None when none matched.
     """
-    stamps = np.asarray(stamps, dtype=float)
-    order = np.argsort(stamps)
-    s_sorted = stamps[order]
+    rel = np.asarray(relations, dtype=float).reshape(-1, 5)
+    i1 = match_stamps(stamps, rel[:, 0], tolerance_s)
+    i2 = match_stamps(stamps, rel[:, 1], tolerance_s)
     trans, rot = [], []
-    for t1, t2, dx, dy, dth in np.asarray(relations, dtype=float).reshape(-1, 5):
-        idx = []
-        for t in (t1, t2):
-            k = int(np.searchsorted(s_sorted, t))
-            best = None
-            for c in (k - 1, k):
-                if 0 <= c < s_sorted.size and abs(s_sorted[c] - t) <= tolerance_s:
-                    best = order[c]
-            idx.append(best)
-        if idx[0] is None or idx[1] is None:
+    for a, b, (_, _, dx, dy, dth) in zip(i1.tolist(), i2.tolist(), rel, strict=True):
+        if a < 0 or b < 0:
             continue
-        est = between(poses[idx[0]], poses[idx[1]])
+        est = between(poses[a], poses[b])
         err = between(np.array([dx, dy, dth]), est)
         trans.append(float(np.hypot(err[0], err[1])))
         rot.append(abs(float(np.rad2deg(wrap_angle(err[2])))))
     if not trans:
         return {
             "count": 0,
-            "trans_mean_m": float("nan"),
-            "trans_std_m": float("nan"),
-            "rot_mean_deg": float("nan"),
-            "rot_std_deg": float("nan"),
+            "trans_mean_m": None,
+            "trans_std_m": None,
+            "rot_mean_deg": None,
+            "rot_std_deg": None,
         }
     return {
         "count": len(trans),

@@ -43,8 +43,32 @@ def map_to_json(snapshot: MapSnapshot) -> dict[str, Any]:
     return {"frame": "map", "features": features}
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, ±inf) replaced by None.
+
+    The rule for every JSON file lineslam writes: JSON has no NaN, and a number that could not
+    be measured (an ATE without any matched pose) is ``null``, never a made-up value. Metrics
+    that promise a number are computed so that they are finite; null marks "not measurable".
+    numpy scalars and arrays become plain numbers and lists.
+    """
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
 def write_json(path: Path, data: dict[str, Any]) -> Path:
-    return atomic_write(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+    """Write ``data`` as JSON, atomically; non-finite numbers become null (see json_safe)."""
+    return atomic_write(path, json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
 def write_results(

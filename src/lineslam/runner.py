@@ -13,7 +13,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lineslam.config import Config
-from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
+from lineslam.errors import SourceError
+from lineslam.evaluate import (
+    T_MAX_DIFF_S,
+    ate_rmse_aligned,
+    match_stamps,
+    matched_reference,
+    relation_errors,
+    run_metrics,
+)
 from lineslam.features.base import FloatArray
 from lineslam.output import write_results
 from lineslam.pipeline import Result, StepOutput, run
@@ -74,14 +82,26 @@ class RunSummary:
 
 @dataclass(frozen=True)
 class References:
-    """A reference trajectory and/or relations, read before a run so a bad file fails fast."""
+    """A reference trajectory and/or relations, read before a run so a bad file fails fast.
+
+    Poses are matched by stamp like evo's ``--t_max_diff``: the nearest reference stamp within
+    ``t_max_diff_s`` of a step's stamp.
+    """
 
     stamps: FloatArray | None = None
     poses: FloatArray | None = None
     relations: FloatArray | None = None  # (k, 5): t1, t2, dx, dy, dθ
+    t_max_diff_s: float = T_MAX_DIFF_S
+    reference_path: Path | None = None
+    relations_path: Path | None = None
 
     @classmethod
-    def load(cls, reference: Path | None, relations: Path | None) -> References:
+    def load(
+        cls,
+        reference: Path | None,
+        relations: Path | None,
+        t_max_diff_s: float = T_MAX_DIFF_S,
+    ) -> References:
         from lineslam.sources.tum import read_relations, read_tum
 
         stamps = poses = table = None
@@ -90,27 +110,82 @@ class References:
         if relations is not None:
             rel = read_relations(relations)
             table = np.column_stack([rel.t1, rel.t2, rel.delta])
-        return cls(stamps, poses, table)
+        return cls(stamps, poses, table, t_max_diff_s, reference, relations)
+
+    @property
+    def given(self) -> bool:
+        return self.stamps is not None or self.relations is not None
+
+    def check_overlap(self, run_stamps: FloatArray) -> None:
+        """Raise SourceError (one line) when the reference or the relations cannot match any
+        of ``run_stamps`` (the stamps the run will have): found before the run, not after."""
+        t = np.asarray(run_stamps, dtype=float)
+        span = f"{float(t.min())!r} … {float(t.max())!r}" if t.size else "none"
+        tol = f"{self.t_max_diff_s:g} s"
+        if self.stamps is not None:
+            matched = int(np.count_nonzero(match_stamps(self.stamps, t, self.t_max_diff_s) >= 0))
+            if matched < 2:
+                raise SourceError(
+                    f"{self.reference_path}: {matched} of the run's {t.size} scan stamps "
+                    f"({span}) have a reference pose within {tol}; the aligned ATE needs 2 "
+                    "(wrong file, or raise --t-max-diff)"
+                )
+        if self.relations is not None and t.size:
+            # A window that holds no whole relation is a correct input (count 0, null errors);
+            # relations that lie entirely outside the run's time are the wrong file.
+            stamps = self.relations[:, :2].reshape(-1)
+            lo, hi = t.min() - self.t_max_diff_s, t.max() + self.t_max_diff_s
+            if not np.any((stamps >= lo) & (stamps <= hi)):
+                raise SourceError(
+                    f"{self.relations_path}: none of its {self.relations.shape[0]} relations "
+                    f"has a stamp within the run's time span ({span}, {t.size} scans); wrong "
+                    "file?"
+                )
 
     def metrics(self, result: Result) -> dict[str, Any]:
-        """Aligned ATE against the reference and Kümmerle's relation errors."""
+        """SE(2)-aligned ATE against the reference (with the number of poses matched) and
+        Kümmerle's relation errors; None where nothing matched (never NaN)."""
         out: dict[str, Any] = {}
+        tol = self.t_max_diff_s
         if self.stamps is not None and self.poses is not None:
-            ref = interpolate_poses(self.stamps, self.poses, result.stamps, max_gap_s=1.0)
-            out["reference_ate_rmse_m"] = ate_rmse_aligned(result.poses, ref)
-            out["odometry_reference_ate_rmse_m"] = ate_rmse_aligned(result.odometry_poses, ref)
+            ref = matched_reference(self.stamps, self.poses, result.stamps, tol)
+            matched = int(np.count_nonzero(np.all(np.isfinite(ref), axis=1)))
+            out["reference_matched_poses"] = matched
+            out["reference_t_max_diff_s"] = tol
+            out["reference_ate_rmse_m"] = _finite(ate_rmse_aligned(result.poses, ref))
+            out["odometry_reference_ate_rmse_m"] = _finite(
+                ate_rmse_aligned(result.odometry_poses, ref)
+            )
         if self.relations is not None:
             rel = self.relations
-            out["relations"] = relation_errors(result.stamps, result.poses, rel)
-            out["odometry_relations"] = relation_errors(result.stamps, result.odometry_poses, rel)
+            out["relations"] = relation_errors(result.stamps, result.poses, rel, tol)
+            out["odometry_relations"] = relation_errors(
+                result.stamps, result.odometry_poses, rel, tol
+            )
         return out
 
 
+def _finite(value: float | None) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
 def reference_metrics(
-    result: Result, reference: Path | None, relations: Path | None
+    result: Result,
+    reference: Path | None,
+    relations: Path | None,
+    t_max_diff_s: float = T_MAX_DIFF_S,
 ) -> dict[str, Any]:
     """Metrics against a reference trajectory file (aligned ATE) and a relations file."""
-    return References.load(reference, relations).metrics(result)
+    return References.load(reference, relations, t_max_diff_s).metrics(result)
+
+
+def scan_stamps(source_path: Path | None, config: Config) -> FloatArray:
+    """The stamps of the exteroceptive records a run over the source will step at (one quick
+    pass of the reader, no filter)."""
+    from lineslam.sources.base import EXTEROCEPTIVE
+
+    with open_source(source_path, config.source, config.sim) as source:
+        return np.array([r.stamp for r in source if isinstance(r, EXTEROCEPTIVE)], dtype=float)
 
 
 def run_source(
@@ -138,15 +213,19 @@ def run_and_write(
     *,
     reference: Path | None = None,
     relations: Path | None = None,
+    t_max_diff_s: float = T_MAX_DIFF_S,
     progress: bool = False,
     console: Console | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
 ) -> RunSummary:
     """Run and write the results folder. Ctrl-C stops the run and still writes what it has.
 
-    The reference and relations files are read first: a bad one fails before the run.
+    The reference and relations files are read first, and checked against the source's scan
+    stamps: a bad one, or one with no stamp in common with the run, fails before the run.
     """
-    references = References.load(reference, relations)
+    references = References.load(reference, relations, t_max_diff_s)
+    if references.given and source_path is not None:
+        references.check_overlap(scan_stamps(source_path, config))
     callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
     bar = None
     if progress:

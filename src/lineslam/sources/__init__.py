@@ -17,7 +17,14 @@ from pathlib import Path
 
 from lineslam.errors import SourceError
 from lineslam.records import Record
-from lineslam.sources.base import FileSource, Source, SourceOptions, SourceWrapper, windowed
+from lineslam.sources.base import (
+    FileSource,
+    Source,
+    SourceOptions,
+    SourceWrapper,
+    require_file_or_folder,
+    windowed,
+)
 from lineslam.sources.carmen import CarmenSource
 from lineslam.sources.mrclam import MrclamSource
 from lineslam.sources.rosbag import RosbagSource, write_bag
@@ -144,8 +151,7 @@ def guess_kind(path: str | Path | None) -> str:
     if path is None:
         return "sim"
     p = Path(path)
-    if not p.exists():
-        raise SourceError(f"{p}: no such file or folder")
+    require_file_or_folder(p, "data source")
     if p.is_dir():
         if (p / "metadata.yaml").is_file():
             return "rosbag"

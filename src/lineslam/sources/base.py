@@ -9,7 +9,9 @@ access. Each call of ``iter(source)`` starts a fresh pass from the beginning of 
 from __future__ import annotations
 
 import os
-from collections.abc import Generator, Iterator
+import stat
+from collections import Counter
+from collections.abc import Generator, Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import Annotated, Literal, Protocol, Self
@@ -26,6 +28,7 @@ from lineslam.records import (
     ScanRecord,
     TruthMap,
 )
+from lineslam.sources.validate import validated
 
 SourceKind = Literal["auto", "carmen", "rosbag", "mrclam", "victoria", "sim"]
 
@@ -61,7 +64,7 @@ class Source(Protocol):
 class OdometryNoise(BaseModel):
     """Noise added to each odometry increment (σ per increment; degrees for the angle)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     sigma_xy_m: Annotated[float, Field(ge=0.0)] = 0.02
     sigma_theta_deg: Annotated[float, Field(ge=0.0)] = 1.0
@@ -79,7 +82,7 @@ class SourceOptions(BaseModel):
     81.83 / 81.91 m no-return codes of the SICK LMS).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     kind: SourceKind = "auto"
     scan_topic: str = "/scan"
@@ -101,6 +104,10 @@ class SourceOptions(BaseModel):
     #: Corrupt the odometry with this noise and keep the original as the reference (for
     #: corrected logs such as Freiburg 079, whose odometry fields are the corrected poses).
     add_odometry_noise: OdometryNoise | None = None
+    #: Skip (and count) corrupt records in the middle of a log instead of stopping with an
+    #: error. A record cut off at the very end of a log (the robot lost power) is always
+    #: skipped with a warning.
+    skip_bad_records: bool = False
 
     @model_validator(mode="after")
     def _window_is_ordered(self) -> SourceOptions:
@@ -109,7 +116,7 @@ class SourceOptions(BaseModel):
         return self
 
 
-def windowed(records: Iterator[Record], options: SourceOptions) -> Generator[Record, None, None]:
+def windowed(records: Iterable[Record], options: SourceOptions) -> Generator[Record, None, None]:
     """Apply the time window and ``max_scans`` to a time-ordered record stream.
 
     Stops reading as soon as a record passes ``end`` (the stream is time ordered, so nothing
@@ -130,8 +137,9 @@ def windowed(records: Iterator[Record], options: SourceOptions) -> Generator[Rec
                 if count >= limit:
                     return
     finally:
-        if isinstance(records, Generator):
-            records.close()  # stopping early closes the reader's files now, not at GC time
+        close = getattr(records, "close", None)
+        if close is not None:
+            close()  # stopping early closes the reader's files now, not at GC time
 
 
 class FileSource:
@@ -151,6 +159,8 @@ class FileSource:
         self.options = options
         self.name = name or self.path.name
         self.truth_map = None
+        #: Values the validation changed (e.g. absurd ranges set to no return), by reason.
+        self.sanitized: Counter[str] = Counter()
         self._pass: Generator[Record, None, None] | None = None
 
     def _records(self) -> Iterator[Record]:  # pragma: no cover - abstract
@@ -158,7 +168,9 @@ class FileSource:
 
     def __iter__(self) -> Iterator[Record]:
         self.close()
-        self._pass = windowed(self._records(), self.options)
+        self.sanitized = Counter()
+        checked = validated(self._records(), self.name, self.sanitized)
+        self._pass = windowed(checked, self.options)
         return self._pass
 
     def close(self) -> None:
@@ -212,13 +224,39 @@ class SourceWrapper:
 
 
 def require_file(path: Path, what: str) -> None:
-    """Fail early, with one line, when ``path`` is not a readable regular file."""
-    if not path.exists():
-        raise SourceError(f"{path}: no such file ({what})")
-    if not path.is_file():
-        raise SourceError(f"{path}: is not a file ({what})")
+    """Fail early, with one line, when ``path`` is not a readable regular file.
+
+    FIFOs, devices and sockets (or symlinks to them, e.g. /dev/zero) are refused before anything
+    reads them: reading one would wait forever or never end.
+    """
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError as err:
+        raise SourceError(f"{path}: no such file ({what})") from err
+    except OSError as err:
+        raise SourceError(f"{path}: cannot read: {err.strerror or err} ({what})") from err
+    if stat.S_ISDIR(mode):
+        raise SourceError(f"{path}: is a folder, expected a file ({what})")
+    if not stat.S_ISREG(mode):
+        raise SourceError(
+            f"{path}: is not a regular file (a FIFO, device or socket?); refusing to read it "
+            f"({what})"
+        )
     if not os.access(path, os.R_OK):
         raise SourceError(f"{path}: not readable (permission denied)")
+
+
+def require_file_or_folder(path: Path, what: str) -> None:
+    """Like :func:`require_file`, but a folder is accepted too (its files are checked by the
+    reader that lists them)."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError as err:
+        raise SourceError(f"{path}: no such file or folder ({what})") from err
+    except OSError as err:
+        raise SourceError(f"{path}: cannot read: {err.strerror or err} ({what})") from err
+    if not stat.S_ISDIR(mode):
+        require_file(path, what)
 
 
 def parse_floats(tokens: list[str], where: str, what: str) -> FloatArray:
@@ -238,3 +276,19 @@ def _is_float(token: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+#: |value| of any number in a text table (TUM, relations, MRCLAM): beyond every real stamp
+#: (Unix seconds), coordinate or id, far inside what sums of squares survive.
+MAX_TABLE_VALUE = 1e12
+
+
+def check_table_values(values: FloatArray, tokens: list[str], where: str, what: str) -> None:
+    """Refuse NaN, ±inf and absurd magnitudes (±1e308) in a parsed table row, naming the field."""
+    bad = ~np.isfinite(values) | (np.abs(values) > MAX_TABLE_VALUE)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise SourceError(
+            f"{where}: {what} field {i + 1} {tokens[i][:20]!r} is non-finite or beyond "
+            f"±{MAX_TABLE_VALUE:g}"
+        )

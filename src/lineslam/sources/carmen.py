@@ -104,8 +104,10 @@ class CarmenSource(FileSource):
         except OSError as err:
             raise SourceError(f"{self.name}: cannot open: {err.strerror or err}") from err
 
-    def _lines(self) -> Iterator[tuple[int, list[str]]]:
-        """(line number, fields) of every non-empty, non-comment line; I/O errors → SourceError."""
+    def _lines(self) -> Iterator[tuple[int, list[str], bool]]:
+        """(line number, fields, whether the line is complete) of every non-empty, non-comment
+        line; I/O errors → SourceError. A line without its newline is the last of a file cut
+        short; a gzip stream cut short ends the pass with a warning."""
         lineno = 0
         with self._open() as fh:
             try:
@@ -120,8 +122,13 @@ class CarmenSource(FileSource):
                         ) from err
                     tokens = line.split()
                     if tokens and not tokens[0].startswith("#"):
-                        yield lineno, tokens
-            except (OSError, EOFError, zlib.error) as err:
+                        yield lineno, tokens, raw.endswith(b"\n")
+            except EOFError as err:  # a gzip stream cut short: keep what was read
+                logger.warning(
+                    "%s:%d: log ends early (%s); using the lines before", self.name, lineno + 1, err
+                )
+                self.skipped["truncated end of the log"] += 1
+            except (OSError, zlib.error) as err:
                 raise SourceError(
                     f"{self.name}:{lineno + 1}: cannot read ({err}); truncated or corrupt file?"
                 ) from err
@@ -134,10 +141,21 @@ class CarmenSource(FileSource):
         newest = -np.inf
         last_out = -np.inf
         emitted = 0
-        for lineno, tokens in self._lines():
+        for lineno, tokens, complete in self._lines():
             kind = tokens[0]
             where = f"{self.name}:{lineno}"
-            parsed = self._parse(kind, tokens, where)
+            try:
+                parsed = self._parse(kind, tokens, where)
+            except SourceError as err:
+                if not complete:
+                    logger.warning("%s (the last line, cut short): skipped", err)
+                    self.skipped[f"{kind} cut short at the end of the log"] += 1
+                    continue
+                if not self.options.skip_bad_records:
+                    raise
+                logger.warning("%s: skipped (skip_bad_records)", err)
+                self.skipped[f"bad {kind} record"] += 1
+                continue
             if parsed is None:
                 self.skipped[kind] += 1
                 continue
@@ -247,9 +265,21 @@ class CarmenSource(FileSource):
         return header, ranges, 10 + n + m
 
     def _scan(
-        self, stamp: float, header: FloatArray, ranges: FloatArray, laser_pose: FloatArray
+        self,
+        stamp: float,
+        header: FloatArray,
+        ranges: FloatArray,
+        laser_pose: FloatArray,
+        where: str,
+        kind: str,
     ) -> ScanRecord:
         _type, start, _fov, resolution, max_range, _acc, _mode = header
+        if not (np.isfinite(start) and np.isfinite(resolution) and resolution != 0.0):
+            raise SourceError(
+                f"{where}: {kind} start angle {start!r} / resolution {resolution!r} not usable"
+            )
+        if np.isnan(max_range) or max_range <= 0.0:
+            raise SourceError(f"{where}: {kind} max_range {max_range!r} is not positive")
         range_max = float(max_range)
         if self.options.max_valid_range_m is not None:
             range_max = min(range_max, self.options.max_valid_range_m)
@@ -269,13 +299,13 @@ class CarmenSource(FileSource):
         robot = self._pose_fields(tokens[i + 3 : i + 6], where, f"{kind} robot pose")
         parse_floats(tokens[i + 6 : i + 11], where, f"{kind} velocity/safety")
         stamp = self._stamp(tokens, where, kind)
-        scan = self._scan(stamp, header, ranges, between(robot, laser))
+        scan = self._scan(stamp, header, ranges, between(robot, laser), where, kind)
         return stamp, [OdometryRecord(stamp, robot), scan]
 
     def _rawlaser(self, kind: str, tokens: list[str], where: str) -> tuple[float, list[Record]]:
         header, ranges, _ = self._laser_header(kind, tokens, where, trailer=3)
         stamp = self._stamp(tokens, where, kind)
-        return stamp, [self._scan(stamp, header, ranges, np.zeros(3))]
+        return stamp, [self._scan(stamp, header, ranges, np.zeros(3), where, kind)]
 
     def _pose(self, kind: str, tokens: list[str], where: str) -> tuple[float, list[Record]]:
         if len(tokens) != 10:

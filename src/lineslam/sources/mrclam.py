@@ -45,7 +45,13 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.sources.base import FileSource, SourceOptions, parse_floats, require_file
+from lineslam.sources.base import (
+    FileSource,
+    SourceOptions,
+    check_table_values,
+    parse_floats,
+    require_file,
+)
 
 ROBOT_SUBJECTS = frozenset(range(1, 6))
 
@@ -89,8 +95,7 @@ def _table(path: Path, columns: int, what: str) -> Iterator[tuple[int, FloatArra
                         f"{name}:{lineno}: {len(tokens)} fields, expected {columns} ({what})"
                     )
                 values = parse_floats(tokens, f"{name}:{lineno}", what)
-                if not np.all(np.isfinite(values)):
-                    raise SourceError(f"{name}:{lineno}: non-finite value ({what})")
+                check_table_values(values, tokens, f"{name}:{lineno}", what)
                 yield lineno, values
     except OSError as err:
         raise SourceError(f"{name}:{lineno + 1}: cannot read: {err.strerror or err}") from err

@@ -31,6 +31,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sqlite3
+import stat
 import struct
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -38,6 +40,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import apsw
 import numpy as np
 from numpy.typing import ArrayLike
 from rosbags.highlevel import AnyReader, AnyReaderError
@@ -58,7 +61,7 @@ from lineslam.records import (
     ScanRecord,
     TruthRecord,
 )
-from lineslam.sources.base import FileSource, SourceOptions
+from lineslam.sources.base import FileSource, SourceOptions, require_file
 
 logger = logging.getLogger(__name__)
 
@@ -86,6 +89,17 @@ _BAG_ERRORS = (
     IndexError,
     struct.error,
     EOFError,
+    # Corrupt bytes surface from deep inside rosbags and its storage libraries as these; a
+    # corrupt bag is the user's input, so each is one line, not a traceback.
+    RuntimeError,  # LZ4 frame errors; also RecursionError on deeply nested metadata.yaml
+    AssertionError,  # rosbags' ROS 1 index reader asserts on record sizes and op codes
+    TypeError,  # fields of the wrong type in metadata.yaml or a message definition
+    OverflowError,  # absurd lengths in an mcap record
+    MemoryError,  # … or lengths that ask for more memory than there is
+    ZeroDivisionError,
+    AttributeError,  # metadata.yaml with a scalar where a mapping belongs
+    apsw.Error,  # corrupt sqlite3 storage (ROS 2 .db3)
+    sqlite3.Error,
 )
 
 # Sort priority of records with equal stamps.
@@ -118,10 +132,7 @@ class RosbagSource(FileSource):
 
     def __init__(self, path: Path, options: SourceOptions | None = None) -> None:
         path = Path(path)
-        if not path.exists():
-            raise SourceError(f"{path}: no such file or folder (ROS bag)")
-        if path.is_dir() and not (path / "metadata.yaml").is_file():
-            raise SourceError(f"{path}: folder has no metadata.yaml, so it is not a ROS 2 bag")
+        _require_bag_path(path)
         super().__init__(path, options or SourceOptions())
         self.is_ros1 = path.suffix == ".bag"
         self._edges: dict[tuple[str, str], FloatArray] = {}
@@ -156,22 +167,32 @@ class RosbagSource(FileSource):
             reader = AnyReader([self.path], default_typestore=get_typestore(store))
             reader.open()
         except _BAG_ERRORS as err:
-            raise SourceError(f"{self.name}: not a readable ROS bag: {_one_line(err)}") from err
+            raise SourceError(
+                f"{self.name}: not a readable ROS bag: {_one_line(err)}{self._hint(err)}"
+            ) from err
         try:
             yield reader
         except _BAG_ERRORS as err:
-            raise SourceError(f"{self.name}: corrupt bag: {_one_line(err)}") from err
+            raise SourceError(
+                f"{self.name}: corrupt bag: {_one_line(err)}{self._hint(err)}"
+            ) from err
         finally:
             try:
                 reader.close()
             except _BAG_ERRORS:
                 logger.debug("%s: error while closing", self.name, exc_info=True)
 
+    def _hint(self, err: BaseException) -> str:
+        """What to try for a damaged ROS 1 bag (a bag cut short loses its index)."""
+        if self.is_ros1 and "index" in str(err).lower():
+            return " (try `rosbag reindex` on a copy of the bag)"
+        return ""
+
     def _connections(self, reader: AnyReader, topic: str) -> list[Connection]:
         return [c for c in reader.connections if c.topic == topic]
 
     def _present(self, reader: AnyReader) -> str:
-        topics = sorted({(c.topic, c.msgtype) for c in reader.connections})
+        topics = sorted({(str(c.topic), str(c.msgtype)) for c in reader.connections})
         return ", ".join(f"{t} ({m})" for t, m in topics) or "none"
 
     def _check_topics(self, reader: AnyReader) -> None:
@@ -282,6 +303,28 @@ class RosbagSource(FileSource):
         if topic == self.options.odom_topic:
             return OdometryRecord(stamp, pose)
         return TruthRecord(stamp, pose)
+
+
+def _require_bag_path(path: Path) -> None:
+    """A bag file or a ROS 2 bag folder whose entries are all regular files or folders.
+
+    FIFOs, devices (a symlink to /dev/zero) and sockets are refused before rosbags opens them:
+    reading one never ends.
+    """
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError as err:
+        raise SourceError(f"{path}: no such file or folder (ROS bag)") from err
+    except OSError as err:
+        raise SourceError(f"{path}: cannot read: {err.strerror or err} (ROS bag)") from err
+    if not stat.S_ISDIR(mode):
+        require_file(path, "ROS bag")
+        return
+    if not (path / "metadata.yaml").is_file():
+        raise SourceError(f"{path}: folder has no metadata.yaml, so it is not a ROS 2 bag")
+    for entry in path.iterdir():
+        if not entry.is_dir():
+            require_file(entry, "file of a ROS 2 bag")
 
 
 def _chain(edges: dict[tuple[str, str], FloatArray], source: str, target: str) -> FloatArray | None:

@@ -16,8 +16,6 @@ from the pose at t1 to the pose at t2 in the frame of the first.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -25,9 +23,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from lineslam.errors import OutputError, SourceError
+from lineslam.files import atomic_write
 from lineslam.geometry import wrap_angle
 from lineslam.records import FloatArray
-from lineslam.sources.base import parse_floats, require_file
+from lineslam.sources.base import check_table_values, parse_floats, require_file
 
 
 class Relations(NamedTuple):
@@ -57,8 +56,7 @@ def _rows(path: Path, columns: int, what: str) -> FloatArray:
                 if len(tokens) != columns:
                     raise SourceError(f"{where}: {len(tokens)} fields, expected {columns} ({what})")
                 values = parse_floats(tokens, where, what)
-                if not np.all(np.isfinite(values)):
-                    raise SourceError(f"{where}: non-finite value ({what})")
+                check_table_values(values, tokens, where, what)
                 rows.append(values)
     except OSError as err:
         raise SourceError(f"{path.name}:{lineno + 1}: cannot read: {err.strerror or err}") from err
@@ -94,22 +92,11 @@ def write_tum(path: str | Path, stamps: ArrayLike, poses: ArrayLike) -> Path:
     lines = ["# timestamp x y z qx qy qz qw\n"]
     for stamp, (x, y, _), h in zip(t.tolist(), p.tolist(), half.tolist(), strict=True):
         lines.append(f"{stamp!r} {x!r} {y!r} 0 0 0 {math.sin(h)!r} {math.cos(h)!r}\n")
-    _atomic_write(path, "".join(lines))
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+        raise OutputError(f"{path}: refusing to write a trajectory holding NaN or inf")
+    # The same atomic writer as every other result, so TUM files get the same permissions.
+    atomic_write(path, "".join(lines))
     return path
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise OutputError(f"{path}: cannot write: {err.strerror or err}") from err
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except OSError as err:
-        Path(tmp).unlink(missing_ok=True)
-        raise OutputError(f"{path}: cannot write: {err.strerror or err}") from err
 
 
 def read_relations(path: str | Path) -> Relations:

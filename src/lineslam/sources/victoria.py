@@ -30,7 +30,13 @@ import numpy as np
 
 from lineslam.errors import SourceError
 from lineslam.records import FloatArray, MotionRecord, PointObservations, Record
-from lineslam.sources.base import FileSource, SourceOptions, parse_floats, require_file
+from lineslam.sources.base import (
+    FileSource,
+    SourceOptions,
+    check_table_values,
+    parse_floats,
+    require_file,
+)
 
 NoiseTerms = Literal["covariance", "information"]
 
@@ -115,6 +121,7 @@ class VictoriaSource(FileSource):
                     raise SourceError(f"{where}: ODOMETRY has {len(tokens)} fields, expected 12")
                 id1, id2 = _ids(tokens[1:3], where, kind)
                 values = parse_floats(tokens[3:], where, kind)
+                check_table_values(values, tokens[3:], where, kind)
                 if pose is not None and id1 != pose:
                     raise SourceError(
                         f"{where}: ODOMETRY {id1} → {id2} does not continue from pose {pose}"
@@ -134,6 +141,7 @@ class VictoriaSource(FileSource):
                     raise SourceError(f"{where}: LANDMARK has {len(tokens)} fields, expected 8")
                 pose_id, landmark_id = _ids(tokens[1:3], where, kind)
                 values = parse_floats(tokens[3:], where, kind)
+                check_table_values(values, tokens[3:], where, kind)
                 if pose is None:
                     pose = pose_id  # sightings from the first pose, before any motion
                 if pose_id != pose:
@@ -162,4 +170,10 @@ def _ids(tokens: list[str], where: str, kind: str) -> tuple[int, int]:
         a, b = (int(t) for t in tokens)
     except ValueError as err:
         raise SourceError(f"{where}: {kind} ids {' '.join(tokens)!r} are not integers") from err
+    if not (0 <= a <= MAX_ID and 0 <= b <= MAX_ID):
+        raise SourceError(f"{where}: {kind} ids {a} {b} are negative or beyond {MAX_ID}")
     return a, b
+
+
+#: Pose and landmark ids: non-negative, and exact as float stamps (≤ 2⁵³).
+MAX_ID = 2**53
