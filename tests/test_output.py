@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from lineslam.config import load_config
 from lineslam.errors import OutputError
 from lineslam.evaluate import run_metrics
 from lineslam.files import atomic_write, prepare_folder
-from lineslam.output import map_to_json, write_results
+from lineslam.output import MANIFEST, check_out_folder, map_to_json, write_json, write_results
 from lineslam.pipeline import run
 from lineslam.sim.source import SimulatedSource
 
@@ -40,10 +41,60 @@ def test_map_json_holds_every_feature(short_result) -> None:
 
 def test_write_results_leaves_no_temporary_files(tmp_path: Path, short_result) -> None:
     files = write_results(short_result, tmp_path / "out", run_metrics(short_result), plots=False)
-    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    names = sorted(p.name for p in (tmp_path / "out").iterdir() if p.name != MANIFEST)
     assert names == sorted(f.name for f in files)
-    assert not any(name.startswith(".") for name in names)
+    assert not any(name.startswith(".") for name in names), "no staging or temporary files"
     json.loads((tmp_path / "out" / "metrics.json").read_text())
+
+
+def test_reusing_a_folder_replaces_every_lineslam_file_and_keeps_the_users(
+    tmp_path: Path, short_result
+) -> None:
+    """A sim run's truth.tum must not stay beside a later run's results (issue 12, item 4)."""
+    out = tmp_path / "out"
+    first = write_results(short_result, out, run_metrics(short_result), plots=False)
+    assert (out / "truth.tum").is_file()
+    (out / "notes.txt").write_text("mine")
+    (out / "truth.tum").rename(out / "keep.tum")  # now a user's file
+    (out / "nees.png").write_bytes(b"old run")  # a file an older run without manifest wrote
+    manifest = (out / MANIFEST).read_text().split()
+    manifest.append("nees.png")
+    (out / MANIFEST).write_text("\n".join(manifest) + "\n")
+    no_truth = dataclasses.replace(
+        short_result,
+        step_truth=np.full_like(short_result.step_truth, np.nan),
+        truth_stamps=np.zeros(0),
+        truth_poses=np.zeros((0, 3)),
+    )
+    second = write_results(no_truth, out, run_metrics(no_truth), plots=False)
+    names = {p.name for p in out.iterdir()} - {MANIFEST}
+    assert names == {p.name for p in second} | {"notes.txt", "keep.tum"}
+    assert "truth.tum" not in names and "nees.png" not in names
+    assert len(second) == len(first) - 1
+
+
+def test_json_never_holds_nan(tmp_path: Path) -> None:
+    path = write_json(
+        tmp_path / "m.json",
+        {
+            "a": float("nan"),
+            "b": [np.float64(np.inf), 1.0],
+            "c": {"d": np.int64(3), "e": np.array([1.0, -np.inf])},
+        },
+    )
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [None, 1.0], "c": {"d": 3, "e": [1.0, None]}}
+
+
+def test_out_folder_that_cannot_be_written_fails_before_the_run(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OutputError) as err:
+        check_out_folder(blocker)
+    assert "\n" not in str(err.value) and str(blocker) in str(err.value)
+    with pytest.raises(OutputError):
+        check_out_folder(blocker / "sub")
 
 
 def test_atomic_write_replaces_whole_file(tmp_path: Path) -> None:

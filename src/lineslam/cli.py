@@ -15,6 +15,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from lineslam.errors import LineslamError
 
@@ -31,8 +32,31 @@ EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
+EXIT_TERMINATED = 143  # 128 + SIGTERM, what `timeout` and systemd report
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[list[bool]]:
+    """SIGTERM (timeout, systemd, docker, roslaunch) stops a run like Ctrl-C: the results of
+    the steps so far are written. Yields a flag list that holds True once SIGTERM came."""
+    import signal
+
+    terminated: list[bool] = []
+
+    def on_term(_signum: int, _frame: Any) -> None:
+        terminated.append(True)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield terminated
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    # The message holds the user's text (paths, --set keys): never rich markup.
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(EXIT_USER_ERROR)
 
 
@@ -122,15 +146,16 @@ def run(
         typer.Option(
             "--known-association/--unknown-association",
             help="Pair point observations by their ids (barcodes, landmark ids).",
+            metavar="",
         ),
     ] = None,
     seed: SeedOpt = None,
     laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
     sigma_xy: Annotated[
-        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step [m].")
+        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step (m).")
     ] = None,
     sigma_theta: Annotated[
-        float | None, typer.Option("--odom-sigma-theta", help="Odometry σ per step [deg].")
+        float | None, typer.Option("--odom-sigma-theta", help="Odometry σ per step (degrees).")
     ] = None,
     frontend: Annotated[
         str | None, typer.Option(help="auto | lines (simulator's) | scan (extract from scans).")
@@ -149,7 +174,7 @@ def run(
         float,
         typer.Option(
             "--t-max-diff",
-            help="Largest stamp difference [s] for matching poses to --reference and "
+            help="Largest stamp difference (s) for matching poses to --reference and "
             "--relations (like evo's --t_max_diff; 0.5 ms matches stamps rounded to ms).",
         ),
     ] = 0.0005,
@@ -159,14 +184,19 @@ def run(
             "--skip-bad-records",
             help="Skip and count corrupt records in the middle of a log instead of stopping "
             "(a record cut off at the end is always skipped with a warning).",
+            metavar="",
         ),
     ] = None,
     sets: SetOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
     view: Annotated[
         bool,
-        typer.Option(help="Live view: a window, or OUT/view.png when there is no display."),
+        typer.Option(
+            help="Live view: a window, or OUT/view.png when there is no display.", metavar=""
+        ),
     ] = False,
     video: Annotated[
         Path | None, typer.Option(help="Write a video of the run (.mp4; GIF without ffmpeg).")
@@ -180,7 +210,8 @@ def run(
         float | None, typer.Option(help="Play at R× data time (view, video and recording).")
     ] = None,
     pause: Annotated[
-        bool, typer.Option(help="Start paused: n / → one step, space run/pause, q stop.")
+        bool,
+        typer.Option(help="Start paused: n / → one step, space run/pause, q stop.", metavar=""),
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
@@ -228,7 +259,10 @@ def run(
             rate=rate,
             pause=pause,
         )
-        with observing(watch, source, config, out) as observers:
+        with (
+            _terminate_as_interrupt() as terminated,
+            observing(watch, source, config, out) as observers,
+        ):
             summary = run_and_write(
                 source,
                 kind,
@@ -242,13 +276,16 @@ def run(
                 on_step=observers,
             )
     except LineslamError as err:
-        fail(str(err))
+        from lineslam.output import earlier_results
+
+        kept = f"; the earlier results in {out} are unchanged" if earlier_results(out) else ""
+        fail(f"{err}{kept}")
         return
     console.print(summary, highlight=False)
     for name, written, note in observers.reports if observers is not None else []:
-        console.print(f"{name}: {written or ''} ({note})", highlight=False)
+        console.print(escape(f"{name}: {written or ''} ({note})"), highlight=False)
     if summary.interrupted:
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
 
 
 @app.command()
@@ -278,7 +315,9 @@ def stages(
     only: Annotated[
         str | None, typer.Option(help="Comma-separated subset, e.g. prediction,slam.")
     ] = None,
-    results: Annotated[bool, typer.Option(help="Also write each run's results folder.")] = True,
+    results: Annotated[
+        bool, typer.Option(help="Also write each run's results folder.", metavar="")
+    ] = True,
     reference: Annotated[
         Path | None, typer.Option(help="Reference poses (TUM) for an aligned ATE per run.")
     ] = None,
@@ -352,7 +391,7 @@ def show_config(
 @app.command()
 def bench(
     json_output: Annotated[
-        bool, typer.Option("--json", help="Print JSON instead of tables.")
+        bool, typer.Option("--json", help="Print JSON instead of tables.", metavar="")
     ] = False,
     repeats: Annotated[int, typer.Option(help="Timed repetitions per size.")] = 30,
     sizes: Annotated[
@@ -405,6 +444,7 @@ def export_bag(
             "--lab-datasets",
             help="Write the launch file's dataset1 (Intel) and dataset3 (simulated) bags "
             "into --cache (default $LINESLAM_CACHE or ~/.cache/lineslam).",
+            metavar="",
         ),
     ] = False,
     cache: Annotated[Path | None, typer.Option(help="Folder for --lab-datasets.")] = None,
@@ -435,7 +475,7 @@ def export_bag(
         fail(str(err))
         return
     for path in written:
-        console.print(f"wrote {path}", highlight=False)
+        console.print(escape(f"wrote {path}"), highlight=False)
 
 
 # -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------
@@ -500,13 +540,17 @@ def evaluate(
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for summary.json, runs.csv, plots.")
     ] = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the JSON summary.")] = False,
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print the JSON summary.", metavar="")
+    ] = False,
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
     workers: WorkersOpt = None,
     ray: RayOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
 ) -> None:
     """Monte Carlo consistency (ANEES, NIS with 95 % χ² bands) on the simulated world.
 
@@ -539,7 +583,7 @@ def evaluate(
     else:
         _table_console().print(report)
         if out is not None:
-            console.print(f"wrote {len(report.files)} files to {out}", highlight=False)
+            console.print(escape(f"wrote {len(report.files)} files to {out}"), highlight=False)
 
 
 @app.command()
@@ -561,8 +605,10 @@ def sweep(
     config_file: ConfigOpt = None,
     workers: WorkersOpt = None,
     ray: RayOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
 ) -> None:
     """Sweep seeds × parameters on the simulated world in parallel (processes or Ray).
 
@@ -610,7 +656,7 @@ def smooth(
     robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print JSON.", metavar="")] = False,
 ) -> None:
     """EKF vs GTSAM smoothing on the same inputs and associations (ATE and time).
 

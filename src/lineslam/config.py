@@ -184,11 +184,36 @@ def _require_config_file(path: Path) -> None:
         raise ConfigError(f"{path}: the config is not a regular file (a folder, FIFO or device)")
 
 
+def _known_keys(loc: tuple[Any, ...]) -> list[str]:
+    """The field names of the config section at ``loc`` (the parent of an unknown key)."""
+    model: Any = Config
+    for part in loc:
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        model = field.annotation
+        args = getattr(model, "__args__", None)  # Optional[Section]
+        if args:
+            model = next((a for a in args if hasattr(a, "model_fields")), model)
+    return list(getattr(model, "model_fields", {}))
+
+
 def _describe(err: ValidationError, origin: str) -> str:
+    import difflib
+
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or "config"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{origin}: {where}: {first['msg']}{more}"
+    message = first["msg"]
+    if first["type"] == "extra_forbidden":
+        *parent, key = first["loc"]
+        known = _known_keys(tuple(parent))
+        close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.5)
+        section = ".".join(str(p) for p in parent) or "the config"
+        message = "unknown key" + (f", did you mean {close[0]!r}?" if close else "")
+        if known:
+            message += f" (keys of {section}: {', '.join(known)})"
+    return f"{origin}: {where}: {message}{more}"
 
 
 def load_config(

@@ -7,12 +7,16 @@ before the plots, so an interrupted plotting step still leaves the numbers.
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lineslam.config import dump_config
+from lineslam.errors import OutputError
 from lineslam.evaluate import truth_at_steps
 from lineslam.features.base import FeatureKind
 from lineslam.files import atomic_write, prepare_folder
@@ -71,11 +75,91 @@ def write_json(path: Path, data: dict[str, Any]) -> Path:
     return atomic_write(path, json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
+#: The files of a results folder that belong to the run that wrote it (see replace_results).
+MANIFEST = ".lineslam-files"
+#: Result files of lineslam versions that wrote no manifest: removed when a run reuses the folder.
+_LEGACY_NAMES = (
+    "trajectory.tum",
+    "odometry.tum",
+    "truth.tum",
+    "map.json",
+    "config.yaml",
+    "metrics.json",
+    "map.png",
+    "pose_error.png",
+    "nees.png",
+    "map_size.png",
+    "step_time.png",
+)
+
+
+def check_out_folder(out_dir: str | Path) -> Path:
+    """Create the results folder and prove it writable, before a run (not after it).
+
+    Raises OutputError when the path is a file, cannot be created, or cannot be written.
+    """
+    out = prepare_folder(out_dir)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".lineslam-probe-", dir=out)
+    except OSError as err:
+        raise OutputError(f"{out}: cannot write the results here: {err.strerror or err}") from err
+    os.close(fd)
+    Path(probe).unlink(missing_ok=True)
+    return out
+
+
+def earlier_results(out_dir: str | Path) -> bool:
+    """Whether ``out_dir`` holds the results of an earlier run."""
+    out = Path(out_dir)
+    return (out / MANIFEST).is_file() or (out / "metrics.json").is_file()
+
+
+def replace_results(out: Path, staged: Path, names: list[str]) -> list[Path]:
+    """Swap the lineslam files of ``out`` for the ``names`` in ``staged``, as one piece: the
+    files an earlier run listed in its manifest (or, without one, lineslam's result names)
+    are removed first, so no earlier run's truth.tum or nees.png stays beside the new
+    results; other files in the folder are left alone. metrics.json and the manifest go last.
+    """
+    old = _LEGACY_NAMES
+    manifest = out / MANIFEST
+    if manifest.is_file():
+        old = tuple(n for n in manifest.read_text().splitlines() if n and "/" not in n)
+    try:
+        for name in old:
+            if name not in names:
+                (out / name).unlink(missing_ok=True)
+        ordered = sorted(names, key=lambda n: n == "metrics.json")
+        for name in ordered:
+            os.replace(staged / name, out / name)
+    except OSError as err:
+        raise OutputError(f"{out}: cannot write: {err.strerror or err}") from err
+    atomic_write(manifest, "".join(f"{n}\n" for n in names))
+    return [out / n for n in names]
+
+
 def write_results(
     result: Result, out_dir: str | Path, metrics: dict[str, Any], plots: bool = True
 ) -> list[Path]:
-    """Write the whole results folder; returns the files written."""
+    """Write the whole results folder; returns the files written.
+
+    Everything is written into a hidden staging folder first and then swapped in with
+    :func:`replace_results`, so the folder holds this run's files only, and a run that fails
+    while writing leaves the earlier results as they were. Ctrl-C while plotting keeps the
+    files written so far (the numbers come before the plots).
+    """
     out = prepare_folder(out_dir)
+    try:
+        staged = Path(tempfile.mkdtemp(prefix=".lineslam-staging-", dir=out))
+    except OSError as err:
+        raise OutputError(f"{out}: cannot write the results: {err.strerror or err}") from err
+    try:
+        names = [p.name for p in _write_files(result, staged, metrics, plots)]
+        return replace_results(out, staged, names)
+    finally:
+        shutil.rmtree(staged, ignore_errors=True)
+
+
+def _write_files(result: Result, out: Path, metrics: dict[str, Any], plots: bool) -> list[Path]:
     written = [
         write_tum(out / "trajectory.tum", result.stamps, result.poses),
         write_tum(out / "odometry.tum", result.stamps, result.odometry_poses),
@@ -90,5 +174,8 @@ def write_results(
     if plots:
         from lineslam.viz.plots import write_run_plots
 
-        written += write_run_plots(result, out)
+        try:
+            written += write_run_plots(result, out)
+        except KeyboardInterrupt:  # keep the numbers and the plots done so far
+            written += [p for p in out.glob("*.png") if p not in written]
     return written

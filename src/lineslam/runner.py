@@ -23,7 +23,7 @@ from lineslam.evaluate import (
     run_metrics,
 )
 from lineslam.features.base import FloatArray
-from lineslam.output import write_results
+from lineslam.output import check_out_folder, write_results
 from lineslam.pipeline import Result, StepOutput, run
 from lineslam.sources import open_source
 
@@ -43,9 +43,10 @@ class RunSummary:
     interrupted: bool = False
 
     def __rich__(self) -> Any:
+        from rich.markup import escape
         from rich.table import Table
 
-        table = Table(title=f"lineslam results → {self.out_dir}", show_header=False)
+        table = Table(title=escape(f"lineslam results → {self.out_dir}"), show_header=False)
         keys = [
             "steps",
             "features",
@@ -65,7 +66,8 @@ class RunSummary:
         for key in keys:
             if key in self.metrics and self.metrics[key] is not None:
                 value = self.metrics[key]
-                table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+                shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+                table.add_row(key, escape(shown))
         for key in ("associations", "relations", "odometry_relations"):
             if key in self.metrics:
                 table.add_row(
@@ -224,6 +226,7 @@ def run_and_write(
     stamps: a bad one, or one with no stamp in common with the run, fails before the run.
     """
     references = References.load(reference, relations, t_max_diff_s)
+    check_out_folder(out_dir)
     if references.given and source_path is not None:
         references.check_overlap(scan_stamps(source_path, config))
     callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
@@ -260,6 +263,7 @@ def run_and_write(
             bar.stop()
     interrupted = result.interrupted
     metrics = run_metrics(result)
+    metrics["interrupted"] = interrupted
     metrics.update(references.metrics(result))
     files = write_results(result, out_dir, metrics, plots=config.output.plots)
     return RunSummary(out_dir, metrics, files, interrupted)

@@ -108,6 +108,8 @@ def _rosbag1_seed(data: Path, out: Path) -> Path:
     from lineslam.sources import write_bag
 
     *records, laser = _bag_records(data)
+    write_bag(out / "sena-seed-lz4.bag", records, laser_pose=laser, compression="lz4")
+    write_bag(out / "sena-seed-bz2.bag", records, laser_pose=laser, compression="bz2")
     return write_bag(out / "sena-seed.bag", records, laser_pose=laser)
 
 
@@ -429,6 +431,8 @@ def build_case(reader: str, case: int, seed: Path, work: Path) -> tuple[str, Pat
             target_in_seed = rng.choice(files)
         entry = dest
     else:
+        if reader == "rosbag1":  # a third of the cases mutate a compressed bag (lz4, bz2)
+            seed = seed.with_name(rng.choice([seed.name, "sena-seed-lz4.bag", "sena-seed-bz2.bag"]))
         dest = work / seed.name
         shutil.copy(seed, dest)
         target_in_seed = dest

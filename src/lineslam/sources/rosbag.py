@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import apsw
 import numpy as np
@@ -460,6 +460,7 @@ def write_bag(
     truth_topic: str | None = None,
     odom_frame: str = "odom",
     truth_frame: str = "map",
+    compression: Literal["bz2", "lz4"] | None = None,
 ) -> Path:
     """Write time-ordered records to a ROS 1 bag that :class:`RosbagSource` and ROS tools read.
 
@@ -467,6 +468,7 @@ def write_bag(
     first stamp), ``odom_topic`` (nav_msgs/Odometry, ``odom_frame`` → ``base_frame``) plus the
     same transform on ``/tf``, ``scan_topic`` (LaserScan in ``laser_frame``) and, when
     ``truth_topic`` is given, TruthRecords as nav_msgs/Odometry in ``truth_frame``.
+    ``compression`` compresses the chunks (bz2 or lz4, as ``rosbag record --bz2/--lz4``).
     MotionRecords are compounded into odometry poses (from the last OdometryRecord, else the
     origin) so increment-only sources can be exported too. Observation records have no ROS
     message here and are left out. ``laser_pose`` None takes the first scan's ``laser_pose``.
@@ -485,7 +487,10 @@ def write_bag(
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.unlink(missing_ok=True)
-        with Writer1(tmp) as writer:
+        bag = Writer1(tmp)
+        if compression is not None:
+            bag.set_compression(Writer1.CompressionFormat[compression.upper()])
+        with bag as writer:
             conn_static = writer.add_connection(
                 TF_STATIC_TOPIC, TF_TYPE, typestore=store, latching=1
             )
