@@ -2,7 +2,14 @@
 
 
 class LineslamError(Exception):
-    """Base of every error that is the user's input, not a bug in lineslam."""
+    """Base of every error that is the user's input, not a bug in lineslam.
+
+    Its message is always one line: text quoted from the input (a topic type read from a
+    corrupt metadata.yaml, a field of a log) may hold line breaks, which become spaces.
+    """
+
+    def __str__(self) -> str:
+        return " ".join(super().__str__().splitlines())
 
 
 class ConfigError(LineslamError):

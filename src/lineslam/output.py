@@ -18,7 +18,7 @@ import numpy as np
 from lineslam.config import dump_config
 from lineslam.errors import OutputError
 from lineslam.evaluate import truth_at_steps
-from lineslam.features.base import FeatureKind
+from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.files import atomic_write, prepare_folder
 from lineslam.pipeline import MapSnapshot, Result
 from lineslam.sources.tum import write_tum
@@ -138,7 +138,11 @@ def replace_results(out: Path, staged: Path, names: list[str]) -> list[Path]:
 
 
 def write_results(
-    result: Result, out_dir: str | Path, metrics: dict[str, Any], plots: bool = True
+    result: Result,
+    out_dir: str | Path,
+    metrics: dict[str, Any],
+    plots: bool = True,
+    reference: tuple[FloatArray, FloatArray] | None = None,
 ) -> list[Path]:
     """Write the whole results folder; returns the files written.
 
@@ -153,13 +157,19 @@ def write_results(
     except OSError as err:
         raise OutputError(f"{out}: cannot write the results: {err.strerror or err}") from err
     try:
-        names = [p.name for p in _write_files(result, staged, metrics, plots)]
+        names = [p.name for p in _write_files(result, staged, metrics, plots, reference)]
         return replace_results(out, staged, names)
     finally:
         shutil.rmtree(staged, ignore_errors=True)
 
 
-def _write_files(result: Result, out: Path, metrics: dict[str, Any], plots: bool) -> list[Path]:
+def _write_files(
+    result: Result,
+    out: Path,
+    metrics: dict[str, Any],
+    plots: bool,
+    reference: tuple[FloatArray, FloatArray] | None,
+) -> list[Path]:
     written = [
         write_tum(out / "trajectory.tum", result.stamps, result.poses),
         write_tum(out / "odometry.tum", result.stamps, result.odometry_poses),
@@ -175,7 +185,7 @@ def _write_files(result: Result, out: Path, metrics: dict[str, Any], plots: bool
         from lineslam.viz.plots import write_run_plots
 
         try:
-            written += write_run_plots(result, out)
+            written += write_run_plots(result, out, reference)
         except KeyboardInterrupt:  # keep the numbers and the plots done so far
             written += [p for p in out.glob("*.png") if p not in written]
     return written

@@ -265,7 +265,12 @@ def run_and_write(
     metrics = run_metrics(result)
     metrics["interrupted"] = interrupted
     metrics.update(references.metrics(result))
-    files = write_results(result, out_dir, metrics, plots=config.output.plots)
+    reference_path = None
+    if references.stamps is not None and references.poses is not None:
+        reference_path = (references.stamps, references.poses)
+    files = write_results(
+        result, out_dir, metrics, plots=config.output.plots, reference=reference_path
+    )
     return RunSummary(out_dir, metrics, files, interrupted)
 
 

@@ -45,27 +45,82 @@ def _elapsed(result: Result) -> np.ndarray:
     return result.stamps - result.stamps[0] if result.steps else result.stamps
 
 
-def plot_map(result: Result, path: Path, ellipses: int = 30) -> Path:
-    """The estimated map with uncertainty, the true map when known, and the three paths."""
-    fig = new_figure(9, 8)
+def _map_label(kinds: np.ndarray) -> str:
+    """The legend entry of the estimated map: what it holds (lines, points or both)."""
+    from lineslam.features.base import FeatureKind
+
+    lines = int(np.count_nonzero(kinds == int(FeatureKind.LINE)))
+    points = int(np.count_nonzero(kinds == int(FeatureKind.POINT)))
+    parts = []
+    if lines or not points:
+        parts.append(f"{lines} lines, ±2σ ρ")
+    if points:
+        parts.append(f"{points} point landmarks, 95% ellipses")
+    kind = "line map" if not points else "point map" if not lines else "map"
+    return f"{kind} ({'; '.join(parts)})"
+
+
+def plot_map(
+    result: Result,
+    path: Path,
+    ellipses: int = 30,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """The estimated map with uncertainty, the true map when known, and the paths: truth,
+    the reference (``(stamps, poses)``, SE(2)-aligned to the estimate, as the aligned ATE
+    is measured), the wheel odometry, the motion input's dead reckoning when it is another
+    (ICP), and the estimate with 95% pose ellipses. The legend sits beside the axes, off the
+    data."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Ellipse
+
+    fig = new_figure(12, 8)
     ax = fig.add_subplot()
+    handles: list[object] = []
     tm = result.truth_map
     if tm is not None:
         draw_truth_map(ax, tm.segments, tm.points)
+        if tm.segments.size:
+            handles.append(Line2D([], [], color="0.6", lw=4, alpha=0.5, label="true walls"))
+        if tm.points.size:
+            handles.append(
+                Line2D([], [], ls="", marker="x", color="0.3", ms=6, label="true landmarks")
+            )
     m = result.map
     draw_line_map(ax, m.kinds, m.values, m.covariances, m.extents)
+    from lineslam.features.base import FeatureKind
+
+    only_points = m.kinds.size > 0 and bool(np.all(m.kinds == int(FeatureKind.POINT)))
+    style = {"ls": "", "marker": "o", "ms": 4} if only_points else {"lw": 2}
+    handles.append(Line2D([], [], color="tab:blue", label=_map_label(m.kinds), **style))
     truth = truth_at_steps(result)
     if np.isfinite(truth).any():
-        ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=1.0, label="true path")
-    ax.plot(
-        result.odometry_poses[:, 0],
-        result.odometry_poses[:, 1],
-        "--",
-        color="tab:orange",
-        lw=1.0,
-        label="odometry",
+        (h,) = ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=1.0, label="true path")
+        handles.append(h)
+    if reference is not None and result.steps >= 2:
+        from lineslam.evaluate import align_se2, matched_reference
+
+        ref = matched_reference(reference[0], reference[1], result.stamps)
+        ok = np.all(np.isfinite(ref), axis=1)
+        if ok.sum() >= 2:
+            rot, t = align_se2(ref[ok], result.poses[ok])
+            moved = ref[ok, :2] @ rot.T + t
+            (h,) = ax.plot(
+                moved[:, 0],
+                moved[:, 1],
+                "-",
+                color="tab:green",
+                lw=1.0,
+                label="reference (SE(2)-aligned)",
+            )
+            handles.append(h)
+    for label, poses, style, color in path_layers(result):
+        (h,) = ax.plot(poses[:, 0], poses[:, 1], style, color=color, lw=1.0, label=label)
+        handles.append(h)
+    (h,) = ax.plot(
+        result.poses[:, 0], result.poses[:, 1], "-", color="tab:red", lw=1.2, label="EKF-SLAM"
     )
-    ax.plot(result.poses[:, 0], result.poses[:, 1], "-", color="tab:red", lw=1.2, label="EKF-SLAM")
+    handles.append(h)
     if result.steps:
         for k in np.linspace(0, result.steps - 1, min(ellipses, result.steps)).astype(int):
             ax.add_patch(
@@ -77,16 +132,47 @@ def plot_map(result: Result, path: Path, ellipses: int = 30) -> Path:
                     lw=0.6,
                 )
             )
-    ax.plot([], [], "-", color="tab:blue", lw=2, label=f"line map ({len(m)} features, ±2σ ρ)")
-    if tm is not None and tm.segments.size:
-        ax.plot([], [], "-", color="0.6", lw=4, alpha=0.5, label="true map")
+        handles.append(
+            Ellipse(
+                (0, 0),
+                1,
+                0.5,
+                fill=False,
+                color="tab:red",
+                lw=0.6,
+                label="EKF-SLAM 95% position ellipses",
+            )
+        )
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{result.source_name or 'run'} — {result.config.stage}, {result.steps} steps")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(
+        handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0.0
+    )
     ax.grid(alpha=0.3)
+    fig.subplots_adjust(left=0.07, right=0.70, top=0.94, bottom=0.07)
     return save_figure(fig, path)
+
+
+def path_layers(result: Result) -> list[tuple[str, np.ndarray, str, str]]:
+    """(label, poses, line style, colour) of the dead-reckoning paths drawn on the map."""
+    return [("odometry", result.odometry_poses, "--", "tab:orange")]
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Centred running mean whose window shrinks at both ends (no zero padding, so the curve
+    does not fall towards the ends as ``np.convolve(mode="same")`` does)."""
+    v = np.asarray(values, dtype=float)
+    n = v.size
+    if n == 0:
+        return v
+    half = max(0, int(window) // 2)
+    csum = np.concatenate([[0.0], np.cumsum(v)])
+    i = np.arange(n)
+    lo = np.clip(i - half, 0, n)
+    hi = np.clip(i + half + 1, 0, n)
+    return (csum[hi] - csum[lo]) / (hi - lo)
 
 
 def plot_pose_error(result: Result, path: Path) -> Path | None:
@@ -135,7 +221,7 @@ def plot_nees(result: Result, path: Path, confidence: float = 0.95) -> Path | No
     ax.axhspan(lo, hi, color="tab:green", alpha=0.15, lw=0, label=f"{confidence:.0%} χ²(3) band")
     ax.plot(t[ok], values[ok], color="0.3", lw=0.7, label="NEES")
     window = max(1, min(50, int(ok.sum()) // 10))
-    running = np.convolve(values[ok], np.ones(window) / window, mode="same")
+    running = running_mean(values[ok], window)
     ax.plot(t[ok], running, color="tab:blue", lw=1.4, label=f"running mean ({window} steps)")
     ax.axhline(3.0, color="tab:green", lw=0.8, ls="--", label="expected (3)")
     positive = values[ok][values[ok] > 0]
@@ -213,10 +299,15 @@ def plot_step_time(result: Result, path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def write_run_plots(result: Result, out_dir: Path) -> list[Path]:
-    """Every plot of a run's results folder (the truth-based ones only when truth is known)."""
+def write_run_plots(
+    result: Result,
+    out_dir: Path,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> list[Path]:
+    """Every plot of a run's results folder (the truth-based ones only when truth is known);
+    ``reference`` (stamps, poses) is drawn on the map."""
     out_dir = Path(out_dir)
-    written = [plot_map(result, out_dir / "map.png")]
+    written = [plot_map(result, out_dir / "map.png", reference=reference)]
     if result.steps == 0:
         return written
     for extra in (
