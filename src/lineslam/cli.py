@@ -25,8 +25,39 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 console = Console(stderr=True)
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from lineslam import __version__
+
+        sys.stdout.write(f"lineslam {__version__}\n")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            "-V",
+            callback=_print_version,
+            is_eager=True,
+            help="Print the version and exit.",
+            metavar="",
+        ),
+    ] = False,
+) -> None:
+    """Feature-based EKF-SLAM for 2D wheeled robots (line and point maps).
+
+    Defaults that depend on the source (the association gate, min_observations, the motion
+    model, the odometry noise) are shown by `lineslam config SOURCE`.
+    """
+
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -58,6 +89,30 @@ def fail(message: str) -> None:
     # The message holds the user's text (paths, --set keys): never rich markup.
     console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(EXIT_USER_ERROR)
+
+
+def _path(text: str | None) -> Path | None:
+    return None if text is None else Path(text)
+
+
+def _recorded_source(config_file: Path) -> Path | None:
+    """The source a run's config.yaml recorded (source.path), for `lineslam run -c FILE`."""
+    from lineslam.config import load_config
+
+    recorded = load_config(config_file).source.path
+    return None if recorded is None else Path(recorded)
+
+
+_FLAG_WORDS = frozenset({"true", "false", "yes", "no", "on", "off"})
+
+
+def _not_a_flag_value(source: Path | None) -> None:
+    """`--plots false` makes "false" the SOURCE argument: say that flags take no value."""
+    if source is not None and str(source).lower() in _FLAG_WORDS and not source.exists():
+        fail(
+            f"{str(source)!r} is not a data source: flags take no value "
+            "(write --plots or --no-plots, --view or --no-view, ...)"
+        )
 
 
 def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
@@ -94,12 +149,21 @@ def _parse_set(items: list[str] | None) -> dict[str, Any]:
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
 StageOpt = Annotated[str | None, typer.Option(help="predict | augment | slam (the lab's stages).")]
+_PER_SOURCE = " Default per source; `lineslam config SOURCE` shows it."
 MinObsOpt = Annotated[
     int | None,
-    typer.Option("--min-observations", help="Sightings before a feature enters the map."),
+    typer.Option(
+        "--min-observations",
+        help="Sightings before a feature enters the map: 1 on the simulated world, 3 on laser "
+        "logs and bags." + _PER_SOURCE,
+    ),
 ]
 ConfidenceOpt = Annotated[
-    float | None, typer.Option(help="χ² gate confidence in (0, 1) (the lab's chi_thres).")
+    float | None,
+    typer.Option(
+        help="χ² gate confidence in (0, 1) (the lab's chi_thres): 0.999 on the simulated "
+        "world, 0.95 on real logs." + _PER_SOURCE
+    ),
 ]
 SeedOpt = Annotated[int | None, typer.Option(help="Seed of the simulated world's noise.")]
 SetOpt = Annotated[
@@ -140,7 +204,13 @@ def run(
     min_observations: MinObsOpt = None,
     confidence: ConfidenceOpt = None,
     association: Annotated[str | None, typer.Option(help="nn | jcbb.")] = None,
-    motion: Annotated[str | None, typer.Option(help="odometry | icp.")] = None,
+    motion: Annotated[
+        str | None,
+        typer.Option(
+            help="odometry | icp: odometry on the simulated world, MRCLAM and Victoria Park, "
+            "icp (scan matching seeded by the odometry) on laser logs and bags." + _PER_SOURCE
+        ),
+    ] = None,
     known_association: Annotated[
         bool | None,
         typer.Option(
@@ -152,10 +222,11 @@ def run(
     seed: SeedOpt = None,
     laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
     sigma_xy: Annotated[
-        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step (m).")
+        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step (m)." + _PER_SOURCE)
     ] = None,
     sigma_theta: Annotated[
-        float | None, typer.Option("--odom-sigma-theta", help="Odometry σ per step (degrees).")
+        float | None,
+        typer.Option("--odom-sigma-theta", help="Odometry σ per step (degrees)." + _PER_SOURCE),
     ] = None,
     frontend: Annotated[
         str | None, typer.Option(help="auto | lines (simulator's) | scan (extract from scans).")
@@ -165,19 +236,25 @@ def run(
     robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
     max_scans: Annotated[int | None, typer.Option(help="Stop after this many scans.")] = None,
     reference: Annotated[
-        Path | None, typer.Option(help="Reference poses (TUM) to compare with.")
+        Path | None,
+        typer.Option(
+            help="Reference poses (TUM) to compare with: reference_ate_rmse_m in metrics.json "
+            "is the ATE after an SE(2) alignment (ate_rmse_m, against a simulator's or "
+            "dataset's truth, is not aligned)."
+        ),
     ] = None,
     relations: Annotated[
         Path | None, typer.Option(help="Kümmerle relations file to evaluate against.")
     ] = None,
     t_max_diff: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--t-max-diff",
             help="Largest stamp difference (s) for matching poses to --reference and "
-            "--relations (like evo's --t_max_diff; 0.5 ms matches stamps rounded to ms).",
+            "--relations (like evo's --t_max_diff; the default 0.5 ms matches stamps rounded "
+            "to ms).",
         ),
-    ] = 0.0005,
+    ] = None,
     skip_bad_records: Annotated[
         bool | None,
         typer.Option(
@@ -215,9 +292,12 @@ def run(
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
-    if not (t_max_diff >= 0.0 and t_max_diff < float("inf")):
+    _not_a_flag_value(source)
+    if t_max_diff is not None and not (0.0 <= t_max_diff < float("inf")):
         fail(f"--t-max-diff {t_max_diff!r}: expected a finite number of seconds ≥ 0")
     try:
+        if source is None and config_file is not None:
+            source = _recorded_source(config_file)
         config, kind = build_config(
             config_file,
             source,
@@ -238,6 +318,10 @@ def run(
                 "source.robot": robot,
                 "source.max_scans": max_scans,
                 "source.skip_bad_records": skip_bad_records,
+                "source.path": None if source is None else str(source.resolve()),
+                "evaluation.reference": None if reference is None else str(reference.resolve()),
+                "evaluation.relations": None if relations is None else str(relations.resolve()),
+                "evaluation.t_max_diff_s": t_max_diff,
                 # The simulator's scans are only drawn (the filter uses its line observations).
                 "sim.scans": True if source is None and (view or video or rerun) else None,
             },
@@ -268,9 +352,9 @@ def run(
                 kind,
                 config,
                 out,
-                reference=reference,
-                relations=relations,
-                t_max_diff_s=t_max_diff,
+                reference=_path(config.evaluation.reference),
+                relations=_path(config.evaluation.relations),
+                t_max_diff_s=config.evaluation.t_max_diff_s,
                 progress=not quiet,
                 console=console,
                 on_step=observers,
@@ -707,9 +791,26 @@ def limit_blas_threads() -> None:
         os.environ.setdefault(var, threads)
 
 
+def command() -> Any:
+    """The click command of ``app``, with no ``<bool>`` type hint beside -h/--help (typer
+    prints one for its built-in help flag; every other flag sets ``metavar=""``)."""
+    from typer.main import get_command
+
+    root = get_command(app)
+    stack = [root]
+    while stack:
+        cmd = stack.pop()
+        ctx = type("Ctx", (), {"help_option_names": ["-h", "--help"]})()
+        option = cmd.get_help_option(ctx)
+        if option is not None:
+            option.metavar = ""
+        stack.extend(getattr(cmd, "commands", {}).values())
+    return root
+
+
 def main() -> None:
     limit_blas_threads()
-    app()
+    command()(prog_name="lineslam")
 
 
 if __name__ == "__main__":

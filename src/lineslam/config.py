@@ -130,6 +130,17 @@ class OutputConfig(_Section):
     plots: bool = True
 
 
+class EvaluationConfig(_Section):
+    """What a run is compared with (recorded so that a run's config.yaml repeats it)."""
+
+    #: Reference trajectory (TUM) for the SE(2)-aligned ATE.
+    reference: str | None = None
+    #: Kümmerle et al. relations file.
+    relations: str | None = None
+    #: Largest stamp difference when matching poses to the reference or relations (s).
+    t_max_diff_s: float = Field(5e-4, ge=0.0)
+
+
 class Config(_Section):
     """Everything a run needs. ``Config()`` runs SLAM on the built-in simulated world."""
 
@@ -141,6 +152,7 @@ class Config(_Section):
     source: SourceOptions = SourceOptions()
     sim: SimConfig = SimConfig()
     output: OutputConfig = OutputConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
     ekf: EkfConfig = EkfConfig()
     frontend: Literal["auto", "lines", "scan"] = "auto"
 

@@ -284,6 +284,39 @@ def point_map_errors(
 
 # -- the metrics of a run -------------------------------------------------------------------
 
+#: What each metric of metrics.json measures (metrics.json repeats the entries of the keys it
+#: holds under "descriptions"). null in metrics.json means "could not be measured".
+METRIC_DESCRIPTIONS: dict[str, str] = {
+    "source": "the data source (file or folder name; 'sim' for the simulated world)",
+    "interrupted": "true when the run was stopped (Ctrl-C, SIGTERM) before the end of the data",
+    "steps": "filter steps (one per observation instant)",
+    "features": "confirmed features in the final map",
+    "ate_rmse_m": "ATE against the ground truth, RMSE of position (m), NOT aligned: truth and "
+    "estimate share the map frame",
+    "odometry_ate_rmse_m": "the same unaligned ATE for the odometry dead reckoning (m)",
+    "heading_rmse_deg": "RMSE of the heading error against the ground truth (degrees)",
+    "anees": "mean pose NEES against the ground truth (3 dof: 3 is consistent)",
+    "reference_ate_rmse_m": "ATE against --reference after the best SE(2) alignment (rotation + "
+    "translation, no scale), RMSE of position (m), over the matched poses",
+    "odometry_reference_ate_rmse_m": "the same SE(2)-aligned ATE for the odometry (m)",
+    "reference_matched_poses": "steps matched to a --reference pose (nearest stamp within "
+    "reference_t_max_diff_s)",
+    "reference_t_max_diff_s": "largest stamp difference allowed when matching (s)",
+    "relations": "Kümmerle et al. relation errors of the estimate over the relations whose two "
+    "stamps were matched (count); translation (m) and rotation (degrees), mean and std",
+    "odometry_relations": "the same relation errors for the odometry",
+    "map_rmse_rho_m": "line map against the true walls: RMSE of ρ (m) over matched lines",
+    "map_rmse_phi_deg": "line map against the true walls: RMSE of φ (degrees)",
+    "map_rmse_m": "point map against the surveyed landmarks: RMSE of position (m)",
+    "runtime_s": "wall-clock time of the filter (s)",
+    "realtime_factor": "data duration / runtime",
+}
+
+
+def describe_metrics(metrics: dict[str, Any]) -> dict[str, str]:
+    """The entries of :data:`METRIC_DESCRIPTIONS` for the keys ``metrics`` holds."""
+    return {k: v for k, v in METRIC_DESCRIPTIONS.items() if k in metrics}
+
 
 def _finite(value: float) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)

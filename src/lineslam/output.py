@@ -23,9 +23,36 @@ from lineslam.files import atomic_write, prepare_folder
 from lineslam.pipeline import MapSnapshot, Result
 from lineslam.sources.tum import write_tum
 
+#: Version of the map.json layout; raised when a field changes meaning or goes away.
+MAP_SCHEMA = "lineslam.map/1"
+#: Version of the metrics.json layout.
+METRICS_SCHEMA = "lineslam.metrics/1"
 
-def map_to_json(snapshot: MapSnapshot) -> dict[str, Any]:
-    """The map as plain data: each feature's value, covariance, observed extent and count."""
+MAP_CONVENTIONS = {
+    "frame": "map: the frame of the first pose (or of the truth, when the source has one)",
+    "line": (
+        "rho_m ≥ 0 (m), phi_rad in (−π, π] (rad): the line {p : p·(cos φ, sin φ) = ρ}, "
+        "φ the direction of its normal from the map origin"
+    ),
+    "point": "x_m, y_m (m) in the map frame",
+    "covariance": (
+        "2×2 marginal covariance, row-major, in the order and units of the feature's values: "
+        "lines (rho [m], phi [rad]) → [[m², m·rad], [m·rad, rad²]]; points (x [m], y [m]) → m²"
+    ),
+    "extent": (
+        "lines only: [[x1, y1], [x2, y2]] (m, map frame), the two ends of the part of the "
+        "line observed so far (the union of the segments associated with it, projected on "
+        "the line); null before any segment was associated"
+    ),
+    "observed": "times the feature was observed (associated), including its first sighting",
+    "truth_id": "simulator/dataset only: the true wall or landmark it was created from",
+}
+
+
+def map_to_json(snapshot: MapSnapshot, source: str = "") -> dict[str, Any]:
+    """The map as plain data: each feature's value, covariance, observed extent and count,
+    with the schema version, the source and the conventions (order and units of the
+    covariance, the line convention, the meaning of ``extent``)."""
     features = []
     for i in range(len(snapshot)):
         kind = FeatureKind(int(snapshot.kinds[i]))
@@ -44,7 +71,13 @@ def map_to_json(snapshot: MapSnapshot) -> dict[str, Any]:
         if snapshot.truth_ids[i] >= 0:
             entry["truth_id"] = int(snapshot.truth_ids[i])
         features.append(entry)
-    return {"frame": "map", "features": features}
+    return {
+        "schema": MAP_SCHEMA,
+        "source": source,
+        "frame": "map",
+        "conventions": MAP_CONVENTIONS,
+        "features": features,
+    }
 
 
 def json_safe(value: Any) -> Any:
@@ -178,9 +211,12 @@ def _write_files(
     known = np.all(np.isfinite(truth), axis=1)
     if known.any():
         written.append(write_tum(out / "truth.tum", result.stamps[known], truth[known]))
-    written.append(write_json(out / "map.json", map_to_json(result.map)))
+    written.append(write_json(out / "map.json", map_to_json(result.map, result.source_name)))
     written.append(atomic_write(out / "config.yaml", dump_config(result.config)))
-    written.append(write_json(out / "metrics.json", metrics))
+    from lineslam.evaluate import describe_metrics
+
+    described = {"schema": METRICS_SCHEMA, **metrics, "descriptions": describe_metrics(metrics)}
+    written.append(write_json(out / "metrics.json", described))
     if plots:
         from lineslam.viz.plots import write_run_plots
 

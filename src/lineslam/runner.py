@@ -232,17 +232,24 @@ def run_and_write(
     callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
     bar = None
     if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         bar = Progress(
             TextColumn("[bold]lineslam[/] {task.description}"),
             BarColumn(),
             TextColumn("{task.completed} steps, {task.fields[features]} features"),
             TimeElapsedColumn(),
+            TimeRemainingColumn(),
             console=console,
             transient=True,
         )
-        total = _expected_steps(kind, config)
+        total = _expected_steps(kind, config, source_path)
         task = bar.add_task(kind, total=total, features=0)
 
         def advance(step: StepOutput) -> None:
@@ -274,9 +281,11 @@ def run_and_write(
     return RunSummary(out_dir, metrics, files, interrupted)
 
 
-def _expected_steps(kind: str, config: Config) -> int | None:
+def _expected_steps(kind: str, config: Config, source_path: Path | None = None) -> int | None:
     if kind != "sim":
-        return config.source.max_scans
+        from lineslam.sources import count_scans
+
+        return count_scans(source_path, config.source)
     from lineslam.sim.robot import default_route, step_count
 
     return step_count(config.sim, default_route()) + 1

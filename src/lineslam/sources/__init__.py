@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from lineslam.errors import SourceError
+from lineslam.errors import LineslamError, SourceError
 from lineslam.records import Record
 from lineslam.sources.base import (
     FileSource,
@@ -42,6 +42,7 @@ __all__ = [
     "SourceFactory",
     "SourceOptions",
     "VictoriaSource",
+    "count_scans",
     "guess_kind",
     "open_source",
     "read_relations",
@@ -197,3 +198,35 @@ def open_source(
 
         return NoisyOdometrySource(source, options.add_odometry_noise)
     return source
+
+
+def count_scans(path: str | Path | None, options: SourceOptions) -> int | None:
+    """A quick count of the exteroceptive records a pass will yield (for a progress bar's total
+    and ETA), or None when it cannot be told cheaply. Honours ``max_scans``; ignores the time
+    window (a count is then an upper bound)."""
+    if path is None:
+        return options.max_scans
+    try:
+        count = _count(Path(path), options)
+    except (OSError, ValueError, LineslamError, EOFError):
+        count = None
+    if options.max_scans is not None:
+        return options.max_scans if count is None else min(count, options.max_scans)
+    return count
+
+
+def _count(path: Path, options: SourceOptions) -> int | None:
+    kind = guess_kind(path) if options.kind == "auto" else options.kind
+    if kind == "carmen":
+        import gzip
+
+        from lineslam.sources.carmen import LASER_MESSAGES
+
+        prefixes = tuple(m.encode() + b" " for m in LASER_MESSAGES)
+        opener = gzip.open if path.suffix == ".gz" else open
+        with opener(path, "rb") as fh:
+            return sum(1 for line in fh if line.startswith(prefixes))
+    if kind == "rosbag":
+        with RosbagSource(path, options) as source:
+            return source.message_count(options.scan_topic)
+    return None

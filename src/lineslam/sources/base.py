@@ -85,6 +85,10 @@ class SourceOptions(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     kind: SourceKind = "auto"
+    #: The data source (log, bag or folder) a run read; recorded in a run's config.yaml so that
+    #: `lineslam run -c config.yaml` repeats the run. None: given on the command line, or the
+    #: simulated world.
+    path: str | None = None
     scan_topic: str = "/scan"
     odom_topic: str = "/odom"
     base_frame: str = "base_link"

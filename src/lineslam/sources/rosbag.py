@@ -265,6 +265,11 @@ class RosbagSource(FileSource):
             self._laser_poses[frame] = pose
         return pose
 
+    def message_count(self, topic: str) -> int:
+        """Messages on ``topic``, from the bag's index (no message is read)."""
+        with self._reader() as reader:
+            return sum(int(c.msgcount) for c in self._connections(reader, topic))
+
     # -- reading ---------------------------------------------------------------------------
 
     def _records(self) -> Iterator[Record]:
