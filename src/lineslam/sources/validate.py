@@ -37,7 +37,8 @@ from lineslam.records import (
 MAX_COORDINATE_M = 1e6
 #: |stamp| (s): about year 5138 in Unix time; Victoria Park's pose ids are far below.
 MAX_STAMP_S = 1e11
-#: Finite range readings beyond this (m) are not returns of any 2D laser: treated as no return.
+#: Finite range readings beyond this (m) are not returns of any 2D laser: treated as no return;
+#: a larger (or infinite) range_max is lowered to it, which changes no reading's validity.
 MAX_RANGE_M = 1e5
 #: |angle_min| of a scan (rad), |angle_increment| at most π (two beams half a turn apart).
 MAX_SCAN_ANGLE_RAD = 4.0 * math.pi
@@ -83,12 +84,14 @@ def _check_scan(scan: ScanRecord, where: str, counts: Counter[str]) -> ScanRecor
     inc = scan.angle_increment
     if not (math.isfinite(inc) and 0.0 < abs(inc) <= math.pi):
         raise _bad(where, "scan angle_increment", inc)
-    if math.isnan(scan.range_min) or scan.range_min == math.inf:
-        raise _bad(where, "scan range_min", scan.range_min)
+    _check_real(scan.range_min, MAX_RANGE_M, where, "scan range_min")
     if math.isnan(scan.range_max) or scan.range_max <= max(scan.range_min, 0.0):
         raise SourceError(
-            f"{where}: scan range_max {scan.range_max!r} is not above range_min {scan.range_min!r}"
+            f"{where}: scan range_max {scan.range_max!r} is not above range_min "
+            f"{scan.range_min!r}"
         )
+    if scan.range_max > MAX_RANGE_M:  # +inf or absurd: readings beyond are no return anyway
+        scan = replace(scan, range_max=MAX_RANGE_M)
     _check_pose(scan.laser_pose, where, "laser pose", bound=MAX_LASER_OFFSET_M)
     ranges = np.asarray(scan.ranges, dtype=np.float64)
     if ranges.ndim != 1:
