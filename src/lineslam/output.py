@@ -153,7 +153,7 @@ def replace_results(out: Path, staged: Path, names: list[str]) -> list[Path]:
     are removed first, so no earlier run's truth.tum or nees.png stays beside the new
     results; other files in the folder are left alone. metrics.json and the manifest go last.
     """
-    old = _LEGACY_NAMES
+    old: tuple[str, ...] = _LEGACY_NAMES
     manifest = out / MANIFEST
     if manifest.is_file():
         old = tuple(n for n in manifest.read_text().splitlines() if n and "/" not in n)

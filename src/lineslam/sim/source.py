@@ -36,6 +36,8 @@ class SimulatedSource:
     iteration re-seeds, so iterating twice gives identical records.
     """
 
+    kind = "sim"
+
     name: str = "sim"
     path: Path | None = None
 

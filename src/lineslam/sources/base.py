@@ -48,6 +48,9 @@ class Source(Protocol):
     name: str
     path: Path | None
     truth_map: TruthMap | None
+    #: The source kind (a key of lineslam.sources.SOURCE_KINDS): which front end and which
+    #: recommended defaults apply (lineslam.sources.recommended).
+    kind: str
 
     def __enter__(self) -> Self: ...
 
@@ -157,6 +160,7 @@ class FileSource:
     name: str
     path: Path | None
     truth_map: TruthMap | None
+    kind: str = "file"  # each reader names its kind
 
     def __init__(self, path: Path, options: SourceOptions, *, name: str | None = None) -> None:
         self.path = Path(path)
@@ -210,6 +214,7 @@ class SourceWrapper:
         self.name: str = inner.name
         self.path: Path | None = inner.path
         self.truth_map: TruthMap | None = inner.truth_map
+        self.kind: str = inner.kind
 
     def __enter__(self) -> Self:
         self.inner.__enter__()

@@ -76,6 +76,8 @@ class CarmenSource(FileSource):
     After (or during) a pass, ``skipped`` counts what was not turned into records, by reason.
     """
 
+    kind = "carmen"
+
     def __init__(
         self,
         path: Path,

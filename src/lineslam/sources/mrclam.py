@@ -117,6 +117,8 @@ def _timed(path: Path, columns: int, what: str) -> Iterator[tuple[int, FloatArra
 class MrclamSource(FileSource):
     """One robot of an MRCLAM dataset folder; see the module docstring."""
 
+    kind = "mrclam"
+
     def __init__(
         self,
         path: Path,

@@ -127,6 +127,8 @@ class RosbagSource(FileSource):
     errors surface before the first record; each pass then re-reads the bag.
     """
 
+    kind = "rosbag"
+
     laser_pose: FloatArray
     laser_frame: str
 

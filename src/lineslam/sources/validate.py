@@ -87,8 +87,7 @@ def _check_scan(scan: ScanRecord, where: str, counts: Counter[str]) -> ScanRecor
     _check_real(scan.range_min, MAX_RANGE_M, where, "scan range_min")
     if math.isnan(scan.range_max) or scan.range_max <= max(scan.range_min, 0.0):
         raise SourceError(
-            f"{where}: scan range_max {scan.range_max!r} is not above range_min "
-            f"{scan.range_min!r}"
+            f"{where}: scan range_max {scan.range_max!r} is not above range_min {scan.range_min!r}"
         )
     if scan.range_max > MAX_RANGE_M:  # +inf or absurd: readings beyond are no return anyway
         scan = replace(scan, range_max=MAX_RANGE_M)

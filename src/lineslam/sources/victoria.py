@@ -60,6 +60,8 @@ def _symmetric(terms: FloatArray, size: int) -> FloatArray:
 class VictoriaSource(FileSource):
     """Reads victoria_park.txt front to back; see the module docstring."""
 
+    kind = "victoria"
+
     def __init__(
         self,
         path: Path,

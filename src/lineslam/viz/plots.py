@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -91,7 +91,7 @@ def plot_map(
     from lineslam.features.base import FeatureKind
 
     only_points = m.kinds.size > 0 and bool(np.all(m.kinds == int(FeatureKind.POINT)))
-    style = {"ls": "", "marker": "o", "ms": 4} if only_points else {"lw": 2}
+    style: dict[str, Any] = {"ls": "", "marker": "o", "ms": 4} if only_points else {"lw": 2}
     handles.append(Line2D([], [], color="tab:blue", label=_map_label(m.kinds), **style))
     truth = truth_at_steps(result)
     if np.isfinite(truth).any():
@@ -114,8 +114,8 @@ def plot_map(
                 label="reference (SE(2)-aligned)",
             )
             handles.append(h)
-    for label, poses, style, color in path_layers(result):
-        (h,) = ax.plot(poses[:, 0], poses[:, 1], style, color=color, lw=1.0, label=label)
+    for label, poses, line, color in path_layers(result):
+        (h,) = ax.plot(poses[:, 0], poses[:, 1], line, color=color, lw=1.0, label=label)
         handles.append(h)
     (h,) = ax.plot(
         result.poses[:, 0], result.poses[:, 1], "-", color="tab:red", lw=1.2, label="EKF-SLAM"
