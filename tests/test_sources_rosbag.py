@@ -381,3 +381,14 @@ def test_yaw_from_quaternion_matches_the_angle() -> None:
         q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
         assert yaw_from_quaternion(*q) == pytest.approx(yaw, abs=1e-12)
         assert yaw_from_quaternion(*(-c for c in q)) == pytest.approx(yaw, abs=1e-12)
+
+
+def test_bag_cut_short_suggests_rosbag_reindex(data_dir: Path, tmp_path: Path) -> None:
+    from lineslam.sources import open_source
+    from tests.conftest import dataset
+
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(dataset(data_dir, "mrpt-sena/sena.bag").read_bytes()[:300_000])
+    with pytest.raises(SourceError) as err, open_source(cut) as source:
+        list(source)
+    assert "cut.bag" in str(err.value) and "rosbag reindex" in str(err.value)

@@ -123,3 +123,18 @@ def test_bad_relations_and_missing_files(tmp_path: Path) -> None:
         read_relations(path)
     with pytest.raises(SourceError, match="no such file"):
         read_tum(tmp_path / "absent.tum")
+
+
+def test_tum_files_get_the_permissions_of_every_other_result(tmp_path: Path) -> None:
+    """TUM files used to be written 0600 by their own atomic writer (issue 12, item 9)."""
+    from lineslam.files import atomic_write
+
+    tum = write_tum(tmp_path / "t.tum", [1.0, 2.0], np.zeros((2, 3)))
+    other = atomic_write(tmp_path / "m.json", "{}")
+    assert tum.stat().st_mode & 0o777 == other.stat().st_mode & 0o777
+
+
+def test_write_tum_refuses_nan(tmp_path: Path) -> None:
+    with pytest.raises(OutputError):
+        write_tum(tmp_path / "t.tum", [1.0], np.array([[math.nan, 0.0, 0.0]]))
+    assert not (tmp_path / "t.tum").exists()
