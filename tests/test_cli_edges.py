@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -268,3 +269,49 @@ def test_flag_given_a_value_is_explained() -> None:
     code, output = invoke("run", "--plots", "false")
     assert code == 2
     assert "flags take no value" in one_error_line(output)
+
+
+# -- 6: honest outputs -------------------------------------------------------------------------
+
+
+def test_odometry_tum_is_the_wheel_odometry_and_icp_has_its_own_file(
+    data_dir: Path, tmp_path: Path
+) -> None:
+    from lineslam.geometry import between
+    from lineslam.records import OdometryRecord
+    from lineslam.sources import open_source, read_tum
+
+    out = tmp_path / "out"
+    code, output = invoke(
+        "run", str(dataset(data_dir, INTEL)), "--max-scans", "60", "--motion", "icp",
+        "--out", str(out), "--quiet", "--no-plots",
+    )  # fmt: skip
+    assert code == 0, output
+    stamps, wheel = read_tum(out / "odometry.tum")
+    _, icp = read_tum(out / "icp_dead_reckoning.tum")
+    with open_source(dataset(data_dir, INTEL)) as source:
+        raw = {r.stamp: r.pose for r in source if isinstance(r, OdometryRecord)}
+    expected = between(raw[stamps[0]], raw[stamps[-1]])
+    np.testing.assert_allclose(between(wheel[0], wheel[-1]), expected, atol=1e-6)
+    assert np.max(np.abs(icp[:, :2] - wheel[:, :2])) > 0.05  # two different paths
+    code, output = invoke("run", "--laps", "0.2", "--out", str(out), "-q", "--no-plots")
+    assert code == 0
+    assert not (out / "icp_dead_reckoning.tum").exists()  # the sim: one odometry path
+
+
+def test_dead_reckoning_metrics_are_named_after_what_they_measure(
+    data_dir: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    code, output = invoke(
+        "run", str(dataset(data_dir, INTEL)), "--max-scans", "60",
+        "--reference", str(dataset(data_dir, INTEL_REF)), "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert code == 0, output
+    metrics = json.loads((out / "metrics.json").read_text())
+    wheel = metrics["odometry_reference_ate_rmse_m"]
+    icp = metrics["icp_dead_reckoning_reference_ate_rmse_m"]
+    assert wheel != icp
+    assert "wheel odometry" in metrics["descriptions"]["odometry_reference_ate_rmse_m"]
+    assert "icp" in metrics["descriptions"]["icp_dead_reckoning_reference_ate_rmse_m"]
+    assert (out / "map.png").stat().st_size > 10_000

@@ -63,3 +63,17 @@ def test_plotting_never_switches_the_process_backend(tmp_path: Path) -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == "svg"
+
+
+def test_map_legend_names_the_paths_and_the_map_kind() -> None:
+    import numpy as np
+
+    from lineslam.evaluate import PathTrack
+    from lineslam.features.base import FeatureKind
+    from lineslam.viz.plots import _map_label, running_mean
+
+    assert _map_label(np.array([int(FeatureKind.POINT)] * 3)).startswith("point map (3 point")
+    assert _map_label(np.array([int(FeatureKind.LINE)] * 2)).startswith("line map (2 lines")
+    # The running mean of a constant stays constant up to both ends (no zero padding).
+    np.testing.assert_allclose(running_mean(np.full(40, 3.0), 11), 3.0)
+    assert PathTrack("odometry", "wheel odometry", np.zeros((1, 3))).label == "wheel odometry"

@@ -5,13 +5,14 @@ Pure functions on arrays and Results; nothing here reads or writes files.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import between, wrap_angle
+from lineslam.geometry import between, compose, inverse, wrap_angle
 from lineslam.records import IntArray
 
 if TYPE_CHECKING:
@@ -282,6 +283,65 @@ def point_map_errors(
     }
 
 
+# -- dead-reckoning paths -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PathTrack:
+    """A dead-reckoning path of a run, at the run's step stamps, in the map frame.
+
+    ``name`` names its file (``{name}.tum``) and its metrics (``{name}_ate_rmse_m``, ...);
+    ``label`` is its legend entry.
+    """
+
+    name: str
+    label: str
+    poses: FloatArray  # (K, 3)
+
+
+def wheel_odometry_at(
+    stamps: FloatArray,
+    odometry_stamps: FloatArray,
+    odometry_poses: FloatArray,
+    start_pose: FloatArray,
+) -> FloatArray:
+    """The wheel odometry at ``stamps`` (linear interpolation, held at the ends), moved so that
+    it starts at ``start_pose``: start ⊕ (⊖odom(t₀) ⊕ odom(t))."""
+    t = np.asarray(stamps, dtype=float)
+    ts = np.asarray(odometry_stamps, dtype=float)
+    p = np.asarray(odometry_poses, dtype=float).reshape(-1, 3)
+    if t.size == 0 or ts.size == 0:
+        return np.zeros((t.size, 3))
+    order = np.argsort(ts, kind="stable")
+    ts, p = ts[order], p[order]
+    theta = np.unwrap(p[:, 2])
+    odom = np.column_stack(
+        [np.interp(t, ts, p[:, 0]), np.interp(t, ts, p[:, 1]), np.interp(t, ts, theta)]
+    )
+    origin = compose(np.asarray(start_pose, dtype=float), inverse(odom[0])[0])
+    out = np.array([compose(origin, o) for o in odom])
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def dead_reckoning_tracks(result: Result, wheel_odometry: FloatArray | None) -> list[PathTrack]:
+    """``odometry`` — always the wheel odometry — and, when the configured motion model is
+    another input (ICP, scan-to-map matching, ...), ``{model}_dead_reckoning``: that motion
+    input integrated alone (what the filter predicted with). With the odometry motion model
+    the two are one path, and ``wheel_odometry`` None means the same."""
+    model = result.config.motion.model
+    if model == "odometry" or wheel_odometry is None:
+        return [PathTrack("odometry", "odometry", result.odometry_poses)]
+    return [
+        PathTrack("odometry", "wheel odometry", np.asarray(wheel_odometry, dtype=float)),
+        PathTrack(
+            f"{model}_dead_reckoning",
+            f"{model} dead reckoning (the motion input)",
+            result.odometry_poses,
+        ),
+    ]
+
+
 # -- the metrics of a run -------------------------------------------------------------------
 
 #: What each metric of metrics.json measures (metrics.json repeats the entries of the keys it
@@ -293,18 +353,18 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "features": "confirmed features in the final map",
     "ate_rmse_m": "ATE against the ground truth, RMSE of position (m), NOT aligned: truth and "
     "estimate share the map frame",
-    "odometry_ate_rmse_m": "the same unaligned ATE for the odometry dead reckoning (m)",
+    "odometry_ate_rmse_m": "the same unaligned ATE for the wheel odometry (m)",
     "heading_rmse_deg": "RMSE of the heading error against the ground truth (degrees)",
     "anees": "mean pose NEES against the ground truth (3 dof: 3 is consistent)",
     "reference_ate_rmse_m": "ATE against --reference after the best SE(2) alignment (rotation + "
     "translation, no scale), RMSE of position (m), over the matched poses",
-    "odometry_reference_ate_rmse_m": "the same SE(2)-aligned ATE for the odometry (m)",
+    "odometry_reference_ate_rmse_m": "the same SE(2)-aligned ATE for the wheel odometry (m)",
     "reference_matched_poses": "steps matched to a --reference pose (nearest stamp within "
     "reference_t_max_diff_s)",
     "reference_t_max_diff_s": "largest stamp difference allowed when matching (s)",
     "relations": "Kümmerle et al. relation errors of the estimate over the relations whose two "
     "stamps were matched (count); translation (m) and rotation (degrees), mean and std",
-    "odometry_relations": "the same relation errors for the odometry",
+    "odometry_relations": "the same relation errors for the wheel odometry",
     "map_rmse_rho_m": "line map against the true walls: RMSE of ρ (m) over matched lines",
     "map_rmse_phi_deg": "line map against the true walls: RMSE of φ (degrees)",
     "map_rmse_m": "point map against the surveyed landmarks: RMSE of position (m)",
@@ -314,16 +374,28 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
 
 
 def describe_metrics(metrics: dict[str, Any]) -> dict[str, str]:
-    """The entries of :data:`METRIC_DESCRIPTIONS` for the keys ``metrics`` holds."""
-    return {k: v for k, v in METRIC_DESCRIPTIONS.items() if k in metrics}
+    """The entries of :data:`METRIC_DESCRIPTIONS` for the keys ``metrics`` holds; the metrics
+    of a motion input's dead reckoning (``{model}_dead_reckoning_…``) are described like the
+    odometry's."""
+    out = {k: v for k, v in METRIC_DESCRIPTIONS.items() if k in metrics}
+    for key in metrics:
+        if "_dead_reckoning_" in key and key not in out:
+            model, _, rest = key.partition("_dead_reckoning_")
+            base = METRIC_DESCRIPTIONS.get(f"odometry_{rest}")
+            if base is not None:
+                out[key] = base.replace("the wheel odometry", f"the {model} dead reckoning")
+    return out
 
 
 def _finite(value: float) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)
 
 
-def run_metrics(result: Result) -> dict[str, Any]:
-    """metrics.json of a run (NaN becomes null)."""
+def run_metrics(result: Result, tracks: list[PathTrack] | None = None) -> dict[str, Any]:
+    """metrics.json of a run (NaN becomes null). ``tracks`` are the dead-reckoning paths
+    (default: :func:`dead_reckoning_tracks` without a separate wheel odometry); each gets its
+    ``{name}_ate_rmse_m`` against the truth."""
+    tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
     truth = truth_at_steps(result)
     has_truth = bool(np.all(np.isfinite(truth), axis=1).any())
     step_nees_values = step_nees(result)
@@ -343,7 +415,8 @@ def run_metrics(result: Result) -> dict[str, Any]:
         metrics["truth_landmarks"] = int(tm.points.shape[0])
     if has_truth:
         metrics["ate_rmse_m"] = _finite(ate_rmse(result.poses, truth))
-        metrics["odometry_ate_rmse_m"] = _finite(ate_rmse(result.odometry_poses, truth))
+        for track in tracks:
+            metrics[f"{track.name}_ate_rmse_m"] = _finite(ate_rmse(track.poses, truth))
         ok = np.all(np.isfinite(truth), axis=1)
         head = np.abs(pose_errors(result.poses[ok], truth[ok])[:, 2])
         metrics["heading_rmse_deg"] = _finite(float(np.rad2deg(np.sqrt(np.mean(head**2)))))

@@ -17,7 +17,7 @@ import numpy as np
 
 from lineslam.config import dump_config
 from lineslam.errors import OutputError
-from lineslam.evaluate import truth_at_steps
+from lineslam.evaluate import PathTrack, dead_reckoning_tracks, truth_at_steps
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.files import atomic_write, prepare_folder
 from lineslam.pipeline import MapSnapshot, Result
@@ -176,6 +176,7 @@ def write_results(
     metrics: dict[str, Any],
     plots: bool = True,
     reference: tuple[FloatArray, FloatArray] | None = None,
+    tracks: list[PathTrack] | None = None,
 ) -> list[Path]:
     """Write the whole results folder; returns the files written.
 
@@ -190,7 +191,9 @@ def write_results(
     except OSError as err:
         raise OutputError(f"{out}: cannot write the results: {err.strerror or err}") from err
     try:
-        names = [p.name for p in _write_files(result, staged, metrics, plots, reference)]
+        tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
+        written = _write_files(result, staged, metrics, plots, reference, tracks)
+        names = [p.name for p in written]
         return replace_results(out, staged, names)
     finally:
         shutil.rmtree(staged, ignore_errors=True)
@@ -202,11 +205,11 @@ def _write_files(
     metrics: dict[str, Any],
     plots: bool,
     reference: tuple[FloatArray, FloatArray] | None,
+    tracks: list[PathTrack],
 ) -> list[Path]:
-    written = [
-        write_tum(out / "trajectory.tum", result.stamps, result.poses),
-        write_tum(out / "odometry.tum", result.stamps, result.odometry_poses),
-    ]
+    written = [write_tum(out / "trajectory.tum", result.stamps, result.poses)]
+    for track in tracks:  # odometry.tum (the wheel odometry), {model}_dead_reckoning.tum
+        written.append(write_tum(out / f"{track.name}.tum", result.stamps, track.poses))
     truth = truth_at_steps(result)
     known = np.all(np.isfinite(truth), axis=1)
     if known.any():
@@ -221,7 +224,7 @@ def _write_files(
         from lineslam.viz.plots import write_run_plots
 
         try:
-            written += write_run_plots(result, out, reference)
+            written += write_run_plots(result, out, reference, tracks)
         except KeyboardInterrupt:  # keep the numbers and the plots done so far
             written += [p for p in out.glob("*.png") if p not in written]
     return written

@@ -6,6 +6,7 @@ Kept apart from pipeline.py so the core stays free of files and terminals; the C
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -16,16 +17,21 @@ from lineslam.config import Config
 from lineslam.errors import SourceError
 from lineslam.evaluate import (
     T_MAX_DIFF_S,
+    PathTrack,
     ate_rmse_aligned,
+    dead_reckoning_tracks,
     match_stamps,
     matched_reference,
     relation_errors,
     run_metrics,
+    wheel_odometry_at,
 )
 from lineslam.features.base import FloatArray
+from lineslam.geometry import compose
 from lineslam.output import check_out_folder, write_results
 from lineslam.pipeline import Result, StepOutput, run
-from lineslam.sources import open_source
+from lineslam.records import MotionRecord, OdometryRecord, Record
+from lineslam.sources import Source, SourceWrapper, open_source
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -63,12 +69,15 @@ class RunSummary:
             "runtime_s",
             "realtime_factor",
         ]
+        extra = [k for k in self.metrics if "_dead_reckoning_" in k and k.endswith("_m")]
+        keys[keys.index("map_rmse_rho_m") : keys.index("map_rmse_rho_m")] = extra
         for key in keys:
             if key in self.metrics and self.metrics[key] is not None:
                 value = self.metrics[key]
                 shown = f"{value:.4g}" if isinstance(value, float) else str(value)
                 table.add_row(key, escape(shown))
-        for key in ("associations", "relations", "odometry_relations"):
+        relations = [k for k in self.metrics if k.endswith("relations")]
+        for key in ("associations", *relations):
             if key in self.metrics:
                 table.add_row(
                     key,
@@ -144,26 +153,31 @@ class References:
                     "file?"
                 )
 
-    def metrics(self, result: Result) -> dict[str, Any]:
+    def metrics(self, result: Result, tracks: list[PathTrack] | None = None) -> dict[str, Any]:
         """SE(2)-aligned ATE against the reference (with the number of poses matched) and
-        Kümmerle's relation errors; None where nothing matched (never NaN)."""
+        Kümmerle's relation errors, of the estimate and of each dead-reckoning path
+        (``{name}_reference_ate_rmse_m``, ``{name}_relations``); None where nothing matched
+        (never NaN)."""
         out: dict[str, Any] = {}
         tol = self.t_max_diff_s
+        tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
         if self.stamps is not None and self.poses is not None:
             ref = matched_reference(self.stamps, self.poses, result.stamps, tol)
             matched = int(np.count_nonzero(np.all(np.isfinite(ref), axis=1)))
             out["reference_matched_poses"] = matched
             out["reference_t_max_diff_s"] = tol
             out["reference_ate_rmse_m"] = _finite(ate_rmse_aligned(result.poses, ref))
-            out["odometry_reference_ate_rmse_m"] = _finite(
-                ate_rmse_aligned(result.odometry_poses, ref)
-            )
+            for track in tracks:
+                out[f"{track.name}_reference_ate_rmse_m"] = _finite(
+                    ate_rmse_aligned(track.poses, ref)
+                )
         if self.relations is not None:
             rel = self.relations
             out["relations"] = relation_errors(result.stamps, result.poses, rel, tol)
-            out["odometry_relations"] = relation_errors(
-                result.stamps, result.odometry_poses, rel, tol
-            )
+            for track in tracks:
+                out[f"{track.name}_relations"] = relation_errors(
+                    result.stamps, track.poses, rel, tol
+                )
         return out
 
 
@@ -190,6 +204,57 @@ def scan_stamps(source_path: Path | None, config: Config) -> FloatArray:
         return np.array([r.stamp for r in source if isinstance(r, EXTEROCEPTIVE)], dtype=float)
 
 
+class OdometryTap(SourceWrapper):
+    """A source passed through unchanged while its wheel odometry is kept: the poses of its
+    OdometryRecords, or its MotionRecords compounded (the sources that give increments)."""
+
+    def __init__(self, inner: Source) -> None:
+        super().__init__(inner)
+        self.stamps: list[float] = []
+        self.poses: list[FloatArray] = []
+
+    def __iter__(self) -> Iterator[Record]:
+        self.stamps, self.poses = [], []
+        pose = np.zeros(3)
+        for record in self.inner:
+            if isinstance(record, OdometryRecord):
+                self.stamps.append(record.stamp)
+                self.poses.append(np.asarray(record.pose, dtype=float))
+            elif isinstance(record, MotionRecord):
+                pose = compose(pose, record.delta)
+                self.stamps.append(record.stamp)
+                self.poses.append(pose.copy())
+            yield record
+
+    def wheel_odometry(self, result: Result) -> FloatArray | None:
+        """The wheel odometry at the run's steps, from the run's start pose (None: none seen)."""
+        if not self.stamps or result.steps == 0:
+            return None
+        return wheel_odometry_at(
+            result.stamps, np.array(self.stamps), np.array(self.poses), result.odometry_poses[0]
+        )
+
+
+def run_source_tracked(
+    source_path: Path | None,
+    kind: str,
+    config: Config,
+    on_step: Callable[[StepOutput], None] | None = None,
+) -> tuple[Result, list[PathTrack]]:
+    """Open a source, run the filter over it (no files), and return the Result with its
+    dead-reckoning paths: the wheel odometry and, for another motion input, that input's."""
+    with open_source(source_path, config.source, config.sim) as source:
+        tap = OdometryTap(source)
+        result = run(
+            tap,
+            config,
+            source_kind=kind,
+            on_step=on_step,
+            source_name=getattr(source, "name", kind),
+        )
+    return result, dead_reckoning_tracks(result, tap.wheel_odometry(result))
+
+
 def run_source(
     source_path: Path | None,
     kind: str,
@@ -197,14 +262,7 @@ def run_source(
     on_step: Callable[[StepOutput], None] | None = None,
 ) -> Result:
     """Open a source and run the filter over it (no files)."""
-    with open_source(source_path, config.source, config.sim) as source:
-        return run(
-            source,
-            config,
-            source_kind=kind,
-            on_step=on_step,
-            source_name=getattr(source, "name", kind),
-        )
+    return run_source_tracked(source_path, kind, config, on_step)[0]
 
 
 def run_and_write(
@@ -264,19 +322,24 @@ def run_and_write(
     if bar is not None:
         bar.start()
     try:
-        result = run_source(source_path, kind, config, on_step=on_each)
+        result, tracks = run_source_tracked(source_path, kind, config, on_step=on_each)
     finally:
         if bar is not None:
             bar.stop()
     interrupted = result.interrupted
-    metrics = run_metrics(result)
+    metrics = run_metrics(result, tracks)
     metrics["interrupted"] = interrupted
-    metrics.update(references.metrics(result))
+    metrics.update(references.metrics(result, tracks))
     reference_path = None
     if references.stamps is not None and references.poses is not None:
         reference_path = (references.stamps, references.poses)
     files = write_results(
-        result, out_dir, metrics, plots=config.output.plots, reference=reference_path
+        result,
+        out_dir,
+        metrics,
+        plots=config.output.plots,
+        reference=reference_path,
+        tracks=tracks,
     )
     return RunSummary(out_dir, metrics, files, interrupted)
 

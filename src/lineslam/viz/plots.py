@@ -15,7 +15,14 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from lineslam.evaluate import chi2_band, pose_errors, step_nees, truth_at_steps
+from lineslam.evaluate import (
+    PathTrack,
+    chi2_band,
+    dead_reckoning_tracks,
+    pose_errors,
+    step_nees,
+    truth_at_steps,
+)
 from lineslam.viz.drawing import covariance_ellipse, draw_line_map, draw_truth_map
 
 if TYPE_CHECKING:
@@ -65,6 +72,7 @@ def plot_map(
     path: Path,
     ellipses: int = 30,
     reference: tuple[np.ndarray, np.ndarray] | None = None,
+    tracks: list[PathTrack] | None = None,
 ) -> Path:
     """The estimated map with uncertainty, the true map when known, and the paths: truth,
     the reference (``(stamps, poses)``, SE(2)-aligned to the estimate, as the aligned ATE
@@ -114,7 +122,7 @@ def plot_map(
                 label="reference (SE(2)-aligned)",
             )
             handles.append(h)
-    for label, poses, line, color in path_layers(result):
+    for label, poses, line, color in path_layers(result, tracks):
         (h,) = ax.plot(poses[:, 0], poses[:, 1], line, color=color, lw=1.0, label=label)
         handles.append(h)
     (h,) = ax.plot(
@@ -155,9 +163,14 @@ def plot_map(
     return save_figure(fig, path)
 
 
-def path_layers(result: Result) -> list[tuple[str, np.ndarray, str, str]]:
-    """(label, poses, line style, colour) of the dead-reckoning paths drawn on the map."""
-    return [("odometry", result.odometry_poses, "--", "tab:orange")]
+def path_layers(
+    result: Result, tracks: list[PathTrack] | None = None
+) -> list[tuple[str, np.ndarray, str, str]]:
+    """(label, poses, line style, colour) of the dead-reckoning paths drawn on the map: the
+    wheel odometry, and the motion input's own dead reckoning when it is another."""
+    tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
+    styles = [("--", "tab:orange"), (":", "tab:purple"), ("-.", "tab:brown")]
+    return [(t.label, t.poses, *styles[i % len(styles)]) for i, t in enumerate(tracks)]
 
 
 def running_mean(values: np.ndarray, window: int) -> np.ndarray:
@@ -303,11 +316,12 @@ def write_run_plots(
     result: Result,
     out_dir: Path,
     reference: tuple[np.ndarray, np.ndarray] | None = None,
+    tracks: list[PathTrack] | None = None,
 ) -> list[Path]:
     """Every plot of a run's results folder (the truth-based ones only when truth is known);
-    ``reference`` (stamps, poses) is drawn on the map."""
+    ``reference`` (stamps, poses) and the dead-reckoning ``tracks`` are drawn on the map."""
     out_dir = Path(out_dir)
-    written = [plot_map(result, out_dir / "map.png", reference=reference)]
+    written = [plot_map(result, out_dir / "map.png", reference=reference, tracks=tracks)]
     if result.steps == 0:
         return written
     for extra in (
