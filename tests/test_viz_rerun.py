@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from lineslam.config import Config
-from lineslam.pipeline import run
+from lineslam.jobs.runner import run
 from lineslam.sim.source import SimulatedSource
 
 rr = pytest.importorskip("rerun")

@@ -20,7 +20,7 @@ from lineslam.errors import OutputError
 from lineslam.evaluate import PathTrack, dead_reckoning_tracks, truth_at_steps
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.files import atomic_write, prepare_folder
-from lineslam.pipeline import MapSnapshot, Result
+from lineslam.slam.telemetry import MapSnapshot, Result
 from lineslam.sources.tum import write_tum
 
 #: Version of the map.json layout; raised when a field changes meaning or goes away.

@@ -615,7 +615,7 @@ def run_filter(reader: str, path: Path, seeds: dict[str, Path]) -> None:
     with that reference or config) and raise NonFinite unless the final pose is finite and P
     symmetric with eigenvalues ≥ −1e−9."""
     from lineslam.config import load_config
-    from lineslam.pipeline import Slam, resolve_frontend
+    from lineslam.jobs.runner import slam_for
     from lineslam.sources import open_source
     from lineslam.sources.recommended import recommended_config
 
@@ -628,18 +628,14 @@ def run_filter(reader: str, path: Path, seeds: dict[str, Path]) -> None:
             update={"source": config.source.model_copy(update={"max_scans": SCANS_PER_SEED})}
         )
     with open_source(source_path, config.source) as source:
-        slam = Slam(
-            config,
-            truth_map=source.truth_map,
-            frontend=resolve_frontend(config, kind),
-        )
+        slam = slam_for(config, kind, truth_map=source.truth_map)
         for record in source:
             slam.process(record)
         slam.flush()
         result = slam.result(source.name)
     if reader in ("tum", "relations"):
+        from lineslam.jobs.runner import References
         from lineslam.output import write_json
-        from lineslam.runner import References
 
         refs = References.load(
             path if reader == "tum" else None, path if reader == "relations" else None

@@ -20,7 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_factor, solve_triangular
 
-from lineslam.features.base import FEATURE_DIM, FeatureKind, FloatArray, model_for
+from lineslam.arrays import FloatArray
+from lineslam.features import FEATURE_DIM, FeatureKind, model_for
 from lineslam.geometry import compound, wrap_angle
 
 POSE_DIM = 3
@@ -45,6 +46,25 @@ class FeatureInfo:
     #: first sighting, so its correlation with the robot at that instant is kept, but it is
     #: not associated for updates, drawn or counted until it is confirmed.
     confirmed: bool = True
+
+    # The life cycle (the only places these counters change):
+
+    def seen(self, step: int) -> None:
+        """Updated at ``step``: one more observation, no misses in a row."""
+        self.observed += 1
+        self.misses = 0
+        self.last_seen_step = step
+
+    def sighted(self, step: int) -> int:
+        """A tentative feature seen again (counted, not updated): its sightings so far."""
+        self.observed += 1
+        self.last_seen_step = step
+        return self.observed
+
+    def missed(self) -> int:
+        """Predicted in view but not seen: its misses in a row."""
+        self.misses += 1
+        return self.misses
 
 
 @dataclass(frozen=True)
@@ -147,6 +167,17 @@ class JointState:
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
+
+    def robot_and_features_covariance(self, indices: Indices) -> FloatArray:
+        """The block of P (3 + 2k square) of the robot and the features at ``indices``."""
+        idx = np.asarray(indices, dtype=int)
+        rows = np.concatenate(
+            [
+                np.arange(POSE_DIM),
+                (self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(2)).ravel(),
+            ]
+        ).astype(int)
+        return self._P[np.ix_(rows, rows)]
 
     # -- prediction -------------------------------------------------------------------------
 

@@ -1,0 +1,366 @@
+"""One filter run: records in, a Result out. No printing, no files (see output.py, cli.py).
+
+``Slam`` is the step-wise engine that the CLI, the viewer and the ROS node share: feed it
+records in time order with ``process``; each observation instant becomes one filter step:
+
+    predict (motion.py: odometry since the last step, or the ICP increment between the last
+    two scans) → associate (associate.py: χ² gate, NN or JCBB; known ids) → batched update
+    (update.py) → tentative features / augmentation → deletion of features predicted in view
+    but not seen ``map.max_misses`` times (map.py); outputs and history in telemetry.py
+
+Several observation records at one instant (e.g. lines and points of the same simulated
+instant) become consecutive steps; the later ones skip the prediction (no time has passed).
+
+``lineslam.jobs.runner.run(source, config)`` drives a whole source through it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from lineslam.config import Config
+from lineslam.features.base import FeatureKind, FloatArray
+from lineslam.geometry import between, compose
+from lineslam.records import (
+    LineObservations,
+    MotionRecord,
+    OdometryRecord,
+    PointObservations,
+    Record,
+    ScanRecord,
+    TruthMap,
+    TruthRecord,
+)
+from lineslam.slam.associate import associate_observations
+from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
+from lineslam.slam.motion import MotionInput
+from lineslam.slam.state import JointState
+from lineslam.slam.telemetry import (
+    TIMING_KEYS,
+    AssociationCounts,
+    History,
+    MapSnapshot,
+    Result,
+    StepOutput,
+    TruthTrack,
+    empty_map,
+    feature_pairs,
+    mapped_truth,
+    pose_nees,
+    snapshot,
+)
+from lineslam.slam.update import update_seen
+
+
+@dataclass
+class _Event:
+    """An observation instant waiting for the odometry that brackets it."""
+
+    stamp: float
+    lines: LineObservations | None
+    points: PointObservations | None
+    scan: ScanRecord | None
+
+
+@dataclass
+class _StepResult:
+    """What the associate → update → map part of one step produced."""
+
+    pairs: list[tuple[int, int]]
+    new_ids: list[int]
+    deleted: list[int]
+    nis: float = np.nan
+    nis_dof: int = 0
+
+
+class Slam:
+    """The step-wise EKF-SLAM engine shared by the CLI, viewers and the ROS node."""
+
+    def __init__(
+        self,
+        config: Config,
+        truth_map: TruthMap | None = None,
+        frontend: str = "lines",
+        on_step: Callable[[StepOutput], None] | None = None,
+        observer: ObserverLimits | None = None,
+    ) -> None:
+        """``frontend``: "lines" (line observations arrive as records, e.g. the simulator's)
+        or "scan" (extracted here from scans). ``observer``: what that line observer can see,
+        for deletion's visibility test; default: the extractor's limits with "scan", none
+        (every line in view counts) with "lines" — pass the simulator's limits for it."""
+        if frontend not in ("lines", "scan"):
+            raise ValueError(f"frontend must be 'lines' or 'scan', got {frontend!r}")
+        self.config = config
+        self.truth_map = truth_map
+        self.frontend = frontend
+        self.on_step = on_step
+        self.state: JointState | None = None
+        self.motion = MotionInput(config.motion, config.extraction)
+        self.counts = AssociationCounts()
+        if observer is None:
+            observer = (
+                ObserverLimits(config.extraction.min_length_m, config.extraction.min_points)
+                if frontend == "scan"
+                else ObserverLimits(0.0, 0)
+            )
+        self.mapper = MapKeeper(config, observer, self.counts)
+        self.latest: StepOutput | None = None
+        self._dead_reckoning: FloatArray | None = None
+        self._pending: deque[_Event] = deque()
+        self._scan_for_display: ScanRecord | None = None
+        self._last_scan: ScanRecord | None = None
+        self._truth = TruthTrack()
+        self._observed_truth: set[int] = set()
+        self._history = History()
+        self._step = 0
+        self._last_stamp = -np.inf
+
+    @property
+    def icp_counts(self) -> Counter[str]:
+        """ICP outcomes: "icp" for used matches, else the reason of the fallback."""
+        return self.motion.icp.counts
+
+    @property
+    def deleted(self) -> list[int]:
+        """Ids of the features deleted so far."""
+        return self.mapper.deleted
+
+    # -- input ------------------------------------------------------------------------------
+
+    def process(self, record: Record) -> StepOutput | None:
+        """Feed one record; returns the newest StepOutput if this record completed a step."""
+        before = self._step
+        if isinstance(record, OdometryRecord):
+            self.motion.odometry.append(record)
+            self._drain(final=False)
+        elif isinstance(record, MotionRecord):
+            self.motion.accumulated.add(record)
+        elif isinstance(record, TruthRecord):
+            self._truth.add(record.stamp, record.pose)
+        elif isinstance(record, ScanRecord):
+            self._last_scan = record
+            if self.frontend == "scan":
+                self._queue(_Event(record.stamp, self._extract(record), None, record))
+            else:
+                self._scan_for_display = record
+        elif isinstance(record, LineObservations):
+            if self.frontend == "lines":
+                self._queue(
+                    _Event(
+                        record.stamp,
+                        record,
+                        None,
+                        _same_instant(self._scan_for_display, record.stamp),
+                    )
+                )
+        elif isinstance(record, PointObservations):
+            # A scan of the same instant lets deletion check the points for occlusion.
+            self._queue(
+                _Event(record.stamp, None, record, _same_instant(self._last_scan, record.stamp))
+            )
+        return self.latest if self._step > before else None
+
+    def flush(self) -> StepOutput | None:
+        """Process observations still waiting for odometry (end of data)."""
+        before = self._step
+        self._drain(final=True)
+        return self.latest if self._step > before else None
+
+    def _extract(self, scan: ScanRecord) -> LineObservations:
+        from lineslam.frontend.line_extraction import extract_lines
+
+        return extract_lines(scan, self.config.extraction)
+
+    def _queue(self, event: _Event) -> None:
+        self._pending.append(event)
+        self._drain(final=False)
+
+    def _drain(self, final: bool) -> None:
+        while self._pending:
+            event = self._pending[0]
+            odom = self.motion.odometry.pose_at(event.stamp, final or len(self._pending) > 16)
+            if odom is None and self.motion.odometry:
+                return  # wait for odometry that brackets this instant
+            self._pending.popleft()
+            if event.stamp < self._last_stamp:
+                continue  # out of order: a filter cannot go back in time
+            self._filter_step(event, odom)
+
+    # -- the filter step ----------------------------------------------------------------------
+
+    def _filter_step(self, event: _Event, odom: FloatArray | None) -> None:
+        t_start = time.perf_counter()
+        timings = dict.fromkeys(TIMING_KEYS, 0.0)
+        motion_source = "odometry"
+        if self.state is None:
+            pose0 = _initial_pose(self._truth, event.stamp, odom)
+            self.state = JointState(pose0)
+            self._dead_reckoning = pose0.copy()
+            self.motion.start(event.scan)
+        elif event.stamp > self._last_stamp:
+            t0 = time.perf_counter()
+            u, q, motion_source = self.motion.increment(odom, event.scan)
+            self.state.predict(u, q)
+            assert self._dead_reckoning is not None
+            self._dead_reckoning = compose(self._dead_reckoning, u)
+            timings["predict"] = time.perf_counter() - t0
+        # else: another record of the same instant — no time passed, nothing to predict.
+        self.motion.stepped(odom)
+        if event.lines is not None and event.lines.truth_ids is not None:
+            self._observed_truth.update(int(t) for t in event.lines.truth_ids if t >= 0)
+        if self.config.stage == "augment":
+            t0 = time.perf_counter()
+            step = _StepResult(
+                [], self.mapper.augment_all(self.state, event.lines, event.points, self._step), []
+            )
+            timings["augment"] = time.perf_counter() - t0
+        elif self.config.stage == "slam":
+            step = self._slam_step(event, timings)
+        else:
+            step = _StepResult([], [], [])
+        timings["step"] = time.perf_counter() - t_start
+        self._record(event, timings, step, motion_source)
+
+    def _slam_step(self, event: _Event, timings: dict[str, float]) -> _StepResult:
+        """associate → one batched update → new features → deletion."""
+        assert self.state is not None
+        state, lines, points = self.state, event.lines, event.points
+        t0 = time.perf_counter()
+        line_assoc = self._associate(lines)
+        point_assoc = self._associate(points)
+        timings["associate"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = self._update(line_assoc, point_assoc, lines)
+        timings["update"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if lines is not None and line_assoc is not None:
+            if lines.truth_ids is not None:
+                self.counts.score(state, *line_assoc, lines.truth_ids, mapped_truth(state), False)
+            out.new_ids += self.mapper.new_lines(state, lines, line_assoc[0].new, self._step)
+        if points is not None and point_assoc is not None:
+            if points.ids is not None:
+                mapped = mapped_truth(state, FeatureKind.POINT, confirmed_only=False)
+                self.counts.score(state, *point_assoc, points.ids, mapped, True)
+            if point_assoc[0].new:
+                out.new_ids += self.mapper.add_points(state, points, point_assoc[0].new, self._step)
+        timings["augment"] = time.perf_counter() - t0
+        if self.config.map.max_misses is not None:
+            out.deleted = self.mapper.delete_unseen(
+                state, self._step, event.scan, line_assoc, point_assoc
+            )
+        self.mapper.drop_stale_tentatives(state, self._step)
+        return out
+
+    def _associate(
+        self, obs: LineObservations | PointObservations | None
+    ) -> AssociationItem | None:
+        if obs is None:
+            return None
+        assert self.state is not None
+        return associate_observations(self.state, obs, self.config, self.mapper.landmark_feature)
+
+    def _update(
+        self,
+        line_assoc: AssociationItem | None,
+        point_assoc: AssociationItem | None,
+        lines: LineObservations | None,
+    ) -> _StepResult:
+        """The instant's pairs of both kinds in one update, and the updated lines' extents."""
+        assert self.state is not None
+        items = [item for item in (line_assoc, point_assoc) if item is not None]
+        groups = [(compat, assoc.pairs) for assoc, compat in items]
+        pairs = feature_pairs(self.state, groups)
+        report = update_seen(self.state, groups, self._step)
+        if report is None:
+            return _StepResult(pairs, [], [])
+        if lines is not None and line_assoc is not None:
+            assoc, compat = line_assoc
+            grow_extents(
+                self.state, lines, [(i, compat.feature_indices[c]) for i, c in assoc.pairs]
+            )
+        return _StepResult(pairs, [], [], report.nis, report.dof)
+
+    # -- output -------------------------------------------------------------------------------
+
+    def snapshot(self) -> MapSnapshot:
+        """The confirmed map now."""
+        assert self.state is not None
+        return snapshot(self.state)
+
+    def map_to_odom(self) -> FloatArray:
+        """Pose of the odometry frame in the map frame: x̂ ⊕ ⊖odom (for a ROS map→odom tf)."""
+        odom = self.motion.odometry_at_last_step
+        if self.state is None or odom is None:
+            return np.zeros(3)
+        return compose(self.state.pose, between(odom, np.zeros(3)))
+
+    def _record(
+        self, event: _Event, timings: dict[str, float], step: _StepResult, motion_source: str
+    ) -> None:
+        assert self.state is not None and self._dead_reckoning is not None
+        state = self.state
+        truth = self._truth.at(event.stamp)
+        pose, cov = state.pose, state.pose_covariance
+        nees = pose_nees(pose, cov, truth) if truth is not None and self._step > 0 else np.nan
+        self._last_stamp = event.stamp
+        out = StepOutput(
+            index=self._step,
+            stamp=event.stamp,
+            pose=pose,
+            pose_covariance=cov,
+            odometry_pose=self._dead_reckoning.copy(),
+            truth_pose=None if truth is None else truth.copy(),
+            map=self.snapshot(),
+            observations=event.lines,
+            point_observations=event.points,
+            associations=np.array(step.pairs, dtype=int).reshape(-1, 2),
+            new_feature_ids=step.new_ids,
+            scan=event.scan,
+            nees=nees,
+            nis=step.nis,
+            nis_dof=step.nis_dof,
+            timings=timings,
+            deleted_feature_ids=list(step.deleted),
+            motion_source=motion_source,
+        )
+        self._history.append(out, sum(1 for f in state.features if f.confirmed))
+        self._step += 1
+        self.latest = out
+        if self.on_step is not None:
+            self.on_step(out)
+
+    def result(self, source_name: str = "") -> Result:
+        """The run so far as a Result (callable at any time, e.g. after an interruption)."""
+        return self._history.result(
+            self.config,
+            source_name,
+            self._truth,
+            self.snapshot() if self.state is not None else empty_map(),
+            self.truth_map,
+            self.counts,
+            self._observed_truth,
+        )
+
+
+def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> FloatArray:
+    """Where the filter starts: at the truth (so the map is in the truth's frame), else at the
+    odometry, else at the origin."""
+    pose = truth.at(stamp)
+    if pose is None and truth and 0.0 <= stamp - truth.latest[0] <= 0.1:
+        # Truth at its own rate (MRCLAM's Vicon, 100 Hz) has not yet passed this instant:
+        # start at its latest pose rather than in another frame than the truth map.
+        pose = truth.latest[1]
+    if pose is not None:
+        return pose.copy()
+    if odom is not None:
+        return odom.copy()
+    return np.zeros(3)
+
+
+def _same_instant(scan: ScanRecord | None, stamp: float) -> ScanRecord | None:
+    return scan if scan is not None and scan.stamp == stamp else None
