@@ -80,7 +80,6 @@ def plot_map(
     (ICP), and the estimate with 95% pose ellipses. The legend sits beside the axes, off the
     data."""
     from matplotlib.lines import Line2D
-    from matplotlib.patches import Ellipse
 
     fig = new_figure(12, 8)
     ax = fig.add_subplot()
@@ -105,23 +104,8 @@ def plot_map(
     if np.isfinite(truth).any():
         (h,) = ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=1.0, label="true path")
         handles.append(h)
-    if reference is not None and result.steps >= 2:
-        from lineslam.evaluate import align_se2, matched_reference
-
-        ref = matched_reference(reference[0], reference[1], result.stamps)
-        ok = np.all(np.isfinite(ref), axis=1)
-        if ok.sum() >= 2:
-            rot, t = align_se2(ref[ok], result.poses[ok])
-            moved = ref[ok, :2] @ rot.T + t
-            (h,) = ax.plot(
-                moved[:, 0],
-                moved[:, 1],
-                "-",
-                color="tab:green",
-                lw=1.0,
-                label="reference (SE(2)-aligned)",
-            )
-            handles.append(h)
+    if reference is not None:
+        handles += _draw_reference(ax, result, reference)
     for label, poses, line, color in path_layers(result, tracks):
         (h,) = ax.plot(poses[:, 0], poses[:, 1], line, color=color, lw=1.0, label=label)
         handles.append(h)
@@ -129,28 +113,7 @@ def plot_map(
         result.poses[:, 0], result.poses[:, 1], "-", color="tab:red", lw=1.2, label="EKF-SLAM"
     )
     handles.append(h)
-    if result.steps:
-        for k in np.linspace(0, result.steps - 1, min(ellipses, result.steps)).astype(int):
-            ax.add_patch(
-                covariance_ellipse(
-                    result.poses[k, :2],
-                    result.covariances[k, :2, :2],
-                    fill=False,
-                    color="tab:red",
-                    lw=0.6,
-                )
-            )
-        handles.append(
-            Ellipse(
-                (0, 0),
-                1,
-                0.5,
-                fill=False,
-                color="tab:red",
-                lw=0.6,
-                label="EKF-SLAM 95% position ellipses",
-            )
-        )
+    handles += _draw_pose_ellipses(ax, result, ellipses)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -161,6 +124,50 @@ def plot_map(
     ax.grid(alpha=0.3)
     fig.subplots_adjust(left=0.07, right=0.70, top=0.94, bottom=0.07)
     return save_figure(fig, path)
+
+
+def _draw_reference(
+    ax: Axes, result: Result, reference: tuple[np.ndarray, np.ndarray]
+) -> list[object]:
+    """The reference at the run's stamps, SE(2)-aligned to the estimate (as the aligned ATE)."""
+    from lineslam.evaluate import align_se2, matched_reference
+
+    if result.steps < 2:
+        return []
+    ref = matched_reference(reference[0], reference[1], result.stamps)
+    ok = np.all(np.isfinite(ref), axis=1)
+    if ok.sum() < 2:
+        return []
+    rot, t = align_se2(ref[ok], result.poses[ok])
+    moved = ref[ok, :2] @ rot.T + t
+    (h,) = ax.plot(
+        moved[:, 0], moved[:, 1], "-", color="tab:green", lw=1.0,
+        label="reference (SE(2)-aligned)",
+    )  # fmt: skip
+    return [h]
+
+
+def _draw_pose_ellipses(ax: Axes, result: Result, count: int) -> list[object]:
+    """95% position ellipses at ``count`` steps spread over the run, and their legend entry."""
+    from matplotlib.patches import Ellipse
+
+    if not result.steps:
+        return []
+    for k in np.linspace(0, result.steps - 1, min(count, result.steps)).astype(int):
+        ax.add_patch(
+            covariance_ellipse(
+                result.poses[k, :2],
+                result.covariances[k, :2, :2],
+                fill=False,
+                color="tab:red",
+                lw=0.6,
+            )  # fmt: skip
+        )
+    proxy = Ellipse(
+        (0, 0), 1, 0.5, fill=False, color="tab:red", lw=0.6,
+        label="EKF-SLAM 95% position ellipses",
+    )  # fmt: skip
+    return [proxy]
 
 
 def path_layers(
