@@ -161,7 +161,7 @@ def _draw_pose_ellipses(ax: Axes, result: Result, count: int) -> list[object]:
                 fill=False,
                 color="tab:red",
                 lw=0.6,
-            )  # fmt: skip
+            )
         )
     proxy = Ellipse(
         (0, 0), 1, 0.5, fill=False, color="tab:red", lw=0.6,
