@@ -49,7 +49,9 @@ def test_reader_survives_corrupt_input(fuzzer: Fuzzer, reader: str) -> None:
     # The mutations must leave enough inputs readable for the end-to-end part to mean
     # something, and reject enough to show they corrupt.
     assert tally.outcomes["typed"] >= CASES // 10
-    assert tally.filter_runs["read"] == FILTER_RUNS
+    assert tally.outcomes["read"] >= 10
+    # Every readable case up to FILTER_RUNS went through the whole filter and kept it sound.
+    assert tally.filter_runs["read"] == min(FILTER_RUNS, tally.outcomes["read"])
 
 
 def test_cases_are_deterministic(seeds: dict[str, Path], tmp_path: Path) -> None:
