@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -75,6 +76,8 @@ def main() -> int:
     unknown = sorted(set(readers) - set(READERS))
     if unknown:
         parser.error(f"unknown readers {unknown}; known: {', '.join(READERS)}")
+    # SIGTERM (timeout, kill) still removes the scratch folder and stops the worker.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     scratch = scratch_dir()
     tallies: dict[str, Tally] = {}
     seconds: dict[str, float] = {}
