@@ -233,3 +233,25 @@ def test_error_messages_are_one_line_even_when_the_input_holds_line_breaks() -> 
     err = SourceError("bag: topic /odom has type nav_msgs/msg/Odometry\nRIHS01_3cc9, expected")
     assert "\n" not in str(err) and "RIHS01_3cc9" in str(err)
     assert isinstance(err, LineslamError)
+
+
+@pytest.mark.parametrize("special", ["fifo", "devzero"])
+def test_optional_mrclam_ground_truth_that_is_not_a_file_is_refused(
+    data_dir: Path, tmp_path: Path, special: str
+) -> None:
+    """Found by the fuzzer: the optional Robot1_Groundtruth.dat as a FIFO hung, as a link to
+    /dev/zero ran out of memory."""
+    src = dataset(data_dir, "mrclam/MRCLAM_Dataset6")
+    folder = tmp_path / "MRCLAM"
+    folder.mkdir()
+    for name in ("Robot1_Odometry.dat", "Robot1_Measurement.dat", "Barcodes.dat",
+                 "Landmark_Groundtruth.dat"):  # fmt: skip
+        lines = (src / name).read_text().splitlines()[:300]
+        (folder / name).write_text("\n".join(lines) + "\n")
+    truth = folder / "Robot1_Groundtruth.dat"
+    if special == "fifo":
+        os.mkfifo(truth)
+    else:
+        truth.symlink_to("/dev/zero")
+    err = _never_blocks(lambda: _open_all(folder))
+    assert isinstance(err, SourceError) and "Robot1_Groundtruth.dat" in str(err)

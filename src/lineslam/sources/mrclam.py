@@ -138,6 +138,9 @@ class MrclamSource(FileSource):
         self.groundtruth_file = path / f"Robot{n}_Groundtruth.dat"
         for file in (self.odometry_file, self.measurement_file):
             require_file(file, f"MRCLAM robot {n}")
+        if self.groundtruth_file.exists() or self.groundtruth_file.is_symlink():
+            # Optional, but if present it must be a regular file (a FIFO would block forever).
+            require_file(self.groundtruth_file, f"MRCLAM robot {n} ground truth")
         self.drop_robots = drop_robots
         self.barcode_to_subject = self._barcodes(path / "Barcodes.dat")
         self.truth_map = self._landmarks(path / "Landmark_Groundtruth.dat")
