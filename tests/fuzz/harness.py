@@ -504,18 +504,23 @@ def _read_source(path: Path, kind: str) -> int:
 
 
 def _read_tum(path: Path) -> int:
-    from lineslam.evaluate import ate_rmse_aligned, interpolate_poses
-    from lineslam.sources import read_tum
+    """Read a reference as `lineslam run --reference` does: read, check that it can match the
+    run (here: its own stamps; fewer than 2 poses cannot be aligned and are refused before a
+    run), then the SE(2)-aligned ATE of a moved copy."""
+    from lineslam.evaluate import ate_rmse_aligned, matched_reference
+    from lineslam.jobs.runner import References
 
-    stamps, poses = read_tum(path)
+    refs = References.load(path, None)
+    stamps, poses = refs.stamps, refs.poses
+    assert stamps is not None and poses is not None
     _check_array(stamps, "stamps")
     _check_array(poses, "poses")
-    if stamps.size:
-        ref = interpolate_poses(stamps, poses, stamps, max_gap_s=1.0)
-        moved = poses + np.array([0.1, -0.2, 0.01])
-        value = ate_rmse_aligned(moved, ref)
-        if value is not None and not math.isfinite(value):
-            raise NonFinite(f"aligned ATE {value}")
+    refs.check_overlap(stamps)
+    ref = matched_reference(stamps, poses, stamps)
+    moved = poses + np.array([0.1, -0.2, 0.01])
+    value = ate_rmse_aligned(moved, ref)
+    if not math.isfinite(value):
+        raise NonFinite(f"aligned ATE {value}")
     return int(stamps.size)
 
 
