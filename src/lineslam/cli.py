@@ -15,6 +15,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from lineslam.configure import build_config
 from lineslam.errors import LineslamError
@@ -25,35 +26,129 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 console = Console(stderr=True)
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from lineslam import __version__
+
+        sys.stdout.write(f"lineslam {__version__}\n")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            "-V",
+            callback=_print_version,
+            is_eager=True,
+            help="Print the version and exit.",
+            metavar="",
+        ),
+    ] = False,
+) -> None:
+    """Feature-based EKF-SLAM for 2D wheeled robots (line and point maps).
+
+    Defaults that depend on the source (the association gate, min_observations, the motion
+    model, the odometry noise) are shown by `lineslam config SOURCE`.
+    """
+
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
+EXIT_TERMINATED = 143  # 128 + SIGTERM, what `timeout` and systemd report
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[list[bool]]:
+    """SIGTERM (timeout, systemd, docker, roslaunch) stops a run like Ctrl-C: the results of
+    the steps so far are written. Yields a flag list that holds True once SIGTERM came."""
+    import signal
+
+    terminated: list[bool] = []
+
+    def on_term(_signum: int, _frame: Any) -> None:
+        terminated.append(True)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield terminated
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def fail(message: str) -> NoReturn:
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    # The message holds the user's text (paths, --set keys): never rich markup.
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(EXIT_USER_ERROR)
 
 
 @contextmanager
-def known_errors() -> Iterator[None]:
-    """A known error (LineslamError) in the block becomes one line on stderr and exit code 2."""
+def known_errors(out: Path | None = None) -> Iterator[None]:
+    """A known error (LineslamError) in the block becomes one line on stderr and exit code 2;
+    with ``out``, the line says when that folder still holds an earlier run's results."""
     try:
         yield
     except LineslamError as err:
-        fail(str(err))
+        kept = ""
+        if out is not None:
+            from lineslam.output import earlier_results
+
+            if earlier_results(out):
+                kept = f"; the earlier results in {out} are unchanged"
+        fail(f"{err}{kept}")
+
+
+def _path(text: str | None) -> Path | None:
+    return None if text is None else Path(text)
+
+
+def _recorded_source(config_file: Path) -> Path | None:
+    """The source a run's config.yaml recorded (source.path), for `lineslam run -c FILE`."""
+    from lineslam.config import load_config
+
+    recorded = load_config(config_file).source.path
+    return None if recorded is None else Path(recorded)
+
+
+_FLAG_WORDS = frozenset({"true", "false", "yes", "no", "on", "off"})
+
+
+def _not_a_flag_value(source: Path | None) -> None:
+    """`--plots false` makes "false" the SOURCE argument: say that flags take no value."""
+    if source is not None and str(source).lower() in _FLAG_WORDS and not source.exists():
+        fail(
+            f"{str(source)!r} is not a data source: flags take no value "
+            "(write --plots or --no-plots, --view or --no-view, ...)"
+        )
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
 StageOpt = Annotated[str | None, typer.Option(help="predict | augment | slam (the lab's stages).")]
+_PER_SOURCE = " Default per source; `lineslam config SOURCE` shows it."
 MinObsOpt = Annotated[
     int | None,
-    typer.Option("--min-observations", help="Sightings before a feature enters the map."),
+    typer.Option(
+        "--min-observations",
+        help="Sightings before a feature enters the map: 1 on the simulated world, 3 on laser "
+        "logs and bags." + _PER_SOURCE,
+    ),
 ]
 ConfidenceOpt = Annotated[
-    float | None, typer.Option(help="χ² gate confidence in (0, 1) (the lab's chi_thres).")
+    float | None,
+    typer.Option(
+        help="χ² gate confidence in (0, 1) (the lab's chi_thres): 0.999 on the simulated "
+        "world, 0.95 on real logs." + _PER_SOURCE
+    ),
 ]
 SeedOpt = Annotated[int | None, typer.Option(help="Seed of the simulated world's noise.")]
 SetOpt = Annotated[
@@ -74,21 +169,30 @@ def run(
     min_observations: MinObsOpt = None,
     confidence: ConfidenceOpt = None,
     association: Annotated[str | None, typer.Option(help="nn | jcbb.")] = None,
-    motion: Annotated[str | None, typer.Option(help="odometry | icp | scan_to_map.")] = None,
+    motion: Annotated[
+        str | None,
+        typer.Option(
+            help="odometry | icp | scan_to_map: odometry on the simulated world, MRCLAM and "
+            "Victoria Park, "
+            "icp (scan matching seeded by the odometry) on laser logs and bags." + _PER_SOURCE
+        ),
+    ] = None,
     known_association: Annotated[
         bool | None,
         typer.Option(
             "--known-association/--unknown-association",
             help="Pair point observations by their ids (barcodes, landmark ids).",
+            metavar="",
         ),
     ] = None,
     seed: SeedOpt = None,
     laps: Annotated[float | None, typer.Option(help="Simulated world: laps to drive.")] = None,
     sigma_xy: Annotated[
-        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step [m].")
+        float | None, typer.Option("--odom-sigma-xy", help="Odometry σ per step (m)." + _PER_SOURCE)
     ] = None,
     sigma_theta: Annotated[
-        float | None, typer.Option("--odom-sigma-theta", help="Odometry σ per step [deg].")
+        float | None,
+        typer.Option("--odom-sigma-theta", help="Odometry σ per step (degrees)." + _PER_SOURCE),
     ] = None,
     frontend: Annotated[
         str | None, typer.Option(help="auto | lines (simulator's) | scan (extract from scans).")
@@ -98,17 +202,44 @@ def run(
     robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
     max_scans: Annotated[int | None, typer.Option(help="Stop after this many scans.")] = None,
     reference: Annotated[
-        Path | None, typer.Option(help="Reference poses (TUM) to compare with.")
+        Path | None,
+        typer.Option(
+            help="Reference poses (TUM) to compare with: reference_ate_rmse_m in metrics.json "
+            "is the ATE after an SE(2) alignment (ate_rmse_m, against a simulator's or "
+            "dataset's truth, is not aligned)."
+        ),
     ] = None,
     relations: Annotated[
         Path | None, typer.Option(help="Kümmerle relations file to evaluate against.")
     ] = None,
+    t_max_diff: Annotated[
+        float | None,
+        typer.Option(
+            "--t-max-diff",
+            help="Largest stamp difference (s) for matching poses to --reference and "
+            "--relations (like evo's --t_max_diff; the default 0.5 ms matches stamps rounded "
+            "to ms).",
+        ),
+    ] = None,
+    skip_bad_records: Annotated[
+        bool | None,
+        typer.Option(
+            "--skip-bad-records",
+            help="Skip and count corrupt records in the middle of a log instead of stopping "
+            "(a record cut off at the end is always skipped with a warning).",
+            metavar="",
+        ),
+    ] = None,
     sets: SetOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
     view: Annotated[
         bool,
-        typer.Option(help="Live view: a window, or OUT/view.png when there is no display."),
+        typer.Option(
+            help="Live view: a window, or OUT/view.png when there is no display.", metavar=""
+        ),
     ] = False,
     video: Annotated[
         Path | None, typer.Option(help="Write a video of the run (.mp4; GIF without ffmpeg).")
@@ -122,11 +253,17 @@ def run(
         float | None, typer.Option(help="Play at R× data time (view, video and recording).")
     ] = None,
     pause: Annotated[
-        bool, typer.Option(help="Start paused: n / → one step, space run/pause, q stop.")
+        bool,
+        typer.Option(help="Start paused: n / → one step, space run/pause, q stop.", metavar=""),
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
-    with known_errors():
+    _not_a_flag_value(source)
+    if t_max_diff is not None and not (0.0 <= t_max_diff < float("inf")):
+        fail(f"--t-max-diff {t_max_diff!r}: expected a finite number of seconds ≥ 0")
+    with known_errors(out):
+        if source is None and config_file is not None:
+            source = _recorded_source(config_file)
         config, kind = build_config(
             config_file,
             source,
@@ -146,6 +283,11 @@ def run(
                 "source.odom_topic": odom_topic,
                 "source.robot": robot,
                 "source.max_scans": max_scans,
+                "source.skip_bad_records": skip_bad_records,
+                "source.path": None if source is None else str(source.resolve()),
+                "evaluation.reference": None if reference is None else str(reference.resolve()),
+                "evaluation.relations": None if relations is None else str(relations.resolve()),
+                "evaluation.t_max_diff_s": t_max_diff,
                 # The simulator's scans are only drawn (the filter uses its line observations).
                 "sim.scans": True if source is None and (view or video or rerun) else None,
             },
@@ -167,23 +309,27 @@ def run(
             rate=rate,
             pause=pause,
         )
-        with observing(watch, source, config, out) as observers:
+        with (
+            _terminate_as_interrupt() as terminated,
+            observing(watch, source, config, out) as observers,
+        ):
             summary = run_and_write(
                 source,
                 kind,
                 config,
                 out,
-                reference=reference,
-                relations=relations,
+                reference=_path(config.evaluation.reference),
+                relations=_path(config.evaluation.relations),
+                t_max_diff_s=config.evaluation.t_max_diff_s,
                 progress=not quiet,
                 console=console,
                 on_step=observers,
             )
     console.print(summary, highlight=False)
     for name, written, note in observers.reports if observers is not None else []:
-        console.print(f"{name}: {written or ''} ({note})", highlight=False)
+        console.print(escape(f"{name}: {written or ''} ({note})"), highlight=False)
     if summary.interrupted:
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
 
 
 @app.command()
@@ -213,7 +359,9 @@ def stages(
     only: Annotated[
         str | None, typer.Option(help="Comma-separated subset, e.g. prediction,slam.")
     ] = None,
-    results: Annotated[bool, typer.Option(help="Also write each run's results folder.")] = True,
+    results: Annotated[
+        bool, typer.Option(help="Also write each run's results folder.", metavar="")
+    ] = True,
     reference: Annotated[
         Path | None, typer.Option(help="Reference poses (TUM) for an aligned ATE per run.")
     ] = None,
@@ -281,7 +429,7 @@ def show_config(
 @app.command()
 def bench(
     json_output: Annotated[
-        bool, typer.Option("--json", help="Print JSON instead of tables.")
+        bool, typer.Option("--json", help="Print JSON instead of tables.", metavar="")
     ] = False,
     repeats: Annotated[int, typer.Option(help="Timed repetitions per size.")] = 30,
     sizes: Annotated[
@@ -331,6 +479,7 @@ def export_bag(
             "--lab-datasets",
             help="Write the launch file's dataset1 (Intel) and dataset3 (simulated) bags "
             "into --cache (default $LINESLAM_CACHE or ~/.cache/lineslam).",
+            metavar="",
         ),
     ] = False,
     cache: Annotated[Path | None, typer.Option(help="Folder for --lab-datasets.")] = None,
@@ -358,7 +507,7 @@ def export_bag(
                 return
             written = [export(source, kind, config, out)]
     for path in written:
-        console.print(f"wrote {path}", highlight=False)
+        console.print(escape(f"wrote {path}"), highlight=False)
 
 
 # -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.jobs.studies) ---------
@@ -423,13 +572,17 @@ def evaluate(
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for summary.json, runs.csv, plots.")
     ] = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the JSON summary.")] = False,
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print the JSON summary.", metavar="")
+    ] = False,
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
     workers: WorkersOpt = None,
     ray: RayOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots (with --out).", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
 ) -> None:
     """Monte Carlo consistency (ANEES, NIS with 95 % χ² bands) on the simulated world.
 
@@ -459,7 +612,7 @@ def evaluate(
     else:
         _table_console().print(report)
         if out is not None:
-            console.print(f"wrote {len(report.files)} files to {out}", highlight=False)
+            console.print(escape(f"wrote {len(report.files)} files to {out}"), highlight=False)
 
 
 @app.command()
@@ -481,8 +634,10 @@ def sweep(
     config_file: ConfigOpt = None,
     workers: WorkersOpt = None,
     ray: RayOpt = None,
-    plots: Annotated[bool, typer.Option(help="Write PNG plots.")] = True,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    plots: Annotated[bool, typer.Option(help="Write PNG plots.", metavar="")] = True,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")
+    ] = False,
 ) -> None:
     """Sweep seeds × parameters on the simulated world in parallel (processes or Ray).
 
@@ -527,7 +682,7 @@ def smooth(
     robot: Annotated[int | None, typer.Option(help="MRCLAM robot number.")] = None,
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print JSON.", metavar="")] = False,
 ) -> None:
     """EKF vs GTSAM smoothing on the same inputs and associations (ATE and time).
 
@@ -631,9 +786,26 @@ def limit_blas_threads() -> None:
         os.environ.setdefault(var, threads)
 
 
+def command() -> Any:
+    """The click command of ``app``, with no ``<bool>`` type hint beside -h/--help (typer
+    prints one for its built-in help flag; every other flag sets ``metavar=""``)."""
+    from typer.main import get_command
+
+    root = get_command(app)
+    stack = [root]
+    while stack:
+        cmd = stack.pop()
+        ctx = type("Ctx", (), {"help_option_names": ["-h", "--help"]})()
+        option = cmd.get_help_option(ctx)
+        if option is not None:
+            option.metavar = ""
+        stack.extend(getattr(cmd, "commands", {}).values())
+    return root
+
+
 def main() -> None:
     limit_blas_threads()
-    app()
+    command()(prog_name="lineslam")
 
 
 if __name__ == "__main__":

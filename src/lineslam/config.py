@@ -24,7 +24,7 @@ Stage = Literal["predict", "augment", "slam"]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class MotionConfig(_Section):
@@ -152,6 +152,17 @@ class OutputConfig(_Section):
     plots: bool = True
 
 
+class EvaluationConfig(_Section):
+    """What a run is compared with (recorded so that a run's config.yaml repeats it)."""
+
+    #: Reference trajectory (TUM) for the SE(2)-aligned ATE.
+    reference: str | None = None
+    #: Kümmerle et al. relations file.
+    relations: str | None = None
+    #: Largest stamp difference when matching poses to the reference or relations (s).
+    t_max_diff_s: float = Field(5e-4, ge=0.0)
+
+
 class Config(_Section):
     """Everything a run needs. ``Config()`` runs SLAM on the built-in simulated world."""
 
@@ -163,6 +174,7 @@ class Config(_Section):
     source: SourceOptions = SourceOptions()
     sim: SimConfig = SimConfig()
     output: OutputConfig = OutputConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
     ekf: EkfConfig = EkfConfig()
     frontend: Literal["auto", "lines", "scan"] = "auto"
 
@@ -195,11 +207,53 @@ def set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
     return tree
 
 
+def _first_line(err: BaseException) -> str:
+    lines = str(err).splitlines()
+    return (lines[0] if lines else type(err).__name__)[:200]
+
+
+def _require_config_file(path: Path) -> None:
+    """A regular file (a FIFO or /dev/zero would be read forever)."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config: {err.strerror or err}") from err
+    if not stat.S_ISREG(mode):
+        raise ConfigError(f"{path}: the config is not a regular file (a folder, FIFO or device)")
+
+
+def _known_keys(loc: tuple[Any, ...]) -> list[str]:
+    """The field names of the config section at ``loc`` (the parent of an unknown key)."""
+    model: Any = Config
+    for part in loc:
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        model = field.annotation
+        args = getattr(model, "__args__", None)  # Optional[Section]
+        if args:
+            model = next((a for a in args if hasattr(a, "model_fields")), model)
+    return list(getattr(model, "model_fields", {}))
+
+
 def _describe(err: ValidationError, origin: str) -> str:
+    import difflib
+
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or "config"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{origin}: {where}: {first['msg']}{more}"
+    message = first["msg"]
+    if first["type"] == "extra_forbidden":
+        *parent, key = first["loc"]
+        known = _known_keys(tuple(parent))
+        close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.5)
+        section = ".".join(str(p) for p in parent) or "the config"
+        message = "unknown key" + (f", did you mean {close[0]!r}?" if close else "")
+        if known:
+            message += f" (keys of {section}: {', '.join(known)})"
+    return f"{origin}: {where}: {message}{more}"
 
 
 def load_config(
@@ -215,6 +269,7 @@ def load_config(
     origin = "config"
     if path is not None:
         origin = str(path)
+        _require_config_file(Path(path))
         try:
             loaded = yaml.safe_load(Path(path).read_text()) or {}
         except OSError as err:
@@ -222,7 +277,11 @@ def load_config(
         except UnicodeDecodeError as err:
             raise ConfigError(f"{path}: not a text (YAML) file") from err
         except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from err
+            raise ConfigError(f"{path}: not valid YAML: {_first_line(err)}") from err
+        except (ValueError, TypeError, OverflowError) as err:  # PyYAML constructors: !!int 3.5
+            raise ConfigError(f"{path}: not valid YAML: {_first_line(err)}") from err
+        except RecursionError as err:
+            raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: a config file must hold a mapping of sections")
         data = merge_overrides(data, loaded)
@@ -233,6 +292,8 @@ def load_config(
         return Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_describe(err, origin)) from err
+    except RecursionError as err:
+        raise ConfigError(f"{origin}: nested too deeply") from err
 
 
 def dump_config(config: Config) -> str:

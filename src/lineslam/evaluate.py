@@ -6,6 +6,7 @@ Pure functions on arrays and Results; nothing here reads or writes files.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -13,6 +14,7 @@ from scipy.stats import chi2
 
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import between, compose, inverse, line_direction, wrap_angle
+from lineslam.records import IntArray
 from lineslam.slam.telemetry import nees, pose_errors
 
 if TYPE_CHECKING:
@@ -48,6 +50,44 @@ def interpolate_poses(
     interp[:, 2] = wrap_angle(interp[:, 2])
     interp[~ok] = np.nan
     out[inside] = interp
+    return out
+
+
+#: Default largest stamp difference for matching poses to a reference or to relations (s), like
+#: evo's ``--t_max_diff`` but tighter than evo's 10 ms: it covers stamps rounded to milliseconds
+#: (error ≤ 0.5 ms), while Intel's scans can be 5.3 ms apart, and at 10 ms 58 of Intel's
+#: relations would pair with scans they were not measured at (148 matched instead of 90).
+T_MAX_DIFF_S = 5e-4
+
+
+def match_stamps(stamps: FloatArray, query: FloatArray, t_max_diff_s: float) -> IntArray:
+    """For each ``query`` stamp, the index of the nearest of ``stamps`` within ``t_max_diff_s``
+    (−1 when none is that close). ``stamps`` need not be sorted."""
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    q = np.asarray(query, dtype=float).reshape(-1)
+    out = np.full(q.shape[0], -1, dtype=np.int64)
+    if stamps.size == 0 or q.size == 0:
+        return out
+    order = np.argsort(stamps, kind="stable")
+    s = stamps[order]
+    k = np.searchsorted(s, q)
+    lo = np.clip(k - 1, 0, s.size - 1)
+    hi = np.clip(k, 0, s.size - 1)
+    pick = np.where(np.abs(s[hi] - q) < np.abs(s[lo] - q), hi, lo)
+    close = np.abs(s[pick] - q) <= t_max_diff_s * (1.0 + 1e-9) + 1e-12  # rounding of the bound
+    out[close] = order[pick[close]]
+    return out
+
+
+def matched_reference(
+    stamps: FloatArray, poses: FloatArray, query: FloatArray, t_max_diff_s: float = T_MAX_DIFF_S
+) -> FloatArray:
+    """Reference poses (n, 3) at ``query`` stamps by nearest stamp within ``t_max_diff_s`` (evo's
+    association), NaN rows where no reference pose is that close."""
+    idx = match_stamps(stamps, query, t_max_diff_s)
+    out = np.full((idx.shape[0], 3), np.nan)
+    ok = idx >= 0
+    out[ok] = np.asarray(poses, dtype=float)[idx[ok]]
     return out
 
 
@@ -88,40 +128,36 @@ def ate_rmse_aligned(estimate: FloatArray, reference: FloatArray) -> float:
 
 
 def relation_errors(
-    stamps: FloatArray, poses: FloatArray, relations: FloatArray, tolerance_s: float = 1e-6
-) -> dict[str, float | int]:
+    stamps: FloatArray,
+    poses: FloatArray,
+    relations: FloatArray,
+    tolerance_s: float = T_MAX_DIFF_S,
+) -> dict[str, float | int | None]:
     """The relation-based metric of Kümmerle et al. (2009).
 
     ``relations`` rows are (t1, t2, dx, dy, dθ): the reference motion from t1 to t2 in the frame
-    of t1. For each relation whose two stamps match poses, ε = ⊖δ_ref ⊕ δ_est with
-    δ_est = ⊖x(t1) ⊕ x(t2); reported are mean and std of |ε_trans| (m) and |ε_rot| (deg).
+    of t1. For each relation whose two stamps match poses (nearest within ``tolerance_s``),
+    ε = ⊖δ_ref ⊕ δ_est with δ_est = ⊖x(t1) ⊕ x(t2); reported are ``count`` (relations
+    matched) and mean and std of |ε_trans| (m) and |ε_rot| (deg) — None when none matched.
     """
-    stamps = np.asarray(stamps, dtype=float)
-    order = np.argsort(stamps)
-    s_sorted = stamps[order]
+    rel = np.asarray(relations, dtype=float).reshape(-1, 5)
+    i1 = match_stamps(stamps, rel[:, 0], tolerance_s)
+    i2 = match_stamps(stamps, rel[:, 1], tolerance_s)
     trans, rot = [], []
-    for t1, t2, dx, dy, dth in np.asarray(relations, dtype=float).reshape(-1, 5):
-        idx = []
-        for t in (t1, t2):
-            k = int(np.searchsorted(s_sorted, t))
-            best = None
-            for c in (k - 1, k):
-                if 0 <= c < s_sorted.size and abs(s_sorted[c] - t) <= tolerance_s:
-                    best = order[c]
-            idx.append(best)
-        if idx[0] is None or idx[1] is None:
+    for a, b, (_, _, dx, dy, dth) in zip(i1.tolist(), i2.tolist(), rel, strict=True):
+        if a < 0 or b < 0:
             continue
-        est = between(poses[idx[0]], poses[idx[1]])
+        est = between(poses[a], poses[b])
         err = between(np.array([dx, dy, dth]), est)
         trans.append(float(np.hypot(err[0], err[1])))
         rot.append(abs(float(np.rad2deg(wrap_angle(err[2])))))
     if not trans:
         return {
             "count": 0,
-            "trans_mean_m": float("nan"),
-            "trans_std_m": float("nan"),
-            "rot_mean_deg": float("nan"),
-            "rot_std_deg": float("nan"),
+            "trans_mean_m": None,
+            "trans_std_m": None,
+            "rot_mean_deg": None,
+            "rot_std_deg": None,
         }
     return {
         "count": len(trans),
@@ -235,15 +271,119 @@ def point_map_errors(
     }
 
 
+# -- dead-reckoning paths -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PathTrack:
+    """A dead-reckoning path of a run, at the run's step stamps, in the map frame.
+
+    ``name`` names its file (``{name}.tum``) and its metrics (``{name}_ate_rmse_m``, ...);
+    ``label`` is its legend entry.
+    """
+
+    name: str
+    label: str
+    poses: FloatArray  # (K, 3)
+
+
+def wheel_odometry_at(
+    stamps: FloatArray,
+    odometry_stamps: FloatArray,
+    odometry_poses: FloatArray,
+    start_pose: FloatArray,
+) -> FloatArray:
+    """The wheel odometry at ``stamps`` (linear interpolation, held at the ends), moved so that
+    it starts at ``start_pose``: start ⊕ (⊖odom(t₀) ⊕ odom(t))."""
+    t = np.asarray(stamps, dtype=float)
+    ts = np.asarray(odometry_stamps, dtype=float)
+    p = np.asarray(odometry_poses, dtype=float).reshape(-1, 3)
+    if t.size == 0 or ts.size == 0:
+        return np.zeros((t.size, 3))
+    order = np.argsort(ts, kind="stable")
+    ts, p = ts[order], p[order]
+    theta = np.unwrap(p[:, 2])
+    odom = np.column_stack(
+        [np.interp(t, ts, p[:, 0]), np.interp(t, ts, p[:, 1]), np.interp(t, ts, theta)]
+    )
+    origin = compose(np.asarray(start_pose, dtype=float), inverse(odom[0])[0])
+    out = np.array([compose(origin, o) for o in odom])
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def dead_reckoning_tracks(result: Result, wheel_odometry: FloatArray | None) -> list[PathTrack]:
+    """``odometry`` — always the wheel odometry — and, when the configured motion model is
+    another input (ICP, scan-to-map matching, ...), ``{model}_dead_reckoning``: that motion
+    input integrated alone (what the filter predicted with). With the odometry motion model
+    the two are one path, and ``wheel_odometry`` None means the same."""
+    model = result.config.motion.model
+    if model == "odometry" or wheel_odometry is None:
+        return [PathTrack("odometry", "odometry", result.odometry_poses)]
+    return [
+        PathTrack("odometry", "wheel odometry", np.asarray(wheel_odometry, dtype=float)),
+        PathTrack(
+            f"{model}_dead_reckoning",
+            f"{model} dead reckoning (the motion input)",
+            result.odometry_poses,
+        ),
+    ]
+
+
 # -- the metrics of a run -------------------------------------------------------------------
+
+#: What each metric of metrics.json measures (metrics.json repeats the entries of the keys it
+#: holds under "descriptions"). null in metrics.json means "could not be measured".
+METRIC_DESCRIPTIONS: dict[str, str] = {
+    "source": "the data source (file or folder name; 'sim' for the simulated world)",
+    "interrupted": "true when the run was stopped (Ctrl-C, SIGTERM) before the end of the data",
+    "steps": "filter steps (one per observation instant)",
+    "features": "confirmed features in the final map",
+    "ate_rmse_m": "ATE against the ground truth, RMSE of position (m), NOT aligned: truth and "
+    "estimate share the map frame",
+    "odometry_ate_rmse_m": "the same unaligned ATE for the wheel odometry (m)",
+    "heading_rmse_deg": "RMSE of the heading error against the ground truth (degrees)",
+    "anees": "mean pose NEES against the ground truth (3 dof: 3 is consistent)",
+    "reference_ate_rmse_m": "ATE against --reference after the best SE(2) alignment (rotation + "
+    "translation, no scale), RMSE of position (m), over the matched poses",
+    "odometry_reference_ate_rmse_m": "the same SE(2)-aligned ATE for the wheel odometry (m)",
+    "reference_matched_poses": "steps matched to a --reference pose (nearest stamp within "
+    "reference_t_max_diff_s)",
+    "reference_t_max_diff_s": "largest stamp difference allowed when matching (s)",
+    "relations": "Kümmerle et al. relation errors of the estimate over the relations whose two "
+    "stamps were matched (count); translation (m) and rotation (degrees), mean and std",
+    "odometry_relations": "the same relation errors for the wheel odometry",
+    "map_rmse_rho_m": "line map against the true walls: RMSE of ρ (m) over matched lines",
+    "map_rmse_phi_deg": "line map against the true walls: RMSE of φ (degrees)",
+    "map_rmse_m": "point map against the surveyed landmarks: RMSE of position (m)",
+    "runtime_s": "wall-clock time of the filter (s)",
+    "realtime_factor": "data duration / runtime",
+}
+
+
+def describe_metrics(metrics: dict[str, Any]) -> dict[str, str]:
+    """The entries of :data:`METRIC_DESCRIPTIONS` for the keys ``metrics`` holds; the metrics
+    of a motion input's dead reckoning (``{model}_dead_reckoning_…``) are described like the
+    odometry's."""
+    out = {k: v for k, v in METRIC_DESCRIPTIONS.items() if k in metrics}
+    for key in metrics:
+        if "_dead_reckoning_" in key and key not in out:
+            model, _, rest = key.partition("_dead_reckoning_")
+            base = METRIC_DESCRIPTIONS.get(f"odometry_{rest}")
+            if base is not None:
+                out[key] = base.replace("the wheel odometry", f"the {model} dead reckoning")
+    return out
 
 
 def _finite(value: float) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)
 
 
-def run_metrics(result: Result) -> dict[str, Any]:
-    """metrics.json of a run (NaN becomes null)."""
+def run_metrics(result: Result, tracks: list[PathTrack] | None = None) -> dict[str, Any]:
+    """metrics.json of a run (NaN becomes null). ``tracks`` are the dead-reckoning paths
+    (default: :func:`dead_reckoning_tracks` without a separate wheel odometry); each gets its
+    ``{name}_ate_rmse_m`` against the truth."""
+    tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
     truth = truth_at_steps(result)
     has_truth = bool(np.all(np.isfinite(truth), axis=1).any())
     step_nees_values = step_nees(result)
@@ -263,7 +403,8 @@ def run_metrics(result: Result) -> dict[str, Any]:
         metrics["truth_landmarks"] = int(tm.points.shape[0])
     if has_truth:
         metrics["ate_rmse_m"] = _finite(ate_rmse(result.poses, truth))
-        metrics["odometry_ate_rmse_m"] = _finite(ate_rmse(result.odometry_poses, truth))
+        for track in tracks:
+            metrics[f"{track.name}_ate_rmse_m"] = _finite(ate_rmse(track.poses, truth))
         ok = np.all(np.isfinite(truth), axis=1)
         head = np.abs(pose_errors(result.poses[ok], truth[ok])[:, 2])
         metrics["heading_rmse_deg"] = _finite(float(np.rad2deg(np.sqrt(np.mean(head**2)))))

@@ -9,6 +9,7 @@ sweeps all call ``run_and_write``.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -16,14 +17,26 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lineslam.config import Config
-from lineslam.evaluate import ate_rmse_aligned, interpolate_poses, relation_errors, run_metrics
+from lineslam.errors import SourceError
+from lineslam.evaluate import (
+    T_MAX_DIFF_S,
+    PathTrack,
+    ate_rmse_aligned,
+    dead_reckoning_tracks,
+    match_stamps,
+    matched_reference,
+    relation_errors,
+    run_metrics,
+    wheel_odometry_at,
+)
 from lineslam.features.base import FloatArray
-from lineslam.output import write_results
-from lineslam.records import Record, TruthMap
+from lineslam.geometry import compose
+from lineslam.output import check_out_folder, write_results
+from lineslam.records import MotionRecord, OdometryRecord, Record, TruthMap
 from lineslam.slam.map import ObserverLimits
 from lineslam.slam.step import Slam
 from lineslam.slam.telemetry import Result, StepOutput
-from lineslam.sources import open_source
+from lineslam.sources import Source, SourceWrapper, open_source
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable
@@ -66,21 +79,33 @@ def slam_for(
 
 def run(
     source: Iterable[Record],
-    config: Config,
+    config: Config | None = None,
     *,
-    source_kind: str = "sim",
+    source_kind: str | None = None,
     truth_map: TruthMap | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
     source_name: str = "",
 ) -> Result:
     """Run the filter over every record of ``source`` and return the Result.
 
+    The kind of source (which front end, which defaults) is ``source_kind``, else the
+    source's own ``kind`` (every reader of lineslam.sources names it), else "sim" for a
+    bare iterable of records. ``config`` None takes the defaults recommended for that kind —
+    the ones `lineslam run` applies — so ``run(open_source("intel-raw.clf"))`` extracts
+    lines from the scans and matches them with ICP odometry, as the CLI does.
+
     ``on_step`` is called after every filter step (progress bars, viewers, recorders). If it
     raises KeyboardInterrupt the run stops and the Result of the steps so far is returned.
     """
+    kind = source_kind or str(getattr(source, "kind", "sim"))
+    if config is None:
+        from lineslam.config import load_config
+        from lineslam.sources.recommended import recommended_config
+
+        config = load_config(base=recommended_config(kind))
     slam = slam_for(
         config,
-        source_kind,
+        kind,
         truth_map=truth_map if truth_map is not None else getattr(source, "truth_map", None),
         on_step=on_step,
     )
@@ -106,9 +131,10 @@ class RunSummary:
     interrupted: bool = False
 
     def __rich__(self) -> Any:
+        from rich.markup import escape
         from rich.table import Table
 
-        table = Table(title=f"lineslam results → {self.out_dir}", show_header=False)
+        table = Table(title=escape(f"lineslam results → {self.out_dir}"), show_header=False)
         keys = [
             "steps",
             "features",
@@ -125,11 +151,15 @@ class RunSummary:
             "runtime_s",
             "realtime_factor",
         ]
+        extra = [k for k in self.metrics if "_dead_reckoning_" in k and k.endswith("_m")]
+        keys[keys.index("map_rmse_rho_m") : keys.index("map_rmse_rho_m")] = extra
         for key in keys:
             if key in self.metrics and self.metrics[key] is not None:
                 value = self.metrics[key]
-                table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
-        for key in ("associations", "relations", "odometry_relations"):
+                shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+                table.add_row(key, escape(shown))
+        relations = [k for k in self.metrics if k.endswith("relations")]
+        for key in ("associations", *relations):
             if key in self.metrics:
                 table.add_row(
                     key,
@@ -145,14 +175,26 @@ class RunSummary:
 
 @dataclass(frozen=True)
 class References:
-    """A reference trajectory and/or relations, read before a run so a bad file fails fast."""
+    """A reference trajectory and/or relations, read before a run so a bad file fails fast.
+
+    Poses are matched by stamp like evo's ``--t_max_diff``: the nearest reference stamp within
+    ``t_max_diff_s`` of a step's stamp.
+    """
 
     stamps: FloatArray | None = None
     poses: FloatArray | None = None
     relations: FloatArray | None = None  # (k, 5): t1, t2, dx, dy, dθ
+    t_max_diff_s: float = T_MAX_DIFF_S
+    reference_path: Path | None = None
+    relations_path: Path | None = None
 
     @classmethod
-    def load(cls, reference: Path | None, relations: Path | None) -> References:
+    def load(
+        cls,
+        reference: Path | None,
+        relations: Path | None,
+        t_max_diff_s: float = T_MAX_DIFF_S,
+    ) -> References:
         from lineslam.sources.tum import read_relations, read_tum
 
         stamps = poses = table = None
@@ -161,27 +203,138 @@ class References:
         if relations is not None:
             rel = read_relations(relations)
             table = np.column_stack([rel.t1, rel.t2, rel.delta])
-        return cls(stamps, poses, table)
+        return cls(stamps, poses, table, t_max_diff_s, reference, relations)
 
-    def metrics(self, result: Result) -> dict[str, Any]:
-        """Aligned ATE against the reference and Kümmerle's relation errors."""
+    @property
+    def given(self) -> bool:
+        return self.stamps is not None or self.relations is not None
+
+    def check_overlap(self, run_stamps: FloatArray) -> None:
+        """Raise SourceError (one line) when the reference or the relations cannot match any
+        of ``run_stamps`` (the stamps the run will have): found before the run, not after."""
+        t = np.asarray(run_stamps, dtype=float)
+        span = f"{float(t.min())!r} … {float(t.max())!r}" if t.size else "none"
+        tol = f"{self.t_max_diff_s:g} s"
+        if self.stamps is not None:
+            matched = int(np.count_nonzero(match_stamps(self.stamps, t, self.t_max_diff_s) >= 0))
+            if matched < 2:
+                raise SourceError(
+                    f"{self.reference_path}: {matched} of the run's {t.size} scan stamps "
+                    f"({span}) have a reference pose within {tol}; the aligned ATE needs 2 "
+                    "(wrong file, or raise --t-max-diff)"
+                )
+        if self.relations is not None and t.size:
+            # A window that holds no whole relation is a correct input (count 0, null errors);
+            # relations that lie entirely outside the run's time are the wrong file.
+            stamps = self.relations[:, :2].reshape(-1)
+            lo, hi = t.min() - self.t_max_diff_s, t.max() + self.t_max_diff_s
+            if not np.any((stamps >= lo) & (stamps <= hi)):
+                raise SourceError(
+                    f"{self.relations_path}: none of its {self.relations.shape[0]} relations "
+                    f"has a stamp within the run's time span ({span}, {t.size} scans); wrong "
+                    "file?"
+                )
+
+    def metrics(self, result: Result, tracks: list[PathTrack] | None = None) -> dict[str, Any]:
+        """SE(2)-aligned ATE against the reference (with the number of poses matched) and
+        Kümmerle's relation errors, of the estimate and of each dead-reckoning path
+        (``{name}_reference_ate_rmse_m``, ``{name}_relations``); None where nothing matched
+        (never NaN)."""
         out: dict[str, Any] = {}
+        tol = self.t_max_diff_s
+        tracks = dead_reckoning_tracks(result, None) if tracks is None else tracks
         if self.stamps is not None and self.poses is not None:
-            ref = interpolate_poses(self.stamps, self.poses, result.stamps, max_gap_s=1.0)
-            out["reference_ate_rmse_m"] = ate_rmse_aligned(result.poses, ref)
-            out["odometry_reference_ate_rmse_m"] = ate_rmse_aligned(result.odometry_poses, ref)
+            ref = matched_reference(self.stamps, self.poses, result.stamps, tol)
+            matched = int(np.count_nonzero(np.all(np.isfinite(ref), axis=1)))
+            out["reference_matched_poses"] = matched
+            out["reference_t_max_diff_s"] = tol
+            out["reference_ate_rmse_m"] = _finite(ate_rmse_aligned(result.poses, ref))
+            for track in tracks:
+                out[f"{track.name}_reference_ate_rmse_m"] = _finite(
+                    ate_rmse_aligned(track.poses, ref)
+                )
         if self.relations is not None:
             rel = self.relations
-            out["relations"] = relation_errors(result.stamps, result.poses, rel)
-            out["odometry_relations"] = relation_errors(result.stamps, result.odometry_poses, rel)
+            out["relations"] = relation_errors(result.stamps, result.poses, rel, tol)
+            for track in tracks:
+                out[f"{track.name}_relations"] = relation_errors(
+                    result.stamps, track.poses, rel, tol
+                )
         return out
 
 
+def _finite(value: float | None) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
 def reference_metrics(
-    result: Result, reference: Path | None, relations: Path | None
+    result: Result,
+    reference: Path | None,
+    relations: Path | None,
+    t_max_diff_s: float = T_MAX_DIFF_S,
 ) -> dict[str, Any]:
     """Metrics against a reference trajectory file (aligned ATE) and a relations file."""
-    return References.load(reference, relations).metrics(result)
+    return References.load(reference, relations, t_max_diff_s).metrics(result)
+
+
+def scan_stamps(source_path: Path | None, config: Config) -> FloatArray:
+    """The stamps of the exteroceptive records a run over the source will step at (one quick
+    pass of the reader, no filter)."""
+    from lineslam.sources.base import EXTEROCEPTIVE
+
+    with open_source(source_path, config.source, config.sim) as source:
+        return np.array([r.stamp for r in source if isinstance(r, EXTEROCEPTIVE)], dtype=float)
+
+
+class OdometryTap(SourceWrapper):
+    """A source passed through unchanged while its wheel odometry is kept: the poses of its
+    OdometryRecords, or its MotionRecords compounded (the sources that give increments)."""
+
+    def __init__(self, inner: Source) -> None:
+        super().__init__(inner)
+        self.stamps: list[float] = []
+        self.poses: list[FloatArray] = []
+
+    def __iter__(self) -> Iterator[Record]:
+        self.stamps, self.poses = [], []
+        pose = np.zeros(3)
+        for record in self.inner:
+            if isinstance(record, OdometryRecord):
+                self.stamps.append(record.stamp)
+                self.poses.append(np.asarray(record.pose, dtype=float))
+            elif isinstance(record, MotionRecord):
+                pose = compose(pose, record.delta)
+                self.stamps.append(record.stamp)
+                self.poses.append(pose.copy())
+            yield record
+
+    def wheel_odometry(self, result: Result) -> FloatArray | None:
+        """The wheel odometry at the run's steps, from the run's start pose (None: none seen)."""
+        if not self.stamps or result.steps == 0:
+            return None
+        return wheel_odometry_at(
+            result.stamps, np.array(self.stamps), np.array(self.poses), result.odometry_poses[0]
+        )
+
+
+def run_source_tracked(
+    source_path: Path | None,
+    kind: str,
+    config: Config,
+    on_step: Callable[[StepOutput], None] | None = None,
+) -> tuple[Result, list[PathTrack]]:
+    """Open a source, run the filter over it (no files), and return the Result with its
+    dead-reckoning paths: the wheel odometry and, for another motion input, that input's."""
+    with open_source(source_path, config.source, config.sim) as source:
+        tap = OdometryTap(source)
+        result = run(
+            tap,
+            config,
+            source_kind=kind,
+            on_step=on_step,
+            source_name=getattr(source, "name", kind),
+        )
+    return result, dead_reckoning_tracks(result, tap.wheel_odometry(result))
 
 
 def run_source(
@@ -191,14 +344,7 @@ def run_source(
     on_step: Callable[[StepOutput], None] | None = None,
 ) -> Result:
     """Open a source and run the filter over it (no files)."""
-    with open_source(source_path, config.source, config.sim) as source:
-        return run(
-            source,
-            config,
-            source_kind=kind,
-            on_step=on_step,
-            source_name=getattr(source, "name", kind),
-        )
+    return run_source_tracked(source_path, kind, config, on_step)[0]
 
 
 def run_and_write(
@@ -209,29 +355,41 @@ def run_and_write(
     *,
     reference: Path | None = None,
     relations: Path | None = None,
+    t_max_diff_s: float = T_MAX_DIFF_S,
     progress: bool = False,
     console: Console | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
 ) -> RunSummary:
     """Run and write the results folder. Ctrl-C stops the run and still writes what it has.
 
-    The reference and relations files are read first: a bad one fails before the run.
+    The reference and relations files are read first, and checked against the source's scan
+    stamps: a bad one, or one with no stamp in common with the run, fails before the run.
     """
-    references = References.load(reference, relations)
+    references = References.load(reference, relations, t_max_diff_s)
+    check_out_folder(out_dir)
+    if references.given and source_path is not None:
+        references.check_overlap(scan_stamps(source_path, config))
     callbacks: list[Callable[[StepOutput], None]] = [] if on_step is None else [on_step]
     bar = None
     if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         bar = Progress(
             TextColumn("[bold]lineslam[/] {task.description}"),
             BarColumn(),
             TextColumn("{task.completed} steps, {task.fields[features]} features"),
             TimeElapsedColumn(),
+            TimeRemainingColumn(),
             console=console,
             transient=True,
         )
-        total = _expected_steps(kind, config)
+        total = _expected_steps(kind, config, source_path)
         task = bar.add_task(kind, total=total, features=0)
 
         def advance(step: StepOutput) -> None:
@@ -246,20 +404,33 @@ def run_and_write(
     if bar is not None:
         bar.start()
     try:
-        result = run_source(source_path, kind, config, on_step=on_each)
+        result, tracks = run_source_tracked(source_path, kind, config, on_step=on_each)
     finally:
         if bar is not None:
             bar.stop()
     interrupted = result.interrupted
-    metrics = run_metrics(result)
-    metrics.update(references.metrics(result))
-    files = write_results(result, out_dir, metrics, plots=config.output.plots)
+    metrics = run_metrics(result, tracks)
+    metrics["interrupted"] = interrupted
+    metrics.update(references.metrics(result, tracks))
+    reference_path = None
+    if references.stamps is not None and references.poses is not None:
+        reference_path = (references.stamps, references.poses)
+    files = write_results(
+        result,
+        out_dir,
+        metrics,
+        plots=config.output.plots,
+        reference=reference_path,
+        tracks=tracks,
+    )
     return RunSummary(out_dir, metrics, files, interrupted)
 
 
-def _expected_steps(kind: str, config: Config) -> int | None:
+def _expected_steps(kind: str, config: Config, source_path: Path | None = None) -> int | None:
     if kind != "sim":
-        return config.source.max_scans
+        from lineslam.sources import count_scans
+
+        return count_scans(source_path, config.source)
     from lineslam.sim.robot import default_route, step_count
 
     return step_count(config.sim, default_route()) + 1

@@ -45,7 +45,13 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.sources.base import FileSource, SourceOptions, parse_floats, require_file
+from lineslam.sources.base import (
+    FileSource,
+    SourceOptions,
+    check_table_values,
+    parse_floats,
+    require_file,
+)
 
 ROBOT_SUBJECTS = frozenset(range(1, 6))
 
@@ -89,8 +95,7 @@ def _table(path: Path, columns: int, what: str) -> Iterator[tuple[int, FloatArra
                         f"{name}:{lineno}: {len(tokens)} fields, expected {columns} ({what})"
                     )
                 values = parse_floats(tokens, f"{name}:{lineno}", what)
-                if not np.all(np.isfinite(values)):
-                    raise SourceError(f"{name}:{lineno}: non-finite value ({what})")
+                check_table_values(values, tokens, f"{name}:{lineno}", what)
                 yield lineno, values
     except OSError as err:
         raise SourceError(f"{name}:{lineno + 1}: cannot read: {err.strerror or err}") from err
@@ -112,6 +117,8 @@ def _timed(path: Path, columns: int, what: str) -> Iterator[tuple[int, FloatArra
 class MrclamSource(FileSource):
     """One robot of an MRCLAM dataset folder; see the module docstring."""
 
+    kind = "mrclam"
+
     def __init__(
         self,
         path: Path,
@@ -131,6 +138,9 @@ class MrclamSource(FileSource):
         self.groundtruth_file = path / f"Robot{n}_Groundtruth.dat"
         for file in (self.odometry_file, self.measurement_file):
             require_file(file, f"MRCLAM robot {n}")
+        if self.groundtruth_file.exists() or self.groundtruth_file.is_symlink():
+            # Optional, but if present it must be a regular file (a FIFO would block forever).
+            require_file(self.groundtruth_file, f"MRCLAM robot {n} ground truth")
         self.drop_robots = drop_robots
         self.barcode_to_subject = self._barcodes(path / "Barcodes.dat")
         self.truth_map = self._landmarks(path / "Landmark_Groundtruth.dat")
