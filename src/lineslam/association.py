@@ -209,6 +209,8 @@ class JcbbSearch:
     d2: float
     nodes: int
     exhausted: bool
+    #: With ``keep_ties``: every jointly compatible hypothesis with the best one's pairings.
+    ties: list[list[tuple[int, int]]] = field(default_factory=list)
 
 
 def joint_predicted_covariance(
@@ -254,6 +256,8 @@ def jcbb_search(
     confidence: float,
     max_nodes: int = 5000,
     conditional: bool = True,
+    groups: np.ndarray | None = None,
+    keep_ties: bool = False,
 ) -> JcbbSearch:
     """Branch and bound over the interpretation tree of the individually compatible pairs.
 
@@ -272,13 +276,19 @@ def jcbb_search(
     joint D²). The joint gate alone, at 2k degrees of freedom, has room for one wrong pairing
     among many right ones — and maximizing pairings then prefers it; once the others pin the
     robot, a wrong neighbour 0.3 m away is far outside its conditional gate.
+
+    ``groups`` (m,) optionally labels each observation with the scan it came from, when the
+    sightings of several scans are decided together: a feature is then used at most once per
+    scan instead of once overall. ``keep_ties`` also explores and returns every hypothesis
+    with as many pairings as the best (``ties``), so that a caller can keep only the pairings
+    they all share.
     """
     m, _ = compat.shape
     gate = chi2_threshold(confidence, 2)
     ok = compat.d2 < gate
     levels = [i for i in range(m) if ok[i].any()]
     if not levels:
-        return JcbbSearch([], 0.0, 0, False)
+        return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [])
     cand_cols = np.flatnonzero(ok.any(axis=0))
     c_full = joint_predicted_covariance(state, compat, cand_cols)
     block_of = {int(c): b for b, c in enumerate(cand_cols)}
@@ -291,6 +301,7 @@ def jcbb_search(
 
     best_pairs: list[tuple[int, int]] = []
     best_d2 = np.inf
+    ties: list[list[tuple[int, int]]] = []
     nodes = 0
     exhausted = False
 
@@ -298,22 +309,28 @@ def jcbb_search(
         level: int,
         pairs: list[tuple[int, int]],
         rows: list[int],
-        used: set[int],
+        used: set[object],
         l_inv: FloatArray,
         white: FloatArray,
         d2: float,
     ) -> None:
-        nonlocal best_pairs, best_d2, nodes, exhausted
+        nonlocal best_pairs, best_d2, nodes, exhausted, ties
         s = len(pairs)
         if exhausted or s + (n_levels - level) < len(best_pairs):
             return
         if level == n_levels:
+            if keep_ties:
+                if s > len(best_pairs) or not ties:
+                    ties = []
+                if s >= len(best_pairs):
+                    ties.append(list(pairs))
             if s > len(best_pairs) or (s == len(best_pairs) and d2 < best_d2):
                 best_pairs, best_d2 = list(pairs), d2
             return
         i = levels[level]
         for col in options[level]:
-            if col in used:
+            key = col if groups is None else (int(groups[i]), col)
+            if key in used:
                 continue
             nodes += 1
             if nodes > max_nodes:
@@ -344,7 +361,7 @@ def jcbb_search(
             inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
             inv_new[2 * s :, 2 * s :] = l22_inv
             pairs.append((i, col))
-            used.add(col)
+            used.add(key)
             recurse(
                 level + 1,
                 pairs,
@@ -355,15 +372,17 @@ def jcbb_search(
                 d2_new,
             )
             pairs.pop()
-            used.discard(col)
+            used.discard(key)
             if exhausted:
                 return
         # The unpaired branch, only if it can still beat the best hypothesis.
-        if s + (n_levels - level - 1) > len(best_pairs):
+        if s + (n_levels - level - 1) > len(best_pairs) - (1 if keep_ties else 0):
             recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
     recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
-    return JcbbSearch(sorted(best_pairs), float(best_d2) if best_pairs else 0.0, nodes, exhausted)
+    return JcbbSearch(
+        sorted(best_pairs), float(best_d2) if best_pairs else 0.0, nodes, exhausted, ties
+    )
 
 
 def joint_compatibility_branch_and_bound(

@@ -113,6 +113,35 @@ class MapConfig(_Section):
     occlusion_margin_m: float = Field(0.3, gt=0.0)
 
 
+class PointsConfig(_Section):
+    """Point landmarks associated without ids (``association.known`` off, or id −1).
+
+    Only point code reads this section, so line SLAM is unaffected by it. ``None`` fields fall
+    back to the ``association`` section's value. An observation that pairs with no confirmed
+    point becomes a new landmark only when it is outside the ``new_landmark_confidence`` gate
+    of every point, confirmed or tentative: between the gates it is ambiguous, neither paired
+    nor added (a sighting between two trees must not become a third). New points are tentative
+    until seen ``min_observations`` times (they enter x and P at the first sighting, like
+    tentative lines, and stay out of association and the map until confirmed); tentative points
+    unseen for ``tentative_timeout_steps`` steps leave the state.
+
+    ``window_scans`` > 1 delays the decision for scans with fewer than ``window_min_sightings``
+    sightings: up to that many consecutive point scans are held, carried into the newest scan's
+    robot frame with the odometry between them, and associated jointly (JCBB) as one scan, so
+    that sightings of landmarks seen one at a time still constrain each other's pairings.
+    """
+
+    method: Literal["nn", "jcbb"] | None = None
+    confidence: float | None = Field(None, gt=0.0, lt=1.0)
+    new_landmark_confidence: float | None = Field(None, gt=0.0, lt=1.0)
+    min_observations: int = Field(1, ge=1)
+    tentative_timeout_steps: int | None = Field(None, ge=1)
+    window_scans: int = Field(1, ge=1)
+    window_min_sightings: int = Field(3, ge=1)
+    #: Keep only the pairings every best hypothesis shares (see point_association.py).
+    unique_pairings: bool = False
+
+
 class EkfConfig(_Section):
     """Where the filter evaluates its measurement Jacobians.
 
@@ -142,6 +171,7 @@ class Config(_Section):
     sim: SimConfig = SimConfig()
     output: OutputConfig = OutputConfig()
     ekf: EkfConfig = EkfConfig()
+    points: PointsConfig = PointsConfig()
     frontend: Literal["auto", "lines", "scan"] = "auto"
 
     @model_validator(mode="after")
@@ -149,6 +179,11 @@ class Config(_Section):
         a = self.association
         if a.new_feature_confidence < a.confidence:
             raise ValueError("association.new_feature_confidence must be ≥ association.confidence")
+        p = self.points
+        conf = a.confidence if p.confidence is None else p.confidence
+        wide = a.new_feature_confidence if p.new_landmark_confidence is None else p.new_landmark_confidence
+        if wide < conf:
+            raise ValueError("points.new_landmark_confidence must be ≥ points.confidence")
         return self
 
 

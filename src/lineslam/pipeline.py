@@ -33,6 +33,7 @@ from lineslam.association import (
     nearest_neighbour,
 )
 from lineslam.config import Config
+from lineslam.point_association import PointGates, SightingWindow, associate_points
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import (
     between,
@@ -178,6 +179,10 @@ class Slam:
         self.on_step = on_step
         self.state: JointState | None = None
         self._gate = chi2_threshold(config.association.confidence, 2)
+        self._point_gates = PointGates.from_config(config)
+        self._point_window = SightingWindow(
+            config.points.window_scans, config.points.window_min_sightings
+        )
         self._odom: deque[OdometryRecord] = deque(maxlen=256)
         self._odom_at_last_step: FloatArray | None = None
         self._odom_origin: FloatArray | None = None
@@ -379,6 +384,7 @@ class Slam:
             if self.config.motion.model == "icp":
                 u, q, motion_source = self._icp_motion(event.scan, u, q)
             self.state.predict(u, q)
+            self._point_window.move(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
             timings["predict"] = time.perf_counter() - t0
@@ -386,7 +392,7 @@ class Slam:
         if odom is not None:
             self._odom_at_last_step = odom
         lines = event.lines
-        points = event.points
+        points, point_groups = self._points_to_decide(event.points)
         if lines is not None and lines.truth_ids is not None:
             self._observed_truth.update(int(t) for t in lines.truth_ids if t >= 0)
         pairs_out: list[tuple[int, int]] = []
@@ -403,7 +409,7 @@ class Slam:
         elif stage == "slam":
             t0 = time.perf_counter()
             line_assoc = self._associate(FeatureKind.LINE, lines)
-            point_assoc = self._associate(FeatureKind.POINT, points)
+            point_assoc = self._associate(FeatureKind.POINT, points, point_groups)
             timings["associate"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             nis, nis_dof, pairs_out = self._update([line_assoc, point_assoc], [lines, points])
@@ -415,7 +421,7 @@ class Slam:
             if points is not None and point_assoc is not None:
                 self._score_points(points, point_assoc)
                 if point_assoc[0].new:
-                    new_ids += self._add_points(points, point_assoc[0].new)
+                    new_ids += self._new_points(points, point_assoc[0].new, point_groups)
             timings["augment"] = time.perf_counter() - t0
             if self.config.map.max_misses is not None:
                 deleted = self._delete_unseen(event, line_assoc, point_assoc)
@@ -424,7 +430,10 @@ class Slam:
         self._record(event, timings, pairs_out, new_ids, nis, nis_dof, deleted, motion_source)
 
     def _associate(
-        self, kind: FeatureKind, obs: LineObservations | PointObservations | None
+        self,
+        kind: FeatureKind,
+        obs: LineObservations | PointObservations | None,
+        groups: np.ndarray | None = None,
     ) -> tuple[Association, Compatibility] | None:
         if obs is None:
             return None
@@ -448,6 +457,8 @@ class Slam:
             and obs.ids is not None
         ):
             return self._known_association(compat, obs.ids), compat
+        if isinstance(obs, PointObservations):
+            return associate_points(compat, self.state, self._point_gates, groups), compat
         return associate(compat, self.state, self.config.association), compat
 
     def _known_association(self, compat: Compatibility, ids: np.ndarray) -> Association:
@@ -836,16 +847,123 @@ class Slam:
         return confirmed_now
 
     def _drop_stale_tentatives(self) -> None:
-        """Tentative lines unseen for ``map.tentative_timeout_steps`` leave x and P (run last in
-        a step: removal renumbers the features the step's associations refer to)."""
+        """Tentative features unseen for their kind's timeout (lines:
+        ``map.tentative_timeout_steps``; points: ``points.tentative_timeout_steps`` when set)
+        leave x and P (run last in a step: removal renumbers the features the step's
+        associations refer to)."""
         assert self.state is not None
         timeout = self.config.map.tentative_timeout_steps
+        point_timeout = self.config.points.tentative_timeout_steps or timeout
         stale = [
             i
             for i, f in enumerate(self.state.features)
-            if not f.confirmed and self._step - f.last_seen_step >= timeout
+            if not f.confirmed
+            and self._step - f.last_seen_step
+            >= (point_timeout if f.kind == FeatureKind.POINT else timeout)
         ]
         self.state.remove(stale)
+
+    # -- points without ids (see point_association.py) ----------------------------------------
+
+    def _points_to_decide(
+        self, points: PointObservations | None
+    ) -> tuple[PointObservations | None, np.ndarray | None]:
+        """The sightings to associate at this step: this scan's, or (``points.window_scans`` >
+        1, association by geometry) the held window's once it is released; None while held."""
+        if points is None or self.config.points.window_scans <= 1 or self._uses_ids(points):
+            return points, None
+        released = self._point_window.offer(points)
+        if released is None:
+            return None, None
+        return released.observations, released.groups
+
+    def _uses_ids(self, points: PointObservations) -> bool:
+        return self.config.association.known and points.ids is not None
+
+    def _new_points(
+        self, points: PointObservations, new: list[int], groups: np.ndarray | None
+    ) -> list[int]:
+        """Sightings outside every confirmed point's new-landmark gate: new points, tentative
+        while ``points.min_observations`` > 1 (the counterpart of ``_new_lines``).
+
+        Each is compared with the tentative points: inside the pairing gate of one, it counts
+        a sighting of it (the k-th confirms it, with this sighting as its first update); inside
+        only the new-landmark gate, it is ambiguous and dropped; otherwise it is augmented as a
+        new tentative point. Scans of a released window go in order, so a landmark seen in
+        several of them becomes one tentative point seen several times.
+        """
+        assert self.state is not None
+        min_obs = self.config.points.min_observations
+        if min_obs <= 1 or self._uses_ids(points):
+            return self._add_points(points, new)
+        labels = np.zeros(len(points), dtype=int) if groups is None else groups
+        confirmed_now: list[int] = []
+        for g in sorted({int(labels[i]) for i in new}):
+            rows = [i for i in new if int(labels[i]) == g]
+            confirmed_now += self._sight_tentative_points(points, rows, min_obs)
+        return confirmed_now
+
+    def _sight_tentative_points(
+        self, points: PointObservations, rows: list[int], min_obs: int
+    ) -> list[int]:
+        assert self.state is not None
+        state = self.state
+        gates = self._point_gates
+        tentative = state.indices_of_kind(FeatureKind.POINT, confirmed=False)
+        fresh = list(rows)
+        confirmed_now: list[int] = []
+        if tentative.size:
+            sel = np.asarray(rows)
+            compat = compatibility(
+                state,
+                FeatureKind.POINT,
+                points.measurements[sel],
+                points.covariances[sel],
+                feature_indices=tentative,
+            )
+            assoc = nearest_neighbour(compat, gates.pair, gates.new)
+            confirming: list[tuple[int, int]] = []
+            for r, col in assoc.pairs:
+                info = state.features[int(compat.feature_indices[col])]
+                info.observed += 1
+                info.last_seen_step = self._step
+                if info.observed >= min_obs:
+                    info.confirmed = True
+                    confirmed_now.append(info.id)
+                    confirming.append((r, col))
+                    if info.truth_id >= 0 and info.truth_id in self._mapped_point_truth(info.id):
+                        self.counts.duplicates += 1
+            if confirming:
+                obs = [r for r, _ in confirming]
+                cols = [c for _, c in confirming]
+                state.update(
+                    compat.feature_indices[cols],
+                    compat.innovations[obs, cols],
+                    compat.h_r[cols],
+                    compat.h_f[cols],
+                    compat.observation_covariances[obs, cols],
+                )
+            fresh = [rows[r] for r in assoc.new]
+        if fresh:
+            ids = None if points.ids is None else [int(points.ids[i]) for i in fresh]
+            state.augment(
+                points.measurements[fresh],
+                points.covariances[fresh],
+                FeatureKind.POINT,
+                self._step,
+                None,
+                ids,
+                confirmed=False,
+            )
+        return confirmed_now
+
+    def _mapped_point_truth(self, exclude_id: int) -> set[int]:
+        assert self.state is not None
+        return {
+            f.truth_id
+            for f in self.state.features
+            if f.kind == FeatureKind.POINT and f.confirmed and f.truth_id >= 0 and f.id != exclude_id
+        }
 
     # -- output -------------------------------------------------------------------------------
 

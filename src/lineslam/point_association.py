@@ -1,0 +1,288 @@
+"""Point landmarks without ids: the point-only association path of the filter.
+
+Nearest neighbour judges each sighting alone. Where landmarks stand closer together than the
+robot's uncertainty (MRCLAM's clusters of tubes 0.18 m apart, Victoria Park's trees after a long
+loop) it pairs with the wrong neighbour, and a sighting that passes no gate becomes a duplicate
+of a landmark already mapped. What this module adds, for points only (lines keep their path):
+
+- **Joint compatibility** (Neira & Tardós 2001, JCBB) over all the sightings decided together:
+  the hypothesis must be consistent with one robot pose, which individually plausible but
+  mutually inconsistent pairings are not.
+- **A window of held scans** for scans that see only one or two landmarks (a delayed decision,
+  in the spirit of Bailey's batch validation over several frames in Victoria Park): up to
+  ``points.window_scans`` consecutive scans are held, their sightings carried into the newest
+  robot frame with the odometry in between (its covariance added to theirs), and decided
+  jointly as one scan. Sightings from different scans may pair with the same landmark.
+- **A separate, wider gate for new landmarks**: an unpaired sighting is new only when it is
+  outside the ``new_landmark_confidence`` gate of every point, confirmed or tentative;
+  otherwise it is ambiguous and neither paired nor added.
+- **Tentative points** (``points.min_observations``), as Guivant & Nebot's tentative landmark
+  list: in x and P from the first sighting, out of association and the map until confirmed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lineslam.association import (
+    Association,
+    Compatibility,
+    chi2_threshold,
+    jcbb_search,
+    nearest_neighbour,
+)
+from lineslam.features.base import FloatArray
+from lineslam.geometry import compound
+from lineslam.records import PointObservations
+from lineslam.state import JointState
+
+if TYPE_CHECKING:
+    from lineslam.config import Config
+
+
+@dataclass(frozen=True)
+class PointGates:
+    """The point path's association settings, resolved against the ``association`` section."""
+
+    method: str
+    confidence: float
+    new_confidence: float
+    max_nodes: int
+    unique: bool = False
+
+    @property
+    def pair(self) -> float:
+        """χ²(2) threshold of a pairing."""
+        return chi2_threshold(self.confidence, 2)
+
+    @property
+    def new(self) -> float:
+        """χ²(2) threshold outside which a sighting may become a new landmark."""
+        return chi2_threshold(self.new_confidence, 2)
+
+    @classmethod
+    def from_config(cls, config: Config) -> PointGates:
+        a, p = config.association, config.points
+        return cls(
+            method=a.method if p.method is None else p.method,
+            confidence=a.confidence if p.confidence is None else p.confidence,
+            new_confidence=(
+                a.new_feature_confidence
+                if p.new_landmark_confidence is None
+                else p.new_landmark_confidence
+            ),
+            max_nodes=a.jcbb_max_nodes,
+            unique=p.unique_pairings,
+        )
+
+
+def associate_points(
+    compat: Compatibility,
+    state: JointState,
+    gates: PointGates,
+    groups: np.ndarray | None = None,
+) -> Association:
+    """Pair sightings with confirmed points (NN or JCBB); the rest are new or ambiguous.
+
+    ``groups`` (m,) labels each sighting with the scan it came from (a released window): two
+    sightings of one scan never pair with the same landmark, sightings of different scans may.
+    Unpaired sightings are new only outside ``gates.new`` of every candidate point that no
+    other sighting of the same scan paired with.
+
+    ``gates.unique``: keep only the pairings that every best hypothesis shares (JCBB: all
+    jointly compatible hypotheses with the most pairings; NN: the sighting's only feature in
+    the pairing gate). A sighting that two landmarks explain equally well is ambiguous, not a
+    coin toss: MRCLAM's tubes 0.18 m apart in rows of three, seen one or two at a time, are
+    the case.
+    """
+    m, n = compat.shape
+    if m == 0 or n == 0:
+        return nearest_neighbour(compat, gates.pair, gates.new)
+    if gates.method == "jcbb":
+        # Ties are explored, so that of hypotheses with equally many pairings the one with the
+        # smallest joint D² wins, not the first found (which pairs the first sighting listed).
+        search = jcbb_search(
+            compat, state, gates.confidence, gates.max_nodes, groups=groups, keep_ties=True
+        )
+        if not search.exhausted:
+            pairs = list(search.pairs)
+            if gates.unique:
+                shared = set(search.ties[0]) if search.ties else set()
+                for hypothesis in search.ties[1:]:
+                    shared &= set(hypothesis)
+                pairs = sorted(shared)
+            return _with_new_and_ambiguous(compat, pairs, gates.new, groups)
+    pairs = _grouped_nearest_neighbour(compat, gates, groups)
+    if gates.unique:
+        rivals = (compat.d2 < gates.pair).sum(axis=1)
+        pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
+    return _with_new_and_ambiguous(compat, pairs, gates.new, groups)
+
+
+def _with_new_and_ambiguous(
+    compat: Compatibility,
+    pairs: list[tuple[int, int]],
+    new_threshold: float,
+    groups: np.ndarray | None = None,
+) -> Association:
+    """Unpaired sightings: new when outside the wide gate of every point, ambiguous otherwise.
+
+    A point paired with another sighting of the same scan is not a candidate: one scan sees a
+    landmark once, so the sighting is of something else (this is what lets the second tube of
+    a pair enter the map when both are seen together).
+    """
+    m = compat.shape[0]
+    labels = np.zeros(m, dtype=int) if groups is None else np.asarray(groups)
+    result = Association(pairs=sorted(pairs))
+    paired = {i for i, _ in pairs}
+    near = compat.d2 < new_threshold
+    for i in range(m):
+        if i in paired:
+            continue
+        taken = [c for k, c in pairs if labels[k] == labels[i]]
+        row = near[i].copy()
+        row[taken] = False
+        (result.ambiguous if row.any() else result.new).append(i)
+    return result
+
+
+def _grouped_nearest_neighbour(
+    compat: Compatibility, gates: PointGates, groups: np.ndarray | None
+) -> list[tuple[int, int]]:
+    """Nearest neighbour pairs where the one-sighting-per-landmark rule holds within each scan."""
+    if groups is None:
+        return nearest_neighbour(compat, gates.pair, gates.new).pairs
+    pairs: list[tuple[int, int]] = []
+    for g in np.unique(groups):
+        rows = np.flatnonzero(groups == g)
+        sub = nearest_neighbour(_rows(compat, rows), gates.pair, gates.new)
+        pairs += [(int(rows[i]), c) for i, c in sub.pairs]
+    return sorted(pairs)
+
+
+def _rows(compat: Compatibility, rows: np.ndarray) -> Compatibility:
+    return Compatibility(
+        compat.feature_indices,
+        compat.innovations[rows],
+        compat.covariances[rows],
+        compat.observation_covariances[rows],
+        compat.d2[rows],
+        compat.h_r,
+        compat.h_f,
+    )
+
+
+# -- the window of held scans -------------------------------------------------------------------
+
+
+def carry_sightings(
+    z: FloatArray, r: FloatArray, delta: FloatArray, q: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Range-bearing sightings (k, 2) taken in a frame A, expressed in frame B = A ⊕ delta.
+
+    With p_A = r (cos b, sin b) and delta = (d, δθ): p_B = R(δθ)ᵀ (p_A − d). The covariance is
+    J_z R J_zᵀ + J_δ Q J_δᵀ in Cartesian coordinates, then mapped back to range-bearing.
+    Returns (z_B (k, 2), R_B (k, 2, 2)).
+    """
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    r = np.asarray(r, dtype=float).reshape(-1, 2, 2)
+    dx, dy, dth = (float(v) for v in delta)
+    c, s = np.cos(dth), np.sin(dth)
+    rot_t = np.array([[c, s], [-s, c]])
+    d_rot_t = np.array([[-s, c], [-c, -s]])  # ∂R(δθ)ᵀ/∂δθ
+    out_z = np.empty_like(z)
+    out_r = np.empty_like(r)
+    for i, (rng, b) in enumerate(z):
+        cb, sb = np.cos(b), np.sin(b)
+        p_a = np.array([rng * cb, rng * sb])
+        j_polar = np.array([[cb, -rng * sb], [sb, rng * cb]])
+        rel = p_a - np.array([dx, dy])
+        p_b = rot_t @ rel
+        j_z = rot_t @ j_polar
+        j_d = np.column_stack([-rot_t, d_rot_t @ rel])
+        cov = j_z @ r[i] @ j_z.T + j_d @ q @ j_d.T
+        rb2 = float(p_b @ p_b)
+        rb = np.sqrt(rb2)
+        j_back = np.array([[p_b[0] / rb, p_b[1] / rb], [-p_b[1] / rb2, p_b[0] / rb2]])
+        out_z[i] = (rb, np.arctan2(p_b[1], p_b[0]))
+        cov = j_back @ cov @ j_back.T
+        out_r[i] = 0.5 * (cov + cov.T)
+    return out_z, out_r
+
+
+@dataclass
+class _Held:
+    observations: PointObservations
+    delta: FloatArray = field(default_factory=lambda: np.zeros(3))  # its frame → newest frame
+    covariance: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+
+
+@dataclass(frozen=True)
+class ReleasedSightings:
+    """Sightings of one or more scans in the newest robot frame, to be decided together."""
+
+    observations: PointObservations
+    groups: np.ndarray  # (m,) index of the scan each sighting came from (0: oldest)
+
+
+class SightingWindow:
+    """Holds point scans with few sightings until enough are in hand to decide them jointly.
+
+    A scan with at least ``min_sightings`` sightings, and the ``scans``-th scan held, release
+    the window. ``move`` carries every held scan along with the robot's predicted motion.
+    """
+
+    def __init__(self, scans: int, min_sightings: int) -> None:
+        self.scans = scans
+        self.min_sightings = min_sightings
+        self._held: list[_Held] = []
+
+    def __len__(self) -> int:
+        return len(self._held)
+
+    def move(self, u: FloatArray, q: FloatArray) -> None:
+        """The robot moved by u (covariance q) since the last scan."""
+        for held in self._held:
+            held.delta, j1, j2 = compound(held.delta, u)
+            held.covariance = j1 @ held.covariance @ j1.T + j2 @ q @ j2.T
+
+    def offer(self, obs: PointObservations) -> ReleasedSightings | None:
+        """Add this scan; the sightings to decide now, or None while they are held."""
+        self._held.append(_Held(obs))
+        total = sum(len(h.observations) for h in self._held)
+        if self.scans > 1 and len(self._held) < self.scans and total < self.min_sightings:
+            return None
+        return self.release()
+
+    def release(self) -> ReleasedSightings | None:
+        """Everything held, carried into the newest frame (None when nothing is held)."""
+        if not self._held:
+            return None
+        held, self._held = self._held, []
+        newest = held[-1].observations
+        z, r, ids, groups = [], [], [], []
+        for g, h in enumerate(held):
+            obs = h.observations
+            if not len(obs):
+                continue
+            if h is held[-1]:
+                zi, ri = obs.measurements, obs.covariances
+            else:
+                zi, ri = carry_sightings(obs.measurements, obs.covariances, h.delta, h.covariance)
+            z.append(zi)
+            r.append(ri)
+            ids.append(np.full(len(obs), -1) if obs.ids is None else np.asarray(obs.ids))
+            groups.append(np.full(len(obs), g))
+        has_ids = any(h.observations.ids is not None for h in held)
+        if not z:
+            return ReleasedSightings(newest, np.zeros(0, dtype=int))
+        merged = PointObservations(
+            stamp=newest.stamp,
+            measurements=np.concatenate(z),
+            covariances=np.concatenate(r),
+            ids=np.concatenate(ids).astype(np.int64) if has_ids else None,
+        )
+        return ReleasedSightings(merged, np.concatenate(groups).astype(int))
