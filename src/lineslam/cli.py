@@ -11,11 +11,12 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
 
+from lineslam.configure import build_config
 from lineslam.errors import LineslamError
 
 app = typer.Typer(
@@ -31,41 +32,18 @@ EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
-def fail(message: str) -> None:
+def fail(message: str) -> NoReturn:
     console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(EXIT_USER_ERROR)
 
 
-def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    node = tree
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        node = node.setdefault(key, {})
-    node[leaf] = value
-
-
-def _overrides(pairs: dict[str, Any]) -> dict[str, Any]:
-    tree: dict[str, Any] = {}
-    for key, value in pairs.items():
-        if value is not None:
-            _set(tree, key, value)
-    return tree
-
-
-def _parse_set(items: list[str] | None) -> dict[str, Any]:
-    """``--set section.key=value`` pairs (values parsed as YAML scalars)."""
-    import yaml
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            fail(f"--set {item!r}: expected section.key=value")
-        try:
-            out[key.strip()] = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            out[key.strip()] = raw
-    return out
+@contextmanager
+def known_errors() -> Iterator[None]:
+    """A known error (LineslamError) in the block becomes one line on stderr and exit code 2."""
+    try:
+        yield
+    except LineslamError as err:
+        fail(str(err))
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file.")]
@@ -82,26 +60,6 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="Any config value, e.g. --set motion.sigma_xy_m=0.03."),
 ]
-
-
-def build_config(
-    config_file: Path | None,
-    source_path: Path | None,
-    options: dict[str, Any],
-    sets: list[str] | None = None,
-) -> tuple[Any, str]:
-    """The effective Config for a source: defaults ← the source kind's recommendations ← file ←
-    command-line options. Returns (config, source kind)."""
-    from lineslam.config import load_config, merge_overrides
-    from lineslam.sources import guess_kind
-    from lineslam.sources.recommended import recommended_config
-
-    overrides = merge_overrides(_overrides(_parse_set(sets)), _overrides(options))
-    kind = overrides.get("source", {}).get("kind", "auto")
-    if kind == "auto":
-        kind = guess_kind(source_path)
-    config = load_config(config_file, overrides, base=recommended_config(kind, source_path))
-    return config, kind
 
 
 @app.command()
@@ -168,7 +126,7 @@ def run(
     ] = False,
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -197,7 +155,7 @@ def run(
             config = config.model_copy(
                 update={"output": config.output.model_copy(update={"plots": False})}
             )
-        from lineslam.runner import run_and_write
+        from lineslam.jobs.runner import run_and_write
         from lineslam.viz.observers import ObserverOptions, observing
 
         watch = ObserverOptions(
@@ -221,9 +179,6 @@ def run(
                 console=console,
                 on_step=observers,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     console.print(summary, highlight=False)
     for name, written, note in observers.reports if observers is not None else []:
         console.print(f"{name}: {written or ''} ({note})", highlight=False)
@@ -266,7 +221,7 @@ def stages(
 ) -> None:
     """The lab's four stages on SOURCE as videos: prediction, state_augmentation, slam,
     slam_with_optional_part (min_observations 1 vs M side by side)."""
-    from lineslam.stages import STAGE_VIDEOS, StagesOptions, run_stages
+    from lineslam.jobs.stages import STAGE_VIDEOS, StagesOptions, run_stages
 
     chosen = tuple(s.strip() for s in only.split(",") if s.strip()) if only else STAGE_VIDEOS
     unknown = [s for s in chosen if s not in STAGE_VIDEOS]
@@ -274,7 +229,7 @@ def stages(
         fail(f"--only: unknown {', '.join(unknown)}; expected some of {', '.join(STAGE_VIDEOS)}")
     if every < 1 or not fps > 0 or min_observations < 2 or clutter_rate < 0:
         fail("--every ≥ 1, --fps > 0, --min-observations ≥ 2 and --clutter-rate ≥ 0 please")
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -290,9 +245,6 @@ def stages(
             results=results,
         )
         summary = run_stages(source, kind, config, out, options, only=chosen, reference=reference)
-    except LineslamError as err:
-        fail(str(err))
-        return
     console.print(summary, highlight=False)
     if summary.interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -311,7 +263,7 @@ def show_config(
     """Print the effective config (YAML) for SOURCE and the given options."""
     from lineslam.config import dump_config
 
-    try:
+    with known_errors():
         config, _ = build_config(
             config_file,
             source,
@@ -323,9 +275,6 @@ def show_config(
             },
             sets,
         )
-    except LineslamError as err:
-        fail(str(err))
-        return
     sys.stdout.write(dump_config(config))
 
 
@@ -351,7 +300,7 @@ def bench(
     real-time factor of SLAM on Intel, JCBB vs NN and ICP per scan, each measured in this run."""
     import json
 
-    from lineslam.bench import run_benchmarks
+    from lineslam.jobs.bench import run_benchmarks
 
     try:
         ns = [int(s) for s in sizes.split(",") if s.strip()]
@@ -359,11 +308,8 @@ def bench(
         fail(f"--sizes {sizes!r}: expected comma-separated integers")
         return
     sections = None if only is None else {s.strip() for s in only.split(",") if s.strip()}
-    try:
+    with known_errors():
         tables = run_benchmarks(ns, repeats=repeats, sections=sections, intel=intel)
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps({k: v.rows for k, v in tables.items()}, indent=2) + "\n")
         return
@@ -397,10 +343,10 @@ def export_bag(
     sets: SetOpt = None,
 ) -> None:
     """Write a ROS 1 bag (/scan, /odom, /tf, /tf_static, ground truth on /lineslam/truth)."""
-    from lineslam.export import default_cache_dir, default_data_dir, export_lab_datasets
-    from lineslam.export import export_bag as export
+    from lineslam.jobs.export import default_cache_dir, default_data_dir, export_lab_datasets
+    from lineslam.jobs.export import export_bag as export
 
-    try:
+    with known_errors():
         config, kind = build_config(config_file, source, {"sim.seed": seed, "sim.laps": laps}, sets)
         if lab_datasets:
             written = export_lab_datasets(
@@ -411,14 +357,11 @@ def export_bag(
                 fail("give --out FILE.bag (or --lab-datasets)")
                 return
             written = [export(source, kind, config, out)]
-    except LineslamError as err:
-        fail(str(err))
-        return
     for path in written:
         console.print(f"wrote {path}", highlight=False)
 
 
-# -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.studies) --------------
+# -- Monte Carlo evaluation, sweeps and the smoothing baseline (lineslam.jobs.studies) ---------
 
 RunsOpt = Annotated[int, typer.Option(help="Number of seeded runs of the simulated world.")]
 FirstSeedOpt = Annotated[int, typer.Option(help="Seed of the first run (then +1 per run).")]
@@ -495,10 +438,10 @@ def evaluate(
     """
     import json
 
-    from lineslam.studies import executor_spec, run_eval, seed_range
+    from lineslam.jobs.studies import executor_spec, run_eval, seed_range
 
     variants = [j.strip() for j in jacobians.split(",") if j.strip()]
-    try:
+    with known_errors():
         config = _sim_config(config_file, laps, sets)
         seeds = seed_range(runs, first_seed)
         with _progress(runs * len(variants), "Monte Carlo runs", quiet or json_output) as on_done:
@@ -511,9 +454,6 @@ def evaluate(
                 plots=plots,
                 on_done=on_done,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
     else:
@@ -548,9 +488,9 @@ def sweep(
 
     One merged CSV and plots; the results equal a sequential run of the same seeds.
     """
-    from lineslam.studies import executor_spec, parse_grid, run_sweep_job, seed_range
+    from lineslam.jobs.studies import executor_spec, parse_grid, run_sweep_job, seed_range
 
-    try:
+    with known_errors():
         config = _sim_config(config_file, laps, None)
         grid = parse_grid(sets)
         seeds = seed_range(runs, first_seed)
@@ -567,9 +507,6 @@ def sweep(
                 plots=plots,
                 on_done=on_done,
             )
-    except LineslamError as err:
-        fail(str(err))
-        return
     _table_console().print(report)
 
 
@@ -598,11 +535,11 @@ def smooth(
     """
     import json
 
-    from lineslam.studies import run_smooth_job, seed_range
+    from lineslam.jobs.studies import run_smooth_job, seed_range
 
     if method not in ("lm", "isam2"):
         fail(f"--method {method!r}: expected lm or isam2")
-    try:
+    with known_errors():
         config, kind = build_config(
             config_file,
             source,
@@ -618,9 +555,6 @@ def smooth(
             method="isam2" if method == "isam2" else "lm",
             out_dir=out,
         )
-    except LineslamError as err:
-        fail(str(err))
-        return
     if json_output:
         sys.stdout.write(json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n")
     else:

@@ -27,17 +27,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lineslam.association import (
+from lineslam.features.base import FloatArray
+from lineslam.geometry import compound
+from lineslam.records import PointObservations
+from lineslam.slam.associate import (
     Association,
     Compatibility,
     chi2_threshold,
     jcbb_search,
     nearest_neighbour,
 )
-from lineslam.features.base import FloatArray
-from lineslam.geometry import compound
-from lineslam.records import PointObservations
-from lineslam.state import JointState
+from lineslam.slam.state import JointState
 
 if TYPE_CHECKING:
     from lineslam.config import Config

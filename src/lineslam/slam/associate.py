@@ -9,6 +9,7 @@ Everything is vectorized over the m observations and n features.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
@@ -16,12 +17,15 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from scipy.stats import chi2
 
-from lineslam.features.base import FeatureKind, FloatArray, model_for
+from lineslam.arrays import FloatArray
+from lineslam.features import FeatureKind, model_for
+from lineslam.geometry import segment_gaps as line_segment_gaps
 from lineslam.geometry import wrap_angle
-from lineslam.state import JointState
+from lineslam.records import LineObservations, PointObservations
+from lineslam.slam.state import JointState
 
 if TYPE_CHECKING:
-    from lineslam.config import AssociationConfig
+    from lineslam.config import AssociationConfig, Config
 
 IntArray = np.ndarray
 
@@ -55,7 +59,7 @@ def predicted_covariances(
     state: JointState, feature_indices: IntArray, h_r: FloatArray, h_f: FloatArray
 ) -> FloatArray:
     """H_j P H_jᵀ for each feature j (n, 2, 2), from the robot, cross and feature blocks."""
-    p_rr = state.P[:3, :3]
+    p_rr = state.pose_covariance
     p_rf = state.robot_feature_covariances(feature_indices)  # (n, 3, 2)
     p_ff = state.feature_covariances(feature_indices)  # (n, 2, 2)
     h_r_t = np.swapaxes(h_r, 1, 2)
@@ -226,8 +230,7 @@ def joint_predicted_covariance(
     cols = np.asarray(columns, dtype=int)
     k = cols.shape[0]
     idx = compat.feature_indices[cols]
-    rows = np.concatenate([np.arange(3), (3 + 2 * idx[:, None] + np.arange(2)).ravel()]).astype(int)
-    p_sub = state.P[np.ix_(rows, rows)]
+    p_sub = state.robot_and_features_covariance(idx)
     h = np.zeros((2 * k, 3 + 2 * k))
     h[:, :3] = compat.h_r[cols].reshape(2 * k, 3)
     for a in range(k):
@@ -279,9 +282,9 @@ def jcbb_search(
 
     ``groups`` (m,) optionally labels each observation with the scan it came from, when the
     sightings of several scans are decided together: a feature is then used at most once per
-    scan instead of once overall. ``keep_ties`` also explores and returns every hypothesis
-    with as many pairings as the best (``ties``), so that a caller can keep only the pairings
-    they all share.
+    scan instead of once overall. ``keep_ties`` also explores every hypothesis with as many
+    pairings as the best (the smallest joint D² among them wins, not the first found) and
+    returns them all (``ties``), so that a caller can keep only the pairings they share.
     """
     m, _ = compat.shape
     gate = chi2_threshold(confidence, 2)
@@ -290,22 +293,67 @@ def jcbb_search(
     if not levels:
         return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [])
     cand_cols = np.flatnonzero(ok.any(axis=0))
-    c_full = joint_predicted_covariance(state, compat, cand_cols)
-    block_of = {int(c): b for b, c in enumerate(cand_cols)}
     options: list[list[int]] = []
     for i in levels:
         cols = np.flatnonzero(ok[i])
         options.append([int(c) for c in cols[np.argsort(compat.d2[i, cols], kind="stable")]])
-    thresholds = [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)]
-    n_levels = len(levels)
+    tree = _InterpretationTree(
+        compat,
+        joint_predicted_covariance(state, compat, cand_cols),
+        {int(c): b for b, c in enumerate(cand_cols)},
+        levels,
+        options,
+        [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)],
+        gate if conditional else None,
+        max_nodes,
+        groups,
+        keep_ties,
+    )
+    tree.recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
+    best = tree.best_pairs
+    return JcbbSearch(
+        sorted(best), float(tree.best_d2) if best else 0.0, tree.nodes, tree.exhausted, tree.ties
+    )
 
-    best_pairs: list[tuple[int, int]] = []
-    best_d2 = np.inf
-    ties: list[list[tuple[int, int]]] = []
-    nodes = 0
-    exhausted = False
+
+class _InterpretationTree:
+    """The depth-first search of :func:`jcbb_search`, with its best hypothesis so far."""
+
+    def __init__(
+        self,
+        compat: Compatibility,
+        c_full: FloatArray,
+        block_of: dict[int, int],
+        levels: list[int],
+        options: list[list[int]],
+        thresholds: list[float],
+        conditional_gate: float | None,
+        max_nodes: int,
+        groups: np.ndarray | None = None,
+        keep_ties: bool = False,
+    ) -> None:
+        self.compat = compat
+        self.c_full = c_full  # H P Hᵀ of the candidate features, cross blocks included
+        self.block_of = block_of  # column → its block in c_full
+        self.levels = levels  # the observations with an individually compatible feature
+        self.options = options  # per level: its compatible columns in increasing D²
+        self.thresholds = thresholds  # joint gate for 1, 2, … pairings
+        self.conditional_gate = conditional_gate
+        self.max_nodes = max_nodes
+        self.best_pairs: list[tuple[int, int]] = []
+        self.best_d2 = np.inf
+        self.nodes = 0
+        self.exhausted = False
+        self.groups = groups  # scan of each observation (a feature is used once per scan)
+        self.keep_ties = keep_ties
+        self.ties: list[list[tuple[int, int]]] = []
+
+    def _key(self, level: int, col: int) -> object:
+        """What ``used`` holds for pairing this level's observation with ``col``."""
+        return col if self.groups is None else (int(self.groups[self.levels[level]]), col)
 
     def recurse(
+        self,
         level: int,
         pairs: list[tuple[int, int]],
         rows: list[int],
@@ -314,75 +362,80 @@ def jcbb_search(
         white: FloatArray,
         d2: float,
     ) -> None:
-        nonlocal best_pairs, best_d2, nodes, exhausted, ties
         s = len(pairs)
-        if exhausted or s + (n_levels - level) < len(best_pairs):
+        n_levels = len(self.levels)
+        if self.exhausted or s + (n_levels - level) < len(self.best_pairs):
             return
         if level == n_levels:
-            if keep_ties:
-                if s > len(best_pairs) or not ties:
-                    ties = []
-                if s >= len(best_pairs):
-                    ties.append(list(pairs))
-            if s > len(best_pairs) or (s == len(best_pairs) and d2 < best_d2):
-                best_pairs, best_d2 = list(pairs), d2
+            if self.keep_ties:
+                if s > len(self.best_pairs):
+                    self.ties = []
+                if s >= len(self.best_pairs):
+                    self.ties.append(list(pairs))
+            if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
+                self.best_pairs, self.best_d2 = list(pairs), d2
             return
-        i = levels[level]
-        for col in options[level]:
-            key = col if groups is None else (int(groups[i]), col)
-            if key in used:
+        for col in self.options[level]:
+            if self._key(level, col) in used:
                 continue
-            nodes += 1
-            if nodes > max_nodes:
-                exhausted = True
+            self.nodes += 1
+            if self.nodes > self.max_nodes:
+                self.exhausted = True
                 return
-            b = 2 * block_of[col]
-            d_blk = c_full[b : b + 2, b : b + 2] + compat.observation_covariances[i, col]
-            v = compat.innovations[i, col]
-            if s:
-                cb = l_inv @ c_full[rows, b : b + 2]  # L⁻¹ B, (2s, 2)
-                l22_inv = _chol2_inverse(d_blk - cb.T @ cb)
-                if l22_inv is None:
-                    continue
-                w_new = l22_inv @ (v - cb.T @ white)
-            else:
-                l22_inv = _chol2_inverse(d_blk)
-                if l22_inv is None:
-                    continue
-                cb = np.zeros((0, 2))
-                w_new = l22_inv @ v
-            step_d2 = float(w_new @ w_new)
-            d2_new = d2 + step_d2
-            if d2_new >= thresholds[s] or (conditional and step_d2 >= gate):
-                continue
-            # [[L, 0], [Cᵀ, L22]]⁻¹ = [[L⁻¹, 0], [−L22⁻¹ Cᵀ L⁻¹, L22⁻¹]]
-            inv_new = np.zeros((2 * s + 2, 2 * s + 2))
-            inv_new[: 2 * s, : 2 * s] = l_inv
-            inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
-            inv_new[2 * s :, 2 * s :] = l22_inv
-            pairs.append((i, col))
-            used.add(key)
-            recurse(
-                level + 1,
-                pairs,
-                [*rows, b, b + 1],
-                used,
-                inv_new,
-                np.concatenate([white, w_new]),
-                d2_new,
-            )
-            pairs.pop()
-            used.discard(key)
-            if exhausted:
+            self._pair(level, col, pairs, rows, used, l_inv, white, d2)
+            if self.exhausted:
                 return
         # The unpaired branch, only if it can still beat the best hypothesis.
-        if s + (n_levels - level - 1) > len(best_pairs) - (1 if keep_ties else 0):
-            recurse(level + 1, pairs, rows, used, l_inv, white, d2)
+        if s + (n_levels - level - 1) > len(self.best_pairs) - (1 if self.keep_ties else 0):
+            self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
-    recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
-    return JcbbSearch(
-        sorted(best_pairs), float(best_d2) if best_pairs else 0.0, nodes, exhausted, ties
-    )
+    def _pair(
+        self,
+        level: int,
+        col: int,
+        pairs: list[tuple[int, int]],
+        rows: list[int],
+        used: set[object],
+        l_inv: FloatArray,
+        white: FloatArray,
+        d2: float,
+    ) -> None:
+        """The branch pairing this level's observation with column ``col``, if jointly (and
+        conditionally) compatible with the pairings so far."""
+        i = self.levels[level]
+        s = len(pairs)
+        b = 2 * self.block_of[col]
+        d_blk = self.c_full[b : b + 2, b : b + 2] + self.compat.observation_covariances[i, col]
+        v = self.compat.innovations[i, col]
+        if s:
+            cb = l_inv @ self.c_full[rows, b : b + 2]  # L⁻¹ B, (2s, 2)
+            l22_inv = _chol2_inverse(d_blk - cb.T @ cb)
+            if l22_inv is None:
+                return
+            w_new = l22_inv @ (v - cb.T @ white)
+        else:
+            l22_inv = _chol2_inverse(d_blk)
+            if l22_inv is None:
+                return
+            cb = np.zeros((0, 2))
+            w_new = l22_inv @ v
+        step_d2 = float(w_new @ w_new)
+        d2_new = d2 + step_d2
+        gate = self.conditional_gate
+        if d2_new >= self.thresholds[s] or (gate is not None and step_d2 >= gate):
+            return
+        # [[L, 0], [Cᵀ, L22]]⁻¹ = [[L⁻¹, 0], [−L22⁻¹ Cᵀ L⁻¹, L22⁻¹]]
+        inv_new = np.zeros((2 * s + 2, 2 * s + 2))
+        inv_new[: 2 * s, : 2 * s] = l_inv
+        inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
+        inv_new[2 * s :, 2 * s :] = l22_inv
+        pairs.append((i, col))
+        key = self._key(level, col)
+        used.add(key)
+        white_new = np.concatenate([white, w_new])
+        self.recurse(level + 1, pairs, [*rows, b, b + 1], used, inv_new, white_new, d2_new)
+        pairs.pop()
+        used.discard(key)
 
 
 def joint_compatibility_branch_and_bound(
@@ -423,30 +476,22 @@ def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatA
     """Distance along each line between observed segments and each feature's observed extent.
 
     ``endpoints`` (m, 2, 2) are the observed segments in the robot frame. Each is placed in
-    the world with the current pose estimate and projected onto feature j's line; the gap is
-    0 when the two intervals overlap. Features with no extent yet get gap 0. Returns (m, n).
+    the world with the current pose estimate and measured against feature j's extent by
+    :func:`lineslam.geometry.segment_gaps` (the lab's lineDist). Features with no extent yet
+    get gap 0. Returns (m, n).
     """
     idx = np.asarray(feature_indices, dtype=int)
     m, n = int(endpoints.shape[0]), int(idx.size)
-    gaps = np.zeros((m, n))
     if m == 0 or n == 0:
-        return gaps
+        return np.zeros((m, n))
     x, y, theta = state.pose
     c, s = np.cos(theta), np.sin(theta)
     world = endpoints @ np.array([[c, s], [-s, c]]) + np.array([x, y])  # (m, 2, 2)
-    values = state.feature_values(idx)
-    direction = np.column_stack([-np.sin(values[:, 1]), np.cos(values[:, 1])])  # (n, 2)
-    t_obs = np.einsum("mkd,nd->mnk", world, direction)  # (m, n, 2)
-    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
     none = np.full((2, 2), np.nan)
     extents = np.array(
         [none if (e := state.features[int(j)].extent) is None else e for j in idx]
     )  # (n, 2, 2)
-    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
-    known = np.isfinite(t_f).all(axis=1)
-    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
-    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
-    return np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs))
+    return line_segment_gaps(world, state.feature_values(idx), extents)
 
 
 def gate_by_extent(
@@ -460,3 +505,106 @@ def gate_by_extent(
     if not far.any():
         return compat
     return replace(compat, d2=np.where(far, np.inf, compat.d2))
+
+
+# -- one step's association -------------------------------------------------------------------
+
+
+def sub_compatibility(compat: Compatibility, rows: np.ndarray, cols: np.ndarray) -> Compatibility:
+    """The compatibility of a subset of observations (rows) and candidate features (cols)."""
+    return Compatibility(
+        compat.feature_indices[cols],
+        compat.innovations[np.ix_(rows, cols)],
+        compat.covariances[np.ix_(rows, cols)],
+        compat.observation_covariances[np.ix_(rows, cols)],
+        compat.d2[np.ix_(rows, cols)],
+        compat.h_r[cols],
+        compat.h_f[cols],
+    )
+
+
+def known_association(
+    compat: Compatibility,
+    ids: np.ndarray,
+    state: JointState,
+    landmark_feature: Mapping[int, int],
+    config: AssociationConfig,
+) -> Association:
+    """Pair observations with id ≥ 0 with the feature made from that id; new ids are new.
+
+    ``landmark_feature`` maps landmark ids to the ids of the features made from them.
+    Observations with id −1 are associated by the configured method among the features
+    no known id claimed. ``known_outlier_confidence`` optionally rejects known pairings
+    with an implausible D² (they are reported ambiguous: neither updated nor augmented).
+    """
+    column = {int(j): c for c, j in enumerate(compat.feature_indices)}
+    outlier = (
+        None
+        if config.known_outlier_confidence is None
+        else chi2_threshold(config.known_outlier_confidence, 2)
+    )
+    result = Association()
+    claimed: set[int] = set()
+    seen_new: set[int] = set()
+    unknown: list[int] = []
+    for i, lid in enumerate(int(v) for v in ids):
+        if lid < 0:
+            unknown.append(i)
+            continue
+        fid = landmark_feature.get(lid)
+        if fid is None:
+            # New landmark; a second sighting of it in the same instant waits a step.
+            (result.ambiguous if lid in seen_new else result.new).append(i)
+            seen_new.add(lid)
+            continue
+        col = column[state.index_of(fid)]
+        if col in claimed or (outlier is not None and compat.d2[i, col] >= outlier):
+            result.ambiguous.append(i)
+            continue
+        claimed.add(col)
+        result.pairs.append((i, col))
+    if unknown:
+        cols = np.array([c for c in range(compat.shape[1]) if c not in claimed], dtype=int)
+        sub = sub_compatibility(compat, np.array(unknown, dtype=int), cols)
+        inner = associate(sub, state, config)
+        result.pairs += [(unknown[i], int(cols[c])) for i, c in inner.pairs]
+        result.new += [unknown[i] for i in inner.new]
+        result.ambiguous += [unknown[i] for i in inner.ambiguous]
+    result.pairs.sort()
+    result.new.sort()
+    result.ambiguous.sort()
+    return result
+
+
+def associate_observations(
+    state: JointState,
+    obs: LineObservations | PointObservations,
+    config: Config,
+    landmark_feature: Mapping[int, int],
+    point_decision: Callable[[Compatibility], Association] | None = None,
+) -> tuple[Association, Compatibility]:
+    """One record's observations against the confirmed features of their kind: individual
+    compatibility, the extent gate for lines, then known ids or the configured method.
+    ``point_decision``: how points without ids are decided, when not by ``config.association``
+    (the point path of slam/point_association.py)."""
+    is_lines = isinstance(obs, LineObservations)
+    kind = FeatureKind.LINE if is_lines else FeatureKind.POINT
+    z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
+    fej = config.ekf.jacobians == "fej"
+    compat = compatibility(
+        state,
+        kind,
+        z,
+        obs.covariances,
+        feature_indices=state.indices_of_kind(kind, confirmed=True),
+        linearization="first" if fej else "current",
+    )
+    max_gap = config.association.max_segment_gap_m
+    if isinstance(obs, LineObservations) and max_gap is not None:
+        compat = gate_by_extent(compat, state, obs.endpoints, max_gap)
+    if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
+        assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)
+        return assoc, compat
+    if isinstance(obs, PointObservations) and point_decision is not None:
+        return point_decision(compat), compat
+    return associate(compat, state, config.association), compat
