@@ -142,8 +142,13 @@ class PointsConfig(_Section):
     tentative_timeout_steps: int | None = Field(None, ge=1)
     window_scans: int = Field(1, ge=1)
     window_min_sightings: int = Field(3, ge=1)
+    #: JCBB: of hypotheses with equally many pairings take the smallest joint D², not the
+    #: first found (the line path's rule, which favours the first sighting listed).
+    break_ties: bool = False
     #: Keep only the pairings every best hypothesis shares (see point_association.py).
     unique_pairings: bool = False
+    #: The new-landmark gate ignores points paired with another sighting of the same scan.
+    same_scan_exclusion: bool = False
 
 
 class EkfConfig(_Section):

@@ -70,8 +70,9 @@ def test_clustered_row_nn_pairs_wrongly_and_joint_compatibility_does_not() -> No
 
 
 def test_jcbb_ties_go_to_the_smaller_joint_distance() -> None:
-    """Two sightings, one landmark: the line path's search keeps the first one listed; the
-    point path explores ties and pairs the closer one (the other is then new)."""
+    """Two sightings, one landmark: the line path's search keeps the first one listed; with
+    ``points.break_ties`` the closer one (the other is ambiguous, or new when the landmark
+    paired in the same scan is excluded from its new-landmark gate)."""
     state = _mapped(np.array([[4.0, 0.0]]), np.diag([1e-4, 1e-4, 1e-6]))
     truth_z = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0]]))[0][0]
     z = np.array([truth_z + np.array([0.08, 0.0]), truth_z + np.array([0.01, 0.0])])
@@ -81,8 +82,11 @@ def test_jcbb_ties_go_to_the_smaller_joint_distance() -> None:
     search = jcbb_search(compat, state, 0.95, keep_ties=True)
     assert search.pairs == [(1, 0)]
     assert sorted(map(tuple, search.ties)) == [((0, 0),), ((1, 0),)]
-    assoc = associate_points(compat, state, _gates("jcbb"))
-    assert assoc.pairs == [(1, 0)] and assoc.new == [0]
+    assert associate_points(compat, state, _gates("jcbb")).pairs == [(0, 0)]
+    assoc = associate_points(compat, state, _gates("jcbb", break_ties=True))
+    assert assoc.pairs == [(1, 0)] and assoc.ambiguous == [0]
+    excluding = _gates("jcbb", break_ties=True, same_scan_exclusion=True)
+    assert associate_points(compat, state, excluding).new == [0]
 
 
 def test_new_landmark_gate_leaves_in_between_sightings_ambiguous() -> None:
@@ -110,10 +114,12 @@ def test_second_tube_seen_with_the_first_is_new_not_ambiguous() -> None:
     state = _mapped(pts[:1], np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2]))
     z = POINT_MODEL.predict(np.zeros(3), pts)[0]
     compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
-    gates = _gates("jcbb", new_landmark_confidence=0.99999)
+    gates = _gates("jcbb", new_landmark_confidence=0.99999, same_scan_exclusion=True)
     assert (compat.d2[:, 0] < gates.new).all()
     assoc = associate_points(compat, state, gates)
     assert assoc.pairs == [(0, 0)] and assoc.new == [1] and assoc.ambiguous == []
+    plain = associate_points(compat, state, _gates("jcbb", new_landmark_confidence=0.99999))
+    assert plain.pairs == [(0, 0)] and plain.ambiguous == [1]
 
 
 def _slam(**points: Any) -> Slam:

@@ -52,6 +52,8 @@ class PointGates:
     new_confidence: float
     max_nodes: int
     unique: bool = False
+    break_ties: bool = False
+    same_scan_exclusion: bool = False
 
     @property
     def pair(self) -> float:
@@ -76,6 +78,8 @@ class PointGates:
             ),
             max_nodes=a.jcbb_max_nodes,
             unique=p.unique_pairings,
+            break_ties=p.break_ties,
+            same_scan_exclusion=p.same_scan_exclusion,
         )
 
 
@@ -89,8 +93,9 @@ def associate_points(
 
     ``groups`` (m,) labels each sighting with the scan it came from (a released window): two
     sightings of one scan never pair with the same landmark, sightings of different scans may.
-    Unpaired sightings are new only outside ``gates.new`` of every candidate point that no
-    other sighting of the same scan paired with.
+    Unpaired sightings are new only outside ``gates.new`` of every candidate point (with
+    ``gates.same_scan_exclusion``: that no other sighting of the same scan paired with).
+    ``gates.break_ties``: JCBB explores ties and takes the smallest joint D² among them.
 
     ``gates.unique``: keep only the pairings that every best hypothesis shares (JCBB: all
     jointly compatible hypotheses with the most pairings; NN: the sighting's only feature in
@@ -102,10 +107,15 @@ def associate_points(
     if m == 0 or n == 0:
         return nearest_neighbour(compat, gates.pair, gates.new)
     if gates.method == "jcbb":
-        # Ties are explored, so that of hypotheses with equally many pairings the one with the
+        # With ties explored, of hypotheses with equally many pairings the one with the
         # smallest joint D² wins, not the first found (which pairs the first sighting listed).
         search = jcbb_search(
-            compat, state, gates.confidence, gates.max_nodes, groups=groups, keep_ties=True
+            compat,
+            state,
+            gates.confidence,
+            gates.max_nodes,
+            groups=groups,
+            keep_ties=gates.break_ties or gates.unique,
         )
         if not search.exhausted:
             pairs = list(search.pairs)
@@ -114,12 +124,14 @@ def associate_points(
                 for hypothesis in search.ties[1:]:
                     shared &= set(hypothesis)
                 pairs = sorted(shared)
-            return _with_new_and_ambiguous(compat, pairs, gates.new, groups)
+            return _with_new_and_ambiguous(
+                compat, pairs, gates.new, groups, gates.same_scan_exclusion
+            )
     pairs = _grouped_nearest_neighbour(compat, gates, groups)
     if gates.unique:
         rivals = (compat.d2 < gates.pair).sum(axis=1)
         pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
-    return _with_new_and_ambiguous(compat, pairs, gates.new, groups)
+    return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
 
 
 def _with_new_and_ambiguous(
@@ -127,12 +139,13 @@ def _with_new_and_ambiguous(
     pairs: list[tuple[int, int]],
     new_threshold: float,
     groups: np.ndarray | None = None,
+    exclude_same_scan: bool = True,
 ) -> Association:
     """Unpaired sightings: new when outside the wide gate of every point, ambiguous otherwise.
 
-    A point paired with another sighting of the same scan is not a candidate: one scan sees a
-    landmark once, so the sighting is of something else (this is what lets the second tube of
-    a pair enter the map when both are seen together).
+    ``exclude_same_scan``: a point paired with another sighting of the same scan is not a
+    candidate: one scan sees a landmark once, so the sighting is of something else (this lets
+    the second of two close landmarks enter the map when both are seen together).
     """
     m = compat.shape[0]
     labels = np.zeros(m, dtype=int) if groups is None else np.asarray(groups)
@@ -142,9 +155,9 @@ def _with_new_and_ambiguous(
     for i in range(m):
         if i in paired:
             continue
-        taken = [c for k, c in pairs if labels[k] == labels[i]]
         row = near[i].copy()
-        row[taken] = False
+        if exclude_same_scan:
+            row[[c for k, c in pairs if labels[k] == labels[i]]] = False
         (result.ambiguous if row.any() else result.new).append(i)
     return result
 
