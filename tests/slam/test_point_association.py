@@ -190,3 +190,16 @@ def test_window_holds_sparse_scans_and_releases_them_together() -> None:
     # the carried covariance includes the motion's.
     assert np.isclose(released.observations.measurements[0, 0], 3.9, atol=0.01)
     assert released.observations.covariances[0, 0, 0] > R_POINT[0, 0]
+
+
+def test_sightings_of_different_held_scans_may_pair_with_one_landmark() -> None:
+    """A released window holds the same landmark twice (two scans): with groups both pair with
+    it; without, one sighting per landmark leaves the second unpaired."""
+    state = _mapped(np.array([[4.0, 0.0], [4.0, 2.0]]), np.diag([1e-4, 1e-4, 1e-6]))
+    z = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0], [4.0, 0.0], [4.0, 2.0]]))[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (3, 1, 1)))
+    for method in ("jcbb", "nn"):
+        grouped = associate_points(compat, state, _gates(method), np.array([0, 1, 1]))
+        assert grouped.pairs == [(0, 0), (1, 0), (2, 1)]
+        single = associate_points(compat, state, _gates(method))
+        assert len(single.pairs) == 2 and single.ambiguous == [1]
