@@ -98,6 +98,9 @@ class SourceOptions(BaseModel):
     #: MRCLAM bearing noise (σ, degrees, like every angle in the config). The residuals have a
     #: standard deviation of 0.7–1.1° (robust estimate 0.35–0.65°).
     mrclam_bearing_sigma_deg: Annotated[float, Field(gt=0.0)] = 1.0
+    #: Victoria Park: scale of the σ of the odometry covariance the file gives (1 reads it as
+    #: it is; the recommended profile sets its own value, see sources/recommended.py).
+    victoria_odometry_sigma_scale: Annotated[float, Field(gt=0.0)] = 1.0
     #: Corrupt the odometry with this noise and keep the original as the reference (for
     #: corrected logs such as Freiburg 079, whose odometry fields are the corrected poses).
     add_odometry_noise: OdometryNoise | None = None

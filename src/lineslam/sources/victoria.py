@@ -125,7 +125,8 @@ class VictoriaSource(FileSource):
                 if obs is not None:
                     yield obs
                 group = []
-                cov = self._covariance(values[3:], 3, where)
+                scale = self.options.victoria_odometry_sigma_scale
+                cov = self._covariance(values[3:], 3, where) * scale**2
                 pose = id2
                 count += 1
                 yield MotionRecord(stamp=float(id2), delta=values[:3].copy(), covariance=cov)
