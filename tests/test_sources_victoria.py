@@ -68,6 +68,17 @@ def test_first_sighting_and_noise(victoria: list[Record]) -> None:
     np.testing.assert_allclose(motion.covariance, np.diag([1e-4, 4e-6, 4e-6]))
 
 
+def test_odometry_sigma_scale_scales_the_increment_covariance(data_dir: Path) -> None:
+    options = SourceOptions(max_scans=1, victoria_odometry_sigma_scale=3.0)
+    records = read(dataset(data_dir, FILE), options=options)
+    motion = next(r for r in records if isinstance(r, MotionRecord))
+    assert motion.covariance is not None
+    np.testing.assert_allclose(motion.covariance, 9.0 * np.diag([1e-4, 4e-6, 4e-6]))
+    sighting = next(r for r in records if isinstance(r, PointObservations))
+    plain = next(r for r in read(dataset(data_dir, FILE)) if isinstance(r, PointObservations))
+    np.testing.assert_allclose(sighting.covariances, plain.covariances)
+
+
 def test_information_mode_inverts(data_dir: Path) -> None:
     records = read(
         dataset(data_dir, FILE), options=SourceOptions(max_scans=1), noise_terms="information"
