@@ -64,10 +64,12 @@ _MRCLAM: dict[str, Any] = {
 _VICTORIA: dict[str, Any] = {
     "association": {"known": True},
     # Without ids (--unknown-association): joint compatibility, a wide new-landmark gate and
-    # trees seen three times before they enter the map (466 → 326 features). Re-finding trees
-    # after a loop also needs source.victoria_odometry_sigma_scale 3 (326 → 165 features,
-    # 102 → 24 m from the known-association run), which makes the known-association filter
-    # pessimistic (NIS/dof 0.93 → 0.29), so it is not the default: see benchmarks/points.py.
+    # trees seen three times before they enter the map (466 → 326 features, 114 → 102 m from
+    # the known-association run). Re-finding trees after a loop needs wider gates than the
+    # file's odometry covariance gives: source.victoria_odometry_sigma_scale 3 / 4 / 5 gives
+    # 165 / 136 / 101 features, 24 / 15 / 1.9 m, 13 / 7 / 4% wrong pairings; but it makes the
+    # known-association filter pessimistic (NIS/dof 0.93 → 0.29 / 0.24 at 3 / 4), so it is
+    # not the default (benchmarks/points.py passes it to the runs without ids).
     "points": {"method": "jcbb", "min_observations": 3, "new_landmark_confidence": 0.99999},
 }
 
