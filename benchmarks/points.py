@@ -10,6 +10,10 @@ wrong when the feature was created from another landmark's sighting).
     PYTHONPATH=src python benchmarks/points.py [--data ../shared/data] [--robots 1,2,3,4,5]
         [--methods nn,jcbb] [--set points.min_observations=3 ...] [--skip-victoria]
 
+Victoria Park without ids meets its targets only with wider odometry gates, passed to the
+unknown rows (the known row keeps the file's covariance):
+``--set source.victoria_odometry_sigma_scale=5`` (see sources/recommended.py).
+
 Targets (issue 14): Victoria Park ≤ 180 features, ≤ 3 m from the known run, ≤ 30 s; MRCLAM
 robots 1–5 ≤ 10% wrong pairings and ATE ≤ 1.2× the known run's.
 """
