@@ -9,7 +9,7 @@ Everything is vectorized over the m observations and n features.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
@@ -213,6 +213,8 @@ class JcbbSearch:
     d2: float
     nodes: int
     exhausted: bool
+    #: With ``keep_ties``: every jointly compatible hypothesis with the best one's pairings.
+    ties: list[list[tuple[int, int]]] = field(default_factory=list)
 
 
 def joint_predicted_covariance(
@@ -257,6 +259,8 @@ def jcbb_search(
     confidence: float,
     max_nodes: int = 5000,
     conditional: bool = True,
+    groups: np.ndarray | None = None,
+    keep_ties: bool = False,
 ) -> JcbbSearch:
     """Branch and bound over the interpretation tree of the individually compatible pairs.
 
@@ -275,13 +279,19 @@ def jcbb_search(
     joint D²). The joint gate alone, at 2k degrees of freedom, has room for one wrong pairing
     among many right ones — and maximizing pairings then prefers it; once the others pin the
     robot, a wrong neighbour 0.3 m away is far outside its conditional gate.
+
+    ``groups`` (m,) optionally labels each observation with the scan it came from, when the
+    sightings of several scans are decided together: a feature is then used at most once per
+    scan instead of once overall. ``keep_ties`` also explores every hypothesis with as many
+    pairings as the best (the smallest joint D² among them wins, not the first found) and
+    returns them all (``ties``), so that a caller can keep only the pairings they share.
     """
     m, _ = compat.shape
     gate = chi2_threshold(confidence, 2)
     ok = compat.d2 < gate
     levels = [i for i in range(m) if ok[i].any()]
     if not levels:
-        return JcbbSearch([], 0.0, 0, False)
+        return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [])
     cand_cols = np.flatnonzero(ok.any(axis=0))
     options: list[list[int]] = []
     for i in levels:
@@ -296,11 +306,13 @@ def jcbb_search(
         [chi2_threshold(confidence, 2 * k) for k in range(1, len(levels) + 1)],
         gate if conditional else None,
         max_nodes,
+        groups,
+        keep_ties,
     )
     tree.recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
     best = tree.best_pairs
     return JcbbSearch(
-        sorted(best), float(tree.best_d2) if best else 0.0, tree.nodes, tree.exhausted
+        sorted(best), float(tree.best_d2) if best else 0.0, tree.nodes, tree.exhausted, tree.ties
     )
 
 
@@ -317,6 +329,8 @@ class _InterpretationTree:
         thresholds: list[float],
         conditional_gate: float | None,
         max_nodes: int,
+        groups: np.ndarray | None = None,
+        keep_ties: bool = False,
     ) -> None:
         self.compat = compat
         self.c_full = c_full  # H P Hᵀ of the candidate features, cross blocks included
@@ -330,13 +344,20 @@ class _InterpretationTree:
         self.best_d2 = np.inf
         self.nodes = 0
         self.exhausted = False
+        self.groups = groups  # scan of each observation (a feature is used once per scan)
+        self.keep_ties = keep_ties
+        self.ties: list[list[tuple[int, int]]] = []
+
+    def _key(self, level: int, col: int) -> object:
+        """What ``used`` holds for pairing this level's observation with ``col``."""
+        return col if self.groups is None else (int(self.groups[self.levels[level]]), col)
 
     def recurse(
         self,
         level: int,
         pairs: list[tuple[int, int]],
         rows: list[int],
-        used: set[int],
+        used: set[object],
         l_inv: FloatArray,
         white: FloatArray,
         d2: float,
@@ -346,11 +367,16 @@ class _InterpretationTree:
         if self.exhausted or s + (n_levels - level) < len(self.best_pairs):
             return
         if level == n_levels:
+            if self.keep_ties:
+                if s > len(self.best_pairs):
+                    self.ties = []
+                if s >= len(self.best_pairs):
+                    self.ties.append(list(pairs))
             if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
                 self.best_pairs, self.best_d2 = list(pairs), d2
             return
         for col in self.options[level]:
-            if col in used:
+            if self._key(level, col) in used:
                 continue
             self.nodes += 1
             if self.nodes > self.max_nodes:
@@ -360,7 +386,7 @@ class _InterpretationTree:
             if self.exhausted:
                 return
         # The unpaired branch, only if it can still beat the best hypothesis.
-        if s + (n_levels - level - 1) > len(self.best_pairs):
+        if s + (n_levels - level - 1) > len(self.best_pairs) - (1 if self.keep_ties else 0):
             self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
     def _pair(
@@ -369,7 +395,7 @@ class _InterpretationTree:
         col: int,
         pairs: list[tuple[int, int]],
         rows: list[int],
-        used: set[int],
+        used: set[object],
         l_inv: FloatArray,
         white: FloatArray,
         d2: float,
@@ -404,11 +430,12 @@ class _InterpretationTree:
         inv_new[2 * s :, : 2 * s] = -(l22_inv @ cb.T) @ l_inv
         inv_new[2 * s :, 2 * s :] = l22_inv
         pairs.append((i, col))
-        used.add(col)
+        key = self._key(level, col)
+        used.add(key)
         white_new = np.concatenate([white, w_new])
         self.recurse(level + 1, pairs, [*rows, b, b + 1], used, inv_new, white_new, d2_new)
         pairs.pop()
-        used.discard(col)
+        used.discard(key)
 
 
 def joint_compatibility_branch_and_bound(
@@ -554,9 +581,12 @@ def associate_observations(
     obs: LineObservations | PointObservations,
     config: Config,
     landmark_feature: Mapping[int, int],
+    point_decision: Callable[[Compatibility], Association] | None = None,
 ) -> tuple[Association, Compatibility]:
     """One record's observations against the confirmed features of their kind: individual
-    compatibility, the extent gate for lines, then known ids or the configured method."""
+    compatibility, the extent gate for lines, then known ids or the configured method.
+    ``point_decision``: how points without ids are decided, when not by ``config.association``
+    (the point path of slam/point_association.py)."""
     is_lines = isinstance(obs, LineObservations)
     kind = FeatureKind.LINE if is_lines else FeatureKind.POINT
     z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
@@ -575,4 +605,6 @@ def associate_observations(
     if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
         assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)
         return assoc, compat
+    if isinstance(obs, PointObservations) and point_decision is not None:
+        return point_decision(compat), compat
     return associate(compat, state, config.association), compat

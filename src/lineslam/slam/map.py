@@ -2,8 +2,8 @@
 
 - Augmentation (``JointState.augment``): observations no confirmed feature explains become
   features, their cross-covariance with the robot and the map kept.
-- Tentative features (``map.min_observations`` = k > 1; lines only — points, whose sources
-  label or barely clutter them, always enter confirmed): a new line enters x and P at its first
+- Tentative features (``map.min_observations`` = k > 1 for lines; ``points.min_observations``
+  for points associated without ids, see ``new_points``): a new line enters x and P at its first
   sighting as a *tentative* feature; later sightings (χ² and extent gate against the tentative
   lines) only count, and the k-th confirms it with its first update. A tentative line unseen
   for ``map.tentative_timeout_steps`` steps is removed.
@@ -31,6 +31,7 @@ from lineslam.slam.associate import (
     gate_by_extent,
     nearest_neighbour,
 )
+from lineslam.slam.point_association import PointGates
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import AssociationCounts, mapped_truth
 from lineslam.slam.update import update_with_pairs
@@ -201,15 +202,97 @@ class MapKeeper:
         return confirmed_now
 
     def drop_stale_tentatives(self, state: JointState, step: int) -> None:
-        """Tentative lines unseen for ``map.tentative_timeout_steps`` leave x and P (run last in
-        a step: removal renumbers the features the step's associations refer to)."""
+        """Tentative features unseen for their kind's timeout leave x and P (lines:
+        ``map.tentative_timeout_steps``; points: ``points.tentative_timeout_steps``, default
+        the same). Run last in a step: removal renumbers the features the step referred to."""
         timeout = self.config.map.tentative_timeout_steps
+        point_timeout = self.config.points.tentative_timeout_steps or timeout
         stale = [
             i
             for i, f in enumerate(state.features)
-            if not f.confirmed and step - f.last_seen_step >= timeout
+            if not f.confirmed
+            and step - f.last_seen_step
+            >= (point_timeout if f.kind == FeatureKind.POINT else timeout)
         ]
         state.remove(stale)
+
+    # -- tentative points (points without ids) --------------------------------------------------
+
+    def new_points(
+        self,
+        state: JointState,
+        points: PointObservations,
+        new: list[int],
+        step: int,
+        groups: np.ndarray | None = None,
+    ) -> list[int]:
+        """Sightings outside every confirmed point's new-landmark gate: new points, tentative
+        while ``points.min_observations`` > 1 (the counterpart of ``new_lines``).
+
+        Each is compared with the tentative points: inside the pairing gate of one, it counts a
+        sighting of it (the k-th confirms it, with this sighting as its first update); inside
+        only the new-landmark gate, it is ambiguous and dropped; otherwise it is augmented as a
+        new tentative point. The scans of a released window go in order, so a landmark seen in
+        several of them becomes one tentative point seen several times. Known ids: confirmed
+        at once, as before.
+        """
+        min_obs = self.config.points.min_observations
+        if min_obs <= 1 or (self.config.association.known and points.ids is not None):
+            return self.add_points(state, points, new, step)
+        labels = np.zeros(len(points), dtype=int) if groups is None else np.asarray(groups)
+        confirmed_now: list[int] = []
+        for g in sorted({int(labels[i]) for i in new}):
+            rows = [i for i in new if int(labels[i]) == g]
+            confirmed_now += self._sight_tentative_points(state, points, rows, step, min_obs)
+        return confirmed_now
+
+    def _sight_tentative_points(
+        self,
+        state: JointState,
+        points: PointObservations,
+        rows: list[int],
+        step: int,
+        min_obs: int,
+    ) -> list[int]:
+        gates = PointGates.from_config(self.config)
+        tentative = state.indices_of_kind(FeatureKind.POINT, confirmed=False)
+        fresh = list(rows)
+        confirmed_now: list[int] = []
+        if tentative.size:
+            sel = np.asarray(rows)
+            compat = compatibility(
+                state,
+                FeatureKind.POINT,
+                points.measurements[sel],
+                points.covariances[sel],
+                feature_indices=tentative,
+            )
+            assoc = nearest_neighbour(compat, gates.pair, gates.new)
+            confirming: list[tuple[int, int]] = []
+            for r, col in assoc.pairs:
+                info = state.features[int(compat.feature_indices[col])]
+                if info.sighted(step) >= min_obs:
+                    # A duplicate when a confirmed point already stands for its landmark.
+                    self.counts.count_duplicates(
+                        [info.truth_id], mapped_truth(state, FeatureKind.POINT)
+                    )
+                    info.confirmed = True
+                    confirmed_now.append(info.id)
+                    confirming.append((r, col))
+            update_with_pairs(state, [(compat, confirming)])
+            fresh = [rows[r] for r in assoc.new]
+        if fresh:
+            ids = None if points.ids is None else [int(points.ids[i]) for i in fresh]
+            state.augment(
+                points.measurements[fresh],
+                points.covariances[fresh],
+                FeatureKind.POINT,
+                step,
+                None,
+                ids,
+                confirmed=False,
+            )
+        return confirmed_now
 
     # -- deletion -----------------------------------------------------------------------------
 

@@ -36,9 +36,10 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
-from lineslam.slam.associate import associate_observations
+from lineslam.slam.associate import Association, Compatibility, associate_observations
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
+from lineslam.slam.point_association import PointGates, SightingWindow, associate_points
 from lineslam.slam.revisit import close_loops
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
@@ -127,6 +128,10 @@ class Slam:
                 else ObserverLimits(0.0, 0)
             )
         self.mapper = MapKeeper(config, observer, self.counts)
+        self._point_gates = PointGates.from_config(config)
+        self.point_window = SightingWindow(
+            config.points.window_scans, config.points.window_min_sightings
+        )
         self.latest: StepOutput | None = None
         self._dead_reckoning: FloatArray | None = None
         self._pending: deque[_Event] = deque()
@@ -232,6 +237,7 @@ class Slam:
             t0 = time.perf_counter()
             u, q, motion_source = self.motion.increment(odom, event.scan)
             self.state.predict(u, q)
+            self.point_window.move(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
             timings["predict"] = time.perf_counter() - t0
@@ -255,10 +261,11 @@ class Slam:
     def _slam_step(self, event: _Event, timings: dict[str, float]) -> _StepResult:
         """associate → one batched update → new features → deletion."""
         assert self.state is not None
-        state, lines, points = self.state, with_model_error(event.lines, self.config), event.points
+        state, lines = self.state, with_model_error(event.lines, self.config)
+        points, point_groups = self._points_to_decide(event.points)
         t0 = time.perf_counter()
         line_assoc = self._associate(lines)
-        point_assoc = self._associate(points)
+        point_assoc = self._associate(points, point_groups)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = self._update(line_assoc, point_assoc, lines)
@@ -278,7 +285,9 @@ class Slam:
                 mapped = mapped_truth(state, FeatureKind.POINT, confirmed_only=False)
                 self.counts.score(state, *point_assoc, points.ids, mapped, True)
             if point_assoc[0].new:
-                out.new_ids += self.mapper.add_points(state, points, point_assoc[0].new, self._step)
+                out.new_ids += self.mapper.new_points(
+                    state, points, point_assoc[0].new, self._step, point_groups
+                )
         timings["augment"] = time.perf_counter() - t0
         if self.config.map.max_misses is not None:
             out.deleted = self.mapper.delete_unseen(
@@ -288,12 +297,36 @@ class Slam:
         return out
 
     def _associate(
-        self, obs: LineObservations | PointObservations | None
+        self,
+        obs: LineObservations | PointObservations | None,
+        groups: np.ndarray | None = None,
     ) -> AssociationItem | None:
         if obs is None:
             return None
         assert self.state is not None
-        return associate_observations(self.state, obs, self.config, self.mapper.landmark_feature)
+        state = self.state
+        gates = self._point_gates
+
+        def decide_points(compat: Compatibility) -> Association:
+            return associate_points(compat, state, gates, groups)
+
+        return associate_observations(
+            state, obs, self.config, self.mapper.landmark_feature, decide_points
+        )
+
+    def _points_to_decide(
+        self, points: PointObservations | None
+    ) -> tuple[PointObservations | None, np.ndarray | None]:
+        """The sightings to associate at this step: this scan's, or (``points.window_scans`` >
+        1, association by geometry) the held window's once it is released; None while held."""
+        if points is None or self.config.points.window_scans <= 1:
+            return points, None
+        if self.config.association.known and points.ids is not None:
+            return points, None
+        released = self.point_window.offer(points)
+        if released is None:
+            return None, None
+        return released.observations, released.groups
 
     def _update(
         self,

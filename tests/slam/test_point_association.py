@@ -1,0 +1,205 @@
+"""Points without ids (slam/point_association.py and MapKeeper.new_points): joint compatibility
+on clustered landmarks, the new-landmark gate, tentative points, the window of held scans."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from lineslam.config import load_config
+from lineslam.features.base import FeatureKind
+from lineslam.features.points import POINT_MODEL
+from lineslam.geometry import compose, inverse
+from lineslam.records import MotionRecord, PointObservations
+from lineslam.slam.associate import Association, compatibility, jcbb_search
+from lineslam.slam.point_association import (
+    PointGates,
+    SightingWindow,
+    associate_points,
+    carry_sightings,
+)
+from lineslam.slam.state import JointState
+from lineslam.slam.step import Slam
+from tests.jacobians import numerical_jacobian
+
+R_POINT = np.diag([0.05**2, np.deg2rad(0.5) ** 2])
+
+
+def _gates(method: str, **points: Any) -> PointGates:
+    config = load_config(None, {"association": {"method": method}, "points": points})
+    return PointGates.from_config(config)
+
+
+def _mapped(points: np.ndarray, pose_cov: np.ndarray) -> JointState:
+    """Landmarks mapped precisely from the origin, then a robot uncertainty ``pose_cov``."""
+    state = JointState(np.zeros(3), covariance=np.diag([1e-10, 1e-10, 1e-10]))
+    z0 = POINT_MODEL.predict(np.zeros(3), points)[0]
+    state.augment(z0, np.tile(np.diag([1e-6, 1e-8]), (len(points), 1, 1)), FeatureKind.POINT)
+    state.predict(np.zeros(3), pose_cov)
+    return state
+
+
+def _row_of_tubes(seed: int) -> tuple[JointState, np.ndarray, np.ndarray]:
+    """Five landmarks in a row 0.3 m apart, 4 m ahead (MRCLAM-like), and a robot whose
+    heading is 4.3° off its estimate (within its 5° σ): every sighting lands next to the
+    prediction of its neighbour, one place along the row."""
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([np.full(5, 4.0), np.arange(5) * 0.3 - 0.6])
+    state = _mapped(pts, np.diag([0.02**2, 0.02**2, np.deg2rad(5.0) ** 2]))
+    truth = np.array([0.0, 0.0, -np.arctan2(0.3, 4.0)])
+    see = [1, 2, 3, 4]  # the first tube is out of view
+    z = POINT_MODEL.predict(truth, pts[see])[0]
+    z += rng.normal(size=z.shape) * np.sqrt(np.diag(R_POINT)) * 0.3
+    return state, z, np.array(see)
+
+
+def _wrong(assoc: Association, truth: np.ndarray, features: np.ndarray) -> int:
+    return sum(1 for i, col in assoc.pairs if int(features[col]) != int(truth[i]))
+
+
+def test_clustered_row_nn_pairs_wrongly_and_joint_compatibility_does_not() -> None:
+    for seed in range(5):
+        state, z, truth = _row_of_tubes(seed)
+        compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (len(z), 1, 1)))
+        nn = associate_points(compat, state, _gates("nn"))
+        jc = associate_points(compat, state, _gates("jcbb"))
+        assert _wrong(nn, truth, compat.feature_indices) >= 3
+        assert _wrong(jc, truth, compat.feature_indices) == 0
+        assert len(jc.pairs) == 4
+
+
+def test_jcbb_ties_go_to_the_smaller_joint_distance() -> None:
+    """Two sightings, one landmark: the line path's search keeps the first one listed; with
+    ``points.break_ties`` the closer one (the other is ambiguous, or new when the landmark
+    paired in the same scan is excluded from its new-landmark gate)."""
+    state = _mapped(np.array([[4.0, 0.0]]), np.diag([1e-4, 1e-4, 1e-6]))
+    truth_z = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0]]))[0][0]
+    z = np.array([truth_z + np.array([0.08, 0.0]), truth_z + np.array([0.01, 0.0])])
+    r = np.tile(R_POINT, (2, 1, 1))
+    compat = compatibility(state, FeatureKind.POINT, z, r)
+    assert jcbb_search(compat, state, 0.95).pairs == [(0, 0)]
+    search = jcbb_search(compat, state, 0.95, keep_ties=True)
+    assert search.pairs == [(1, 0)]
+    assert sorted(map(tuple, search.ties)) == [((0, 0),), ((1, 0),)]
+    assert associate_points(compat, state, _gates("jcbb")).pairs == [(0, 0)]
+    assoc = associate_points(compat, state, _gates("jcbb", break_ties=True))
+    assert assoc.pairs == [(1, 0)] and assoc.ambiguous == [0]
+    excluding = _gates("jcbb", break_ties=True, same_scan_exclusion=True)
+    assert associate_points(compat, state, excluding).new == [0]
+
+
+def test_new_landmark_gate_leaves_in_between_sightings_ambiguous() -> None:
+    """Outside the pairing gate but inside the wider new-landmark gate: neither paired nor
+    new. Far outside: new. The same sighting becomes new with a narrower new-landmark gate."""
+    state = _mapped(np.array([[4.0, 0.0]]), np.diag([1e-6, 1e-6, 1e-8]))
+    base = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0]]))[0][0]
+    s_r = np.sqrt(R_POINT[0, 0])
+    z = np.array([base + np.array([4.0 * s_r, 0.0]), base + np.array([20.0 * s_r, 0.0])])
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
+    gates = _gates("jcbb", confidence=0.95, new_landmark_confidence=0.99999)
+    assert gates.pair < float(compat.d2[0, 0]) < gates.new
+    assoc = associate_points(compat, state, gates)
+    assert assoc.pairs == [] and assoc.ambiguous == [0] and assoc.new == [1]
+    narrow = _gates("jcbb", confidence=0.95, new_landmark_confidence=0.999)
+    assert float(compat.d2[0, 0]) > narrow.new
+    assert associate_points(compat, state, narrow).new == [0, 1]
+
+
+def test_second_tube_seen_with_the_first_is_new_not_ambiguous() -> None:
+    """Two tubes 0.2 m apart, only one mapped: the sighting of the other lies inside the
+    mapped one's wide gate, but that landmark is paired by the other sighting of the same scan,
+    so it is new (one scan sees a landmark once)."""
+    pts = np.array([[4.0, 0.0], [4.0, 0.2]])
+    state = _mapped(pts[:1], np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), pts)[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
+    gates = _gates("jcbb", new_landmark_confidence=0.99999, same_scan_exclusion=True)
+    assert (compat.d2[:, 0] < gates.new).all()
+    assoc = associate_points(compat, state, gates)
+    assert assoc.pairs == [(0, 0)] and assoc.new == [1] and assoc.ambiguous == []
+    plain = associate_points(compat, state, _gates("jcbb", new_landmark_confidence=0.99999))
+    assert plain.pairs == [(0, 0)] and plain.ambiguous == [1]
+
+
+def _slam(**points: Any) -> Slam:
+    config = load_config(
+        None,
+        {"association": {"method": "jcbb", "known": False}, "points": points},
+    )
+    return Slam(config)
+
+
+def _sight(slam: Slam, stamp: float, pose: np.ndarray, landmarks: np.ndarray) -> None:
+    z = POINT_MODEL.predict(pose, landmarks)[0]
+    slam.process(MotionRecord(stamp, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8])))
+    slam.process(PointObservations(stamp, z, np.tile(R_POINT, (len(z), 1, 1))))
+
+
+def test_tentative_points_enter_the_map_at_the_kth_sighting_and_time_out() -> None:
+    slam = _slam(min_observations=3, tentative_timeout_steps=2)
+    pose = np.zeros(3)
+    lm = np.array([[4.0, 1.0]])
+    _sight(slam, 1.0, pose, lm)
+    assert slam.state is not None
+    assert len(slam.snapshot()) == 0 and slam.state.n_features == 1
+    _sight(slam, 2.0, pose, lm)
+    assert len(slam.snapshot()) == 0 and slam.state.n_features == 1
+    _sight(slam, 3.0, pose, lm)
+    snap = slam.snapshot()
+    assert len(snap) == 1 and np.allclose(snap.values[0], lm[0], atol=0.05)
+    # A one-off sighting elsewhere stays tentative and leaves the state after the timeout.
+    _sight(slam, 4.0, pose, np.array([[-3.0, 2.0]]))
+    assert slam.state.n_features == 2
+    _sight(slam, 5.0, pose, lm)
+    _sight(slam, 6.0, pose, lm)
+    assert slam.state.n_features == 1 and len(slam.snapshot()) == 1
+
+
+def test_carried_sightings_match_a_sighting_from_the_new_frame() -> None:
+    lm = np.array([[3.0, 1.5], [5.0, -2.0]])
+    pose_a = np.array([0.3, -0.2, 0.4])
+    delta = np.array([0.5, 0.2, -0.3])
+    pose_b = compose(pose_a, delta)
+    z_a = POINT_MODEL.predict(pose_a, lm)[0]
+    z_b, _ = carry_sightings(z_a, np.tile(R_POINT, (2, 1, 1)), delta, np.zeros((3, 3)))
+    assert np.allclose(z_b, POINT_MODEL.predict(pose_b, lm)[0], atol=1e-12)
+    # Its covariance is J R Jᵀ + J_δ Q J_δᵀ: compare J_δ with central differences.
+    q = np.diag([0.01, 0.02, 0.003])
+    _, r_q = carry_sightings(z_a[:1], np.zeros((1, 2, 2)), delta, q)
+
+    def carried(d: np.ndarray) -> np.ndarray:
+        return carry_sightings(z_a[:1], np.zeros((1, 2, 2)), d, np.zeros((3, 3)))[0][0]
+
+    j = numerical_jacobian(carried, delta, angle_outputs=(1,))
+    assert np.allclose(r_q[0], j @ q @ j.T, atol=1e-9)
+    assert np.allclose(inverse(inverse(delta)[0])[0], delta)
+
+
+def test_window_holds_sparse_scans_and_releases_them_together() -> None:
+    window = SightingWindow(scans=3, min_sightings=3)
+    one = PointObservations(1.0, np.array([[4.0, 0.1]]), np.tile(R_POINT, (1, 1, 1)))
+    assert window.offer(one) is None
+    window.move(np.array([0.1, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-6]))
+    two = PointObservations(2.0, np.array([[3.0, 0.2], [5.0, -0.3]]), np.tile(R_POINT, (2, 1, 1)))
+    released = window.offer(two)
+    assert released is not None and len(window) == 0
+    assert released.groups.tolist() == [0, 1, 1]
+    assert released.observations.stamp == 2.0
+    # The held sighting was carried 0.1 m along: its range shrinks by about that much, and
+    # the carried covariance includes the motion's.
+    assert np.isclose(released.observations.measurements[0, 0], 3.9, atol=0.01)
+    assert released.observations.covariances[0, 0, 0] > R_POINT[0, 0]
+
+
+def test_sightings_of_different_held_scans_may_pair_with_one_landmark() -> None:
+    """A released window holds the same landmark twice (two scans): with groups both pair with
+    it; without, one sighting per landmark leaves the second unpaired."""
+    state = _mapped(np.array([[4.0, 0.0], [4.0, 2.0]]), np.diag([1e-4, 1e-4, 1e-6]))
+    z = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0], [4.0, 0.0], [4.0, 2.0]]))[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (3, 1, 1)))
+    for method in ("jcbb", "nn"):
+        grouped = associate_points(compat, state, _gates(method), np.array([0, 1, 1]))
+        assert grouped.pairs == [(0, 0), (1, 0), (2, 1)]
+        single = associate_points(compat, state, _gates(method))
+        assert len(single.pairs) == 2 and single.ambiguous == [1]
