@@ -262,10 +262,11 @@ class Slam:
         """associate → one batched update → new features → deletion."""
         assert self.state is not None
         state, lines = self.state, with_model_error(event.lines, self.config)
-        points, point_groups = self._points_to_decide(event.points)
+        points, point_groups = _points_to_decide(event.points, self.config, self.point_window)
         t0 = time.perf_counter()
-        line_assoc = self._associate(lines)
-        point_assoc = self._associate(points, point_groups)
+        landmarks, gates = self.mapper.landmark_feature, self._point_gates
+        line_assoc = _associate(state, lines, self.config, landmarks, gates)
+        point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = self._update(line_assoc, point_assoc, lines)
@@ -295,38 +296,6 @@ class Slam:
             )
         self.mapper.drop_stale_tentatives(state, self._step)
         return out
-
-    def _associate(
-        self,
-        obs: LineObservations | PointObservations | None,
-        groups: np.ndarray | None = None,
-    ) -> AssociationItem | None:
-        if obs is None:
-            return None
-        assert self.state is not None
-        state = self.state
-        gates = self._point_gates
-
-        def decide_points(compat: Compatibility) -> Association:
-            return associate_points(compat, state, gates, groups)
-
-        return associate_observations(
-            state, obs, self.config, self.mapper.landmark_feature, decide_points
-        )
-
-    def _points_to_decide(
-        self, points: PointObservations | None
-    ) -> tuple[PointObservations | None, np.ndarray | None]:
-        """The sightings to associate at this step: this scan's, or (``points.window_scans`` >
-        1, association by geometry) the held window's once it is released; None while held."""
-        if points is None or self.config.points.window_scans <= 1:
-            return points, None
-        if self.config.association.known and points.ids is not None:
-            return points, None
-        released = self.point_window.offer(points)
-        if released is None:
-            return None, None
-        return released.observations, released.groups
 
     def _update(
         self,
@@ -410,6 +379,39 @@ class Slam:
             self.counts,
             self._observed_truth,
         )
+
+
+def _associate(
+    state: JointState,
+    obs: LineObservations | PointObservations | None,
+    config: Config,
+    landmark_feature: dict[int, int],
+    gates: PointGates,
+    groups: np.ndarray | None = None,
+) -> AssociationItem | None:
+    """One kind's association at this step (points decided by slam/point_association.py)."""
+    if obs is None:
+        return None
+
+    def decide_points(compat: Compatibility) -> Association:
+        return associate_points(compat, state, gates, groups)
+
+    return associate_observations(state, obs, config, landmark_feature, decide_points)
+
+
+def _points_to_decide(
+    points: PointObservations | None, config: Config, window: SightingWindow
+) -> tuple[PointObservations | None, np.ndarray | None]:
+    """The sightings to associate at this step: this scan's, or (``points.window_scans`` > 1,
+    association by geometry) the held window's once it is released; None while held."""
+    if points is None or config.points.window_scans <= 1:
+        return points, None
+    if config.association.known and points.ids is not None:
+        return points, None
+    released = window.offer(points)
+    if released is None:
+        return None, None
+    return released.observations, released.groups
 
 
 def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> FloatArray:
