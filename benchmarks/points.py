@@ -10,9 +10,9 @@ wrong when the feature was created from another landmark's sighting).
     PYTHONPATH=src python benchmarks/points.py [--data ../shared/data] [--robots 1,2,3,4,5]
         [--methods nn,jcbb] [--set points.min_observations=3 ...] [--skip-victoria]
 
-Victoria Park without ids meets its targets only with wider odometry gates, passed to the
-unknown rows (the known row keeps the file's covariance):
-``--set source.victoria_odometry_sigma_scale=5`` (see sources/recommended.py).
+Victoria Park without ids needs wider odometry gates than the file's covariance: the source's
+profile for runs without ids scales it by 5 (``source.victoria_odometry_sigma_scale``; the known
+row keeps the file's covariance; see sources/recommended.py).
 
 Targets (issue 14): Victoria Park ≤ 180 features, ≤ 3 m from the known run, ≤ 30 s; MRCLAM
 robots 1–5 ≤ 10% wrong pairings and ATE ≤ 1.2× the known run's.
@@ -28,10 +28,10 @@ from typing import Any
 
 import yaml
 
-from lineslam.config import load_config, merge_overrides
+from lineslam.config import merge_overrides
+from lineslam.configure import layered_config
 from lineslam.evaluate import ate_rmse_aligned, run_metrics
 from lineslam.jobs.runner import run_source
-from lineslam.sources.recommended import recommended_config
 
 
 def _overrides(pairs: list[str]) -> dict[str, Any]:
@@ -47,7 +47,7 @@ def _overrides(pairs: list[str]) -> dict[str, Any]:
 
 
 def _run(path: Path, kind: str, overrides: dict[str, Any]) -> tuple[Any, dict[str, Any], float]:
-    config = load_config(None, overrides, base=recommended_config(kind))
+    config = layered_config(kind, overrides=overrides)
     t0 = time.perf_counter()
     result = run_source(path, kind, config)
     return result, run_metrics(result), time.perf_counter() - t0

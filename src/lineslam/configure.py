@@ -56,13 +56,20 @@ def layered_config(
     ``keep_source=False`` drops the recommendations' source section (the ROS node reads
     topics, not a file source).
     """
-    from lineslam.config import load_config
-    from lineslam.sources.recommended import recommended_config
+    from lineslam.config import load_config, merge_overrides
+    from lineslam.sources.recommended import recommended_config, recommended_without_ids
 
     base = recommended_config(kind, source_path)
     if not keep_source:
         base.pop("source", None)
-    return load_config(config_file, overrides, base=base)
+    config = load_config(config_file, overrides, base=base)
+    without_ids = recommended_without_ids(kind)
+    if not keep_source:
+        without_ids.pop("source", None)
+    if without_ids and not config.association.known:
+        # Decided after the file and options: they say whether ids are used (and still win).
+        config = load_config(config_file, overrides, base=merge_overrides(base, without_ids))
+    return config
 
 
 def build_config(

@@ -99,10 +99,9 @@ def run(
     """
     kind = source_kind or str(getattr(source, "kind", "sim"))
     if config is None:
-        from lineslam.config import load_config
-        from lineslam.sources.recommended import recommended_config
+        from lineslam.configure import layered_config
 
-        config = load_config(base=recommended_config(kind))
+        config = layered_config(kind)
     slam = slam_for(
         config,
         kind,

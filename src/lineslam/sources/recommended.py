@@ -85,13 +85,17 @@ _MRCLAM: dict[str, Any] = {
 
 _VICTORIA: dict[str, Any] = {
     "association": {"known": True},
-    # Without ids (--unknown-association): joint compatibility, a wide new-landmark gate and
-    # trees seen three times before they enter the map (466 → 326 features, 114 → 102 m from
-    # the known-association run). Re-finding trees after a loop needs wider gates than the
-    # file's odometry covariance gives: source.victoria_odometry_sigma_scale 3 / 4 / 5 gives
-    # 165 / 136 / 101 features, 24 / 15 / 1.9 m, 13 / 7 / 4% wrong pairings; but it makes the
-    # known-association filter pessimistic (NIS/dof 0.93 → 0.29 / 0.24 at 3 / 4), so it is
-    # not the default (benchmarks/points.py passes it to the runs without ids).
+}
+
+# Victoria Park without ids (--set association.known=false): joint compatibility, a wide
+# new-landmark gate and trees seen three times before they enter the map (466 → 326
+# features, 114 → 102 m from the known-association run). Re-finding trees after a loop needs
+# wider gates than the file's odometry covariance gives: source.victoria_odometry_sigma_scale
+# 3 / 4 / 5 gives 165 / 136 / 101 features, 24 / 15 / 1.9 m, 13 / 7 / 4% wrong pairings
+# (benchmarks/points.py). With ids the same scale makes the filter pessimistic (NIS/dof
+# 0.93 → 0.29 / 0.24 at 3 / 4), so it applies to runs without ids only.
+_VICTORIA_WITHOUT_IDS: dict[str, Any] = {
+    "source": {"victoria_odometry_sigma_scale": 5.0},
     "points": {"method": "jcbb", "min_observations": 3, "new_landmark_confidence": 0.99999},
 }
 
@@ -102,6 +106,19 @@ RECOMMENDED: dict[str, dict[str, Any]] = {
     "mrclam": _MRCLAM,
     "victoria": _VICTORIA,
 }
+
+
+#: Recommendations that apply only when the run associates by geometry (association.known off).
+RECOMMENDED_WITHOUT_IDS: dict[str, dict[str, Any]] = {
+    "victoria": _VICTORIA_WITHOUT_IDS,
+}
+
+
+def recommended_without_ids(kind: str) -> dict[str, Any]:
+    """The extra overrides for ``kind`` when observations are associated without their ids."""
+    import copy
+
+    return copy.deepcopy(RECOMMENDED_WITHOUT_IDS.get(kind, {}))
 
 
 def recommended_config(kind: str, path: Path | None = None) -> dict[str, Any]:
