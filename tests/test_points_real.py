@@ -92,6 +92,24 @@ def test_victoria_park_runs_to_the_end_with_a_consistent_filter(data_dir: Path) 
     assert np.all(np.isfinite(result.poses))
 
 
+@pytest.mark.slow
+def test_victoria_park_without_ids_maps_the_trees_once_and_follows_the_known_run(
+    data_dir: Path,
+) -> None:
+    # The source's profile for runs without ids (sources/recommended.py), nothing else set.
+    from lineslam.configure import layered_config
+    from lineslam.evaluate import ate_rmse_aligned
+
+    path = dataset(data_dir, "victoria-park/victoria_park.txt")
+    known = run_source(path, "victoria", layered_config("victoria"))
+    unknown_config = layered_config("victoria", overrides={"association": {"known": False}})
+    unknown = run_source(path, "victoria", unknown_config)
+    features = len(unknown.map)
+    assert 100 <= features <= 180  # 151 trees: neither tripled nor mostly lost
+    assert ate_rmse_aligned(unknown.poses, known.poses) < 3.0
+    assert ate_rmse_aligned(unknown.odometry_poses, known.poses) > 50.0  # the drift it removed
+
+
 def test_icp_odometry_beats_raw_odometry_on_intel(data_dir: Path) -> None:
     """The motion input alone (stage predict): ICP between consecutive scans, seeded by the raw
     odometry, against Kümmerle et al.'s relations (90 of them among the 910 scans)."""
