@@ -40,7 +40,7 @@ def main() -> int:
     parser.add_argument("--domain", type=int, default=77)
     args = parser.parse_args()
 
-    from tests.ros_harness import stop_process
+    from tests.proc_harness import stop_process
 
     from lineslam.jobs.export import default_data_dir
     from lineslam.ros2.player import bag_laser_pose

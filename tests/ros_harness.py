@@ -19,14 +19,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import math
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import time
 import xmlrpc.client
@@ -35,9 +31,29 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+if __package__ in (None, ""):  # run as a script (the probe): make `tests` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.proc_harness import (
+    PYTHON,
+    OwnedProcess,
+    Probe,
+    ProcessSession,
+    descendants,
+    free_port,
+    missing_modules,
+    require,
+    stop_process,
+    wait_until,
+    yaw,
+)
+
+__all__ = ["PYTHON", "Probe", "RosProcess", "RosSession", "descendants", "free_port", "ros"]
+__all__ += ["master_answers", "require_ros", "ros_session", "stop_process", "wait_until"]
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ROS_PACKAGE_DIR = REPO_ROOT / "src" / "lineslam" / "ros" / "package"
-PYTHON = sys.executable
+RosProcess = OwnedProcess
 
 ROS_EXECUTABLES = ("roscore", "rosbag", "roslaunch")
 ROS_MODULES = (
@@ -62,13 +78,7 @@ INSTALL_HINT = "install ROS 1 from Debian with: sudo bash .ci/install-ros.sh"
 def ros_missing() -> list[str]:
     """The ROS executables and Python modules that are missing (empty when ROS is usable)."""
     missing = [exe for exe in ROS_EXECUTABLES if shutil.which(exe) is None]
-    for module in ROS_MODULES:
-        try:
-            found = importlib.util.find_spec(module) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            missing.append(module)
+    missing += missing_modules(ROS_MODULES)
     return missing
 
 
@@ -79,27 +89,12 @@ def ros_available() -> bool:
 
 def require_ros() -> None:
     """Skip the calling test when ROS is absent; fail instead when LINESLAM_REQUIRE_ROS=1."""
-    import pytest
-
-    missing = ros_missing()
-    if not missing:
-        return
-    message = f"ROS 1 not usable, missing: {', '.join(missing)} ({INSTALL_HINT})"
-    if os.environ.get("LINESLAM_REQUIRE_ROS") == "1":
-        pytest.fail(f"LINESLAM_REQUIRE_ROS=1 but {message}")
-    pytest.skip(message)
+    require(ros_missing(), "ROS 1 not usable", INSTALL_HINT, "LINESLAM_REQUIRE_ROS")
 
 
 # ---------------------------------------------------------------------------------------------
 # Ports and the master
 # ---------------------------------------------------------------------------------------------
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on the loopback interface right now (the kernel picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
 
 
 class _TimeoutTransport(xmlrpc.client.Transport):
@@ -129,164 +124,16 @@ def master_answers(uri: str) -> bool:
     return code == 1
 
 
-def wait_until(
-    condition: Callable[[], bool], timeout: float, interval: float = 0.1, what: str = ""
-) -> None:
-    """Poll ``condition`` until it holds; raise TimeoutError naming ``what`` after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        if condition():
-            return
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what or condition}")
-        time.sleep(interval)
-
-
-# ---------------------------------------------------------------------------------------------
-# Processes
-# ---------------------------------------------------------------------------------------------
-
-
-def _group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _process_table() -> dict[int, tuple[int, int]]:
-    """{pid: (parent pid, start time in clock ticks)} of every process, from /proc."""
-    table: dict[int, tuple[int, int]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rfind(")") + 2 :].split()  # after "pid (comm) "
-        if fields[0] in ("Z", "X"):  # exited, waiting to be reaped: nothing left to stop
-            continue
-        table[int(entry.name)] = (int(fields[1]), int(fields[19]))
-    return table
-
-
-def descendants(pid: int) -> dict[int, int]:
-    """{pid: start time} of every process below ``pid`` (children, grandchildren, ...)."""
-    table = _process_table()
-    found: dict[int, int] = {}
-    frontier = [pid]
-    while frontier:
-        parent = frontier.pop()
-        for child, (ppid, started) in table.items():
-            if ppid == parent and child not in found:
-                found[child] = started
-                frontier.append(child)
-    return found
-
-
-def _same_process_alive(pid: int, started: int) -> bool:
-    """Whether ``pid`` still runs *and* is the process seen before (not a reused PID)."""
-    entry = _process_table().get(pid)
-    return entry is not None and entry[1] == started
-
-
-def stop_process(
-    proc: subprocess.Popen[bytes],
-    timeouts: tuple[float, float, float] = (10.0, 5.0, 5.0),
-) -> int | None:
-    """Stop ``proc`` and everything it started, by PID; return its exit code.
-
-    SIGINT first (what Ctrl-C sends: roscore and roslaunch then shut their children down
-    cleanly), then SIGTERM, then SIGKILL, each followed by a wait, sent to the process group
-    that ``start`` created with ``start_new_session`` (its id is the process's PID). roslaunch
-    puts each node in a session of its own, outside that group, so the PIDs of all descendants
-    are noted before the first signal, and any that outlive their parent are stopped the same
-    way, each by its PID (checked against its start time, so a reused PID is left alone).
-    """
-    pgid = proc.pid
-    below = descendants(proc.pid)
-    for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts, strict=True):
-        if proc.poll() is not None and not _group_alive(pgid):
-            break
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(pgid, sig)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if proc.poll() is not None and not _group_alive(pgid):
-                break
-            time.sleep(0.05)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=1.0)
-    below.update(
-        {pid: started for pid, started in descendants(proc.pid).items() if pid not in below}
-    )
-    for sig, timeout in zip((signal.SIGTERM, signal.SIGKILL), timeouts[1:], strict=True):
-        alive = [pid for pid, started in below.items() if _same_process_alive(pid, started)]
-        if not alive:
-            break
-        for pid in alive:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, sig)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and any(
-            _same_process_alive(pid, below[pid]) for pid in alive
-        ):
-            time.sleep(0.05)
-    return proc.returncode
-
-
 @dataclass
-class RosProcess:
-    """A process the test started: its Popen, its name and the file its output goes to."""
-
-    name: str
-    argv: list[str]
-    popen: subprocess.Popen[bytes]
-    log_path: Path
-
-    @property
-    def pid(self) -> int:
-        return self.popen.pid
-
-    def running(self) -> bool:
-        return self.popen.poll() is None
-
-    def output(self) -> str:
-        """Everything the process wrote so far (stdout and stderr together)."""
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return ""
-
-    def tail(self, lines: int = 40) -> str:
-        return "\n".join(self.output().splitlines()[-lines:])
-
-    def wait(self, timeout: float) -> int:
-        """Wait for the process to end by itself; raise TimeoutError with its output tail."""
-        try:
-            return self.popen.wait(timeout=timeout)
-        except subprocess.TimeoutExpired as err:
-            raise TimeoutError(
-                f"{self.name} still running after {timeout:.0f} s:\n{self.tail()}"
-            ) from err
-
-
-@dataclass
-class RosSession:
+class RosSession(ProcessSession):
     """One private ROS world: a roscore on a free loopback port and the processes started in it.
 
     Use as a context manager (or through the ``ros`` fixture); leaving it stops every process
     it started, newest first, and the master last.
     """
 
-    workdir: Path
     port: int = 0
     env: dict[str, str] = field(default_factory=dict)
-    processes: list[RosProcess] = field(default_factory=list)
     master: RosProcess | None = None
 
     @property
@@ -350,61 +197,17 @@ class RosSession:
             self.processes.remove(proc)
         raise RuntimeError(f"roscore did not start in {attempts} attempts:\n{last_output}")
 
-    def start(
-        self,
-        name: str,
-        argv: Sequence[str],
-        env: dict[str, str] | None = None,
-        cwd: Path | None = None,
-    ) -> RosProcess:
-        """Start ``argv`` in its own process group with the session's ROS environment.
-
-        Output goes to ``workdir/<name>.log``; stdin is /dev/null (as in CI, no TTY).
-        """
-        log_path = self.workdir / f"{name}.log"
-        index = 1
-        while log_path.exists():
-            index += 1
-            log_path = self.workdir / f"{name}-{index}.log"
-        full_env = dict(self.env)
-        if env:
-            full_env.update(env)
-        with log_path.open("wb") as log:
-            popen = subprocess.Popen(
-                list(argv),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=full_env,
-                cwd=str(cwd or self.workdir),
-                start_new_session=True,
-            )
-        process = RosProcess(name=name, argv=list(argv), popen=popen, log_path=log_path)
-        self.processes.append(process)
-        return process
-
-    def stop(self, process: RosProcess) -> int | None:
-        """Stop one process started by this session (and its process group)."""
-        code = stop_process(process.popen)
-        if process in self.processes:
-            self.processes.remove(process)
-        return code
+    def base_env(self) -> dict[str, str]:
+        return dict(self.env)
 
     def stop_all(self) -> None:
         """Stop every process this session started, newest first, then the master."""
-        while self.processes:
-            self.stop(self.processes[-1])
+        super().stop_all()
         if self.master is not None:
             stop_process(self.master.popen)
             self.master = None
 
     # -- convenience --------------------------------------------------------------------------
-
-    def python(
-        self, name: str, args: Sequence[str], env: dict[str, str] | None = None
-    ) -> RosProcess:
-        """Start the venv's Python (the one running the tests) with ``args``."""
-        return self.start(name, [PYTHON, *args], env=env)
 
     def node(self, args: Sequence[str] = (), name: str = "lineslam_node") -> RosProcess:
         """Start lineslam's ROS node (``python -m lineslam.ros.node``) with ROS remapping args."""
@@ -428,18 +231,7 @@ class RosSession:
 
         ``full`` records every pose of each nav_msgs/Path message (see ``_summarize``).
         """
-        out = self.workdir / f"{name}.jsonl"
-        spec = [f"{topic}={kind}" for topic, kind in topics.items()]
-        flags = ["--full"] if full else []
-        script = str(Path(__file__).resolve())
-        proc = self.python(name, [script, "probe", "--out", str(out), *flags, *spec])
-        probe = Probe(process=proc, path=out)
-        wait_until(
-            lambda: probe.ready() or not proc.running(), 30.0, what=f"probe {name} to subscribe"
-        )
-        if not proc.running():
-            raise RuntimeError(f"probe {name} died:\n{proc.tail()}")
-        return probe
+        return self.start_probe(Path(__file__).resolve(), topics, name, full, timeout=30.0)
 
     # -- master queries -----------------------------------------------------------------------
 
@@ -479,59 +271,6 @@ class RosSession:
         wait_until(lambda: bool(self.publishers(topic)), timeout, what=f"a publisher of {topic}")
 
 
-@dataclass
-class Probe:
-    """The reading side of a probe process: the messages it has written so far.
-
-    Reads the JSON-lines file incrementally (only what was appended since the last look), so
-    polling it often stays cheap while a bag plays.
-    """
-
-    process: RosProcess
-    path: Path
-    _rows: list[dict[str, Any]] = field(default_factory=list)
-    _offset: int = 0
-
-    def ready(self) -> bool:
-        return any(row.get("event") == "ready" for row in self.rows())
-
-    def rows(self) -> list[dict[str, Any]]:
-        """Every row written so far (messages and events)."""
-        try:
-            with self.path.open("rb") as handle:
-                handle.seek(self._offset)
-                chunk = handle.read()
-        except FileNotFoundError:
-            return self._rows
-        end = chunk.rfind(b"\n")
-        if end >= 0:  # a line without its newline is still being written: leave it
-            for line in chunk[: end + 1].splitlines():
-                with contextlib.suppress(json.JSONDecodeError):
-                    self._rows.append(json.loads(line))
-            self._offset += end + 1
-        return self._rows
-
-    def messages(self, topic: str) -> list[dict[str, Any]]:
-        """Summaries of the messages received on ``topic``, oldest first."""
-        return [row for row in self.rows() if row.get("topic") == topic]
-
-    def count(self, topic: str) -> int:
-        return len(self.messages(topic))
-
-    def last(self, topic: str) -> dict[str, Any] | None:
-        rows = self.messages(topic)
-        return rows[-1] if rows else None
-
-    def wait_for(self, topic: str, count: int = 1, timeout: float = 60.0) -> list[dict[str, Any]]:
-        """Wait until ``count`` messages arrived on ``topic``; return them all."""
-        wait_until(
-            lambda: self.count(topic) >= count,
-            timeout,
-            what=f"{count} message(s) on {topic} (got {self.count(topic)})",
-        )
-        return self.messages(topic)
-
-
 @contextlib.contextmanager
 def ros_session(workdir: Path) -> Iterator[RosSession]:
     """A RosSession with its master running; every process is stopped on exit."""
@@ -565,10 +304,6 @@ ros = _fixture()
 # ---------------------------------------------------------------------------------------------
 
 
-def _yaw(q: Any) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-
-
 def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
     """A JSON-able digest of one message: what the tests assert on.
 
@@ -581,7 +316,7 @@ def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
         return {
             "stamp": msg.header.stamp.to_sec(),
             "frame": msg.header.frame_id,
-            "pose": [p.position.x, p.position.y, _yaw(p.orientation)],
+            "pose": [p.position.x, p.position.y, yaw(p.orientation)],
             "cov_diag": [cov[0], cov[7], cov[35]],
         }
     if kind == "nav_msgs/Odometry":
@@ -590,12 +325,12 @@ def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
             "stamp": msg.header.stamp.to_sec(),
             "frame": msg.header.frame_id,
             "child": msg.child_frame_id,
-            "pose": [p.position.x, p.position.y, _yaw(p.orientation)],
+            "pose": [p.position.x, p.position.y, yaw(p.orientation)],
         }
     if kind == "nav_msgs/Path":
         last = msg.poses[-1].pose if msg.poses else None
         poses = (
-            [[q.pose.position.x, q.pose.position.y, _yaw(q.pose.orientation)] for q in msg.poses]
+            [[q.pose.position.x, q.pose.position.y, yaw(q.pose.orientation)] for q in msg.poses]
             if full
             else None
         )
@@ -606,7 +341,7 @@ def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
             "length": len(msg.poses),
             "last": None
             if last is None
-            else [last.position.x, last.position.y, _yaw(last.orientation)],
+            else [last.position.x, last.position.y, yaw(last.orientation)],
         }
     if kind == "visualization_msgs/MarkerArray":
         namespaces: dict[str, int] = {}
@@ -633,7 +368,7 @@ def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
                     "pose": [
                         t.transform.translation.x,
                         t.transform.translation.y,
-                        _yaw(t.transform.rotation),
+                        yaw(t.transform.rotation),
                     ],
                 }
                 for t in msg.transforms

@@ -5,7 +5,7 @@ users of this machine, never see each other's topics), DDS discovery on the loop
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, and ``ROS_LOCALHOST_ONLY=1`` for distributions
 before Jazzy: no multicast onto the network), Fast DDS as the middleware, and its own ROS_HOME
 and log folder. Processes start in their own process group and are stopped by PID (SIGINT,
-SIGTERM, SIGKILL) when the test ends, pass or fail (``tests.ros_harness.stop_process``).
+SIGTERM, SIGKILL) when the test ends, pass or fail (``tests.proc_harness.stop_process``).
 
 The pytest process never creates an rclpy context; it reads what a *probe* process (this file
 run as a script with the same Python) writes: one JSON line per received message.
@@ -18,12 +18,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import itertools
 import json
-import math
 import os
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -34,15 +31,20 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script (the probe): make `tests` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tests.ros_harness import (
-    RosProcess,
-    _same_process_alive,
+from tests.proc_harness import (
+    PYTHON,
+    OwnedProcess,
+    Probe,
+    ProcessSession,
     descendants,
-    stop_process,
-    wait_until,
+    missing_modules,
+    require,
+    same_process_alive,
+    yaw,
 )
 
-PYTHON = sys.executable
+__all__ = ["PYTHON", "Probe", "Ros2Session", "descendants_alive", "require_ros2", "ros2"]
+
 ROS2_MODULES = (
     "rclpy",
     "rmw_fastrtps_cpp",
@@ -58,28 +60,14 @@ _domains = itertools.count()
 
 def ros2_missing() -> list[str]:
     """The ROS 2 Python modules missing from this interpreter (empty when usable)."""
-    missing = []
-    for module in ROS2_MODULES:
-        try:
-            found = importlib.util.find_spec(module) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            missing.append(module)
-    return missing
+    return missing_modules(ROS2_MODULES)
 
 
 def require_ros2() -> None:
     """Skip the calling test without ROS 2; fail instead when LINESLAM_REQUIRE_ROS2=1."""
-    import pytest
-
-    missing = ros2_missing()
-    if not missing:
-        return
-    message = f"ROS 2 not usable from {PYTHON}, missing: {', '.join(missing)} ({INSTALL_HINT})"
-    if os.environ.get("LINESLAM_REQUIRE_ROS2") == "1":
-        pytest.fail(f"LINESLAM_REQUIRE_ROS2=1 but {message}")
-    pytest.skip(message)
+    require(
+        ros2_missing(), f"ROS 2 not usable from {PYTHON}", INSTALL_HINT, "LINESLAM_REQUIRE_ROS2"
+    )
 
 
 def domain_id() -> int:
@@ -92,12 +80,13 @@ def domain_id() -> int:
 
 
 @dataclass
-class Ros2Session:
+class Ros2Session(ProcessSession):
     """One private ROS 2 world: a DDS domain and the processes started in it."""
 
-    workdir: Path
     domain: int = field(default_factory=domain_id)
-    processes: list[RosProcess] = field(default_factory=list)
+
+    def base_env(self) -> dict[str, str]:
+        return self.env
 
     @property
     def env(self) -> dict[str, str]:
@@ -116,79 +105,29 @@ class Ros2Session:
         env.pop("ROS_STATIC_PEERS", None)
         return env
 
-    def start(
-        self, name: str, argv: Sequence[str], env: dict[str, str] | None = None
-    ) -> RosProcess:
-        """Start ``argv`` in its own process group; output to ``workdir/<name>.log``."""
-        log_path = self.workdir / f"{name}.log"
-        index = 1
-        while log_path.exists():
-            index += 1
-            log_path = self.workdir / f"{name}-{index}.log"
-        full_env = self.env
-        if env:
-            full_env.update(env)
-        with log_path.open("wb") as log:
-            popen = subprocess.Popen(
-                list(argv),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=full_env,
-                cwd=str(self.workdir),
-                start_new_session=True,
-            )
-        process = RosProcess(name=name, argv=list(argv), popen=popen, log_path=log_path)
-        self.processes.append(process)
-        return process
-
-    def python(
-        self, name: str, args: Sequence[str], env: dict[str, str] | None = None
-    ) -> RosProcess:
-        return self.start(name, [PYTHON, *args], env=env)
-
-    def node(self, params: dict[str, Any] | None = None, name: str = "lineslam_node") -> RosProcess:
+    def node(
+        self, params: dict[str, Any] | None = None, name: str = "lineslam_node"
+    ) -> OwnedProcess:
         """``python -m lineslam.ros2.node --ros-args -p k:=v ...``."""
         args = ["-m", "lineslam.ros2.node", "--ros-args"]
         for key, value in (params or {}).items():
             args += ["-p", f"{key}:={_param_text(value)}"]
         return self.python(name, args)
 
-    def play(self, bag: Path, rate: float, name: str = "player") -> RosProcess:
+    def play(self, bag: Path, rate: float, name: str = "player") -> OwnedProcess:
         """``python -m lineslam.ros2.player BAG --rate R`` (waits for subscribers)."""
         args = ["-m", "lineslam.ros2.player", str(bag), "--rate", f"{rate:g}", "--delay", "1.0"]
         return self.python(name, args)
 
     def probe(self, topics: dict[str, str], name: str = "probe", full: bool = False) -> Probe:
         """Subscribe to ``topics`` ({topic: "pkg/Type"}) in a probe process."""
-        out = self.workdir / f"{name}.jsonl"
-        spec = [f"{topic}={kind}" for topic, kind in topics.items()]
-        script = str(Path(__file__).resolve())
-        proc = self.python(
-            name, [script, "probe", "--out", str(out), *(["--full"] if full else []), *spec]
-        )
-        probe = Probe(process=proc, path=out)
-        wait_until(lambda: probe.ready() or not proc.running(), 60.0, what=f"probe {name}")
-        if not proc.running():
-            raise RuntimeError(f"probe {name} died:\n{proc.tail()}")
-        return probe
-
-    def stop(self, process: RosProcess) -> int | None:
-        code = stop_process(process.popen)
-        if process in self.processes:
-            self.processes.remove(process)
-        return code
-
-    def stop_all(self) -> None:
-        """Stop every process this session started, newest first."""
-        while self.processes:
-            self.stop(self.processes[-1])
+        return self.start_probe(Path(__file__).resolve(), topics, name, full, timeout=60.0)
 
 
-def descendants_alive(process: RosProcess) -> list[Callable[[], bool]]:
+def descendants_alive(process: OwnedProcess) -> list[Callable[[], bool]]:
     """For each process below ``process`` now: a check whether that same process still runs."""
     return [
-        (lambda pid=pid, started=started: _same_process_alive(pid, started))
+        (lambda pid=pid, started=started: same_process_alive(pid, started))
         for pid, started in descendants(process.pid).items()
     ]
 
@@ -199,48 +138,6 @@ def _param_text(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(repr(float(v)) for v in value) + "]"
     return str(value)
-
-
-@dataclass
-class Probe:
-    """The reading side of a probe process: the messages it has written so far."""
-
-    process: RosProcess
-    path: Path
-    _rows: list[dict[str, Any]] = field(default_factory=list)
-    _offset: int = 0
-
-    def ready(self) -> bool:
-        return any(row.get("event") == "ready" for row in self.rows())
-
-    def rows(self) -> list[dict[str, Any]]:
-        try:
-            with self.path.open("rb") as handle:
-                handle.seek(self._offset)
-                chunk = handle.read()
-        except FileNotFoundError:
-            return self._rows
-        end = chunk.rfind(b"\n")
-        if end >= 0:
-            for line in chunk[: end + 1].splitlines():
-                with contextlib.suppress(json.JSONDecodeError):
-                    self._rows.append(json.loads(line))
-            self._offset += end + 1
-        return self._rows
-
-    def messages(self, topic: str) -> list[dict[str, Any]]:
-        return [row for row in self.rows() if row.get("topic") == topic]
-
-    def count(self, topic: str) -> int:
-        return len(self.messages(topic))
-
-    def wait_for(self, topic: str, count: int = 1, timeout: float = 60.0) -> list[dict[str, Any]]:
-        wait_until(
-            lambda: self.count(topic) >= count,
-            timeout,
-            what=f"{count} message(s) on {topic} (got {self.count(topic)})",
-        )
-        return self.messages(topic)
 
 
 @contextlib.contextmanager
@@ -274,10 +171,6 @@ ros2 = _fixture()
 # ---------------------------------------------------------------------------------------------
 
 
-def _yaw(q: Any) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-
-
 def _stamp(msg: Any) -> float:
     return float(msg.header.stamp.sec) + 1e-9 * float(msg.header.stamp.nanosec)
 
@@ -289,17 +182,17 @@ def _summarize(kind: str, msg: Any, full: bool) -> dict[str, Any]:
         return {
             "stamp": _stamp(msg),
             "frame": msg.header.frame_id,
-            "pose": [p.position.x, p.position.y, _yaw(p.orientation)],
+            "pose": [p.position.x, p.position.y, yaw(p.orientation)],
             "cov": [float(v) for v in msg.pose.covariance],
         }
     if kind == "nav_msgs/Odometry":
         p = msg.pose.pose
-        return {"stamp": _stamp(msg), "pose": [p.position.x, p.position.y, _yaw(p.orientation)]}
+        return {"stamp": _stamp(msg), "pose": [p.position.x, p.position.y, yaw(p.orientation)]}
     if kind == "nav_msgs/Path":
         poses = None
         if full:
             poses = [
-                [q.pose.position.x, q.pose.position.y, _yaw(q.pose.orientation)] for q in msg.poses
+                [q.pose.position.x, q.pose.position.y, yaw(q.pose.orientation)] for q in msg.poses
             ]
         return {"stamp": _stamp(msg), "length": len(msg.poses), "poses": poses}
     if kind == "visualization_msgs/MarkerArray":

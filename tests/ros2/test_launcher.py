@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from tests.conftest import dataset
+from tests.proc_harness import wait_until
 from tests.ros2.harness import (
     PYTHON,
     Ros2Session,
     descendants_alive,
     ros2,  # noqa: F401  (pytest fixture)
 )
-from tests.ros_harness import wait_until
 
 pytestmark = pytest.mark.ros2
 
