@@ -24,23 +24,24 @@ import numpy as np
 import pytest
 
 from tests.conftest import dataset
+from tests.node_checks import (
+    MAP,
+    OUTPUTS,
+    PATH,
+    POSE,
+    assert_final_pose_matches,
+    assert_markers_flowed,
+    run_offline,
+    settle,
+)
 from tests.ros_harness import (
-    Probe,
     RosSession,
     ros,  # noqa: F401  (pytest fixture)
 )
 
 pytestmark = pytest.mark.ros
 
-POSE = "/lineslam/pose"
-MAP = "/lineslam/map"
-PATH = "/lineslam/path"
-OUTPUTS = {
-    POSE: "geometry_msgs/PoseWithCovarianceStamped",
-    MAP: "visualization_msgs/MarkerArray",
-    PATH: "nav_msgs/Path",
-    "/tf": "tf2_msgs/TFMessage",
-}
+OUTPUTS = {**OUTPUTS, "/tf": "tf2_msgs/TFMessage"}
 #: The node and `lineslam run` see the same records, so they agree to rounding.
 POSITION_TOL_M = 1e-6
 ANGLE_TOL_RAD = 1e-6
@@ -63,46 +64,21 @@ def play_and_wait(session: RosSession, bag: Path, rate: float) -> tuple[float, f
     return start, time.time()
 
 
-def settle(probe: Probe, topic: str, quiet: float = 2.5, timeout: float = 60.0) -> None:
-    """Wait until nothing new arrived on ``topic`` for ``quiet`` seconds (the node caught up)."""
-    deadline = time.monotonic() + timeout
-    last = (-1, time.monotonic())
-    while time.monotonic() < deadline:
-        count = probe.count(topic)
-        if count != last[0]:
-            last = (count, time.monotonic())
-        elif time.monotonic() - last[1] > quiet:
-            return
-        time.sleep(0.25)
-    raise TimeoutError(f"{topic} never went quiet")
-
-
 def test_node_matches_lineslam_run_on_a_real_bag(ros: RosSession, data_dir: Path) -> None:  # noqa: F811
-    from lineslam.configure import build_config
-    from lineslam.jobs.runner import run
-    from lineslam.sources import open_source
-
     bag = dataset(data_dir, "mrpt-sena/sena.bag")
-    config, kind = build_config(None, bag, {})  # exactly what `lineslam run sena.bag` uses
-    assert kind == "rosbag"
-    with open_source(bag, config.source) as source:
-        expected = run(source, config, source_kind=kind)
-    assert expected.steps > 200
+    expected = run_offline(bag)  # exactly what `lineslam run sena.bag` computes
 
     node = start_node(ros)
     probe = ros.probe(OUTPUTS)
     time.sleep(1.0)  # let the probe's connections to the node's publishers come up
     start, end = play_and_wait(ros, bag, rate=5.0)
-    settle(probe, POSE)
+    settle(probe, POSE, quiet=2.5, timeout=60.0)
     assert node.running(), node.tail()
 
     poses = probe.messages(POSE)
     assert len(poses) == expected.steps
     final = poses[-1]
-    assert final["frame"] == "map"
-    assert final["stamp"] == pytest.approx(expected.stamps[-1], abs=1e-6)
-    np.testing.assert_allclose(final["pose"][:2], expected.poses[-1, :2], atol=POSITION_TOL_M)
-    assert abs(math.remainder(final["pose"][2] - expected.poses[-1, 2], math.tau)) < ANGLE_TOL_RAD
+    assert_final_pose_matches(final, expected, POSITION_TOL_M, ANGLE_TOL_RAD)
     np.testing.assert_allclose(
         final["cov_diag"], np.diag(expected.covariances[-1]), rtol=1e-6, atol=1e-12
     )
@@ -113,12 +89,7 @@ def test_node_matches_lineslam_run_on_a_real_bag(ros: RosSession, data_dir: Path
     np.testing.assert_allclose(np.array(path["poses"])[:, :2], expected.poses[:, :2], atol=1e-6)
 
     # Markers kept flowing during playback, not in one burst at the end.
-    maps = probe.messages(MAP)
-    assert len(maps) >= 0.9 * expected.steps
-    during = [m for m in maps if start <= m["received"] <= end]
-    assert len(during) >= 0.5 * expected.steps
-    assert maps[-1]["namespaces"].get("segments") == 1
-    assert maps[-1]["namespaces"].get("ids", 0) == len(expected.map)
+    assert_markers_flowed(probe.messages(MAP), expected, start, end, during_share=0.5)
 
     # map→odom on /tf, as the map frame's link to the odometry frame.
     map_to_odom = [
@@ -207,7 +178,7 @@ def test_node_survives_dropped_late_out_of_order_and_empty_messages(
     probe = ros.probe(OUTPUTS)
     time.sleep(1.0)
     play_and_wait(ros, bad, rate=5.0)
-    settle(probe, POSE)
+    settle(probe, POSE, quiet=2.5, timeout=60.0)
 
     assert node.running(), node.tail()
     log = node.output()

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -18,9 +17,18 @@ import numpy as np
 import pytest
 
 from tests.conftest import dataset
+from tests.node_checks import (
+    MAP,
+    OUTPUTS,
+    PATH,
+    POSE,
+    assert_final_pose_matches,
+    assert_markers_flowed,
+    run_offline,
+    settle,
+)
 from tests.ros2.bags import bad_bag, convert_to_ros2
 from tests.ros2.harness import (
-    Probe,
     Ros2Session,
     require_ros2,
     ros2,  # noqa: F401  (pytest fixture)
@@ -28,14 +36,6 @@ from tests.ros2.harness import (
 
 pytestmark = pytest.mark.ros2
 
-POSE = "/lineslam/pose"
-MAP = "/lineslam/map"
-PATH = "/lineslam/path"
-OUTPUTS = {
-    POSE: "geometry_msgs/PoseWithCovarianceStamped",
-    MAP: "visualization_msgs/MarkerArray",
-    PATH: "nav_msgs/Path",
-}
 TOL = 1e-6
 
 
@@ -44,20 +44,6 @@ def sena_ros2(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Path:
     require_ros2()
     bag = dataset(data_dir, "mrpt-sena/sena.bag")
     return convert_to_ros2(bag, tmp_path_factory.mktemp("bags") / "sena")
-
-
-def settle(probe: Probe, topic: str, quiet: float = 4.0, timeout: float = 180.0) -> None:
-    """Wait until nothing new arrived on ``topic`` for ``quiet`` seconds (the node caught up)."""
-    deadline = time.monotonic() + timeout
-    last = (-1, time.monotonic())
-    while time.monotonic() < deadline:
-        count = probe.count(topic)
-        if count != last[0]:
-            last = (count, time.monotonic())
-        elif count > 0 and time.monotonic() - last[1] > quiet:
-            return
-        time.sleep(0.25)
-    raise TimeoutError(f"{topic} never went quiet (got {probe.count(topic)})")
 
 
 def play(session: Ros2Session, bag: Path, rate: float) -> tuple[float, float]:
@@ -70,32 +56,22 @@ def play(session: Ros2Session, bag: Path, rate: float) -> tuple[float, float]:
 
 
 def test_node_matches_lineslam_run_on_sena(ros2: Ros2Session, sena_ros2: Path) -> None:  # noqa: F811
-    from lineslam.configure import build_config
-    from lineslam.jobs.runner import run
     from lineslam.ros2.player import bag_laser_pose
-    from lineslam.sources import open_source
 
-    config, kind = build_config(None, sena_ros2, {})  # what `lineslam run BAG` uses
-    assert kind == "rosbag"
-    with open_source(sena_ros2, config.source) as source:
-        expected = run(source, config, source_kind=kind)
-    assert expected.steps > 200
+    expected = run_offline(sena_ros2)  # what `lineslam run BAG` computes
 
     laser = bag_laser_pose(sena_ros2)
     assert laser[0] == pytest.approx(0.78, abs=0.01)  # SENA's laser sits ahead of the base
     node = ros2.node({"laser_pose": list(laser)})
     probe = ros2.probe(OUTPUTS)
     start, end = play(ros2, sena_ros2, rate=5.0)
-    settle(probe, POSE)
+    settle(probe, POSE, quiet=4.0, timeout=180.0, need_messages=True)
     assert node.running(), node.tail()
 
     poses = probe.messages(POSE)
     assert len(poses) == expected.steps
     final = poses[-1]
-    assert final["frame"] == "map"
-    assert final["stamp"] == pytest.approx(expected.stamps[-1], abs=1e-6)
-    np.testing.assert_allclose(final["pose"][:2], expected.poses[-1, :2], atol=TOL)
-    assert abs(math.remainder(final["pose"][2] - expected.poses[-1, 2], math.tau)) < TOL
+    assert_final_pose_matches(final, expected, TOL, TOL)
     cov = np.array(final["cov"]).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
     np.testing.assert_allclose(cov, expected.covariances[-1], rtol=1e-6, atol=1e-12)
     stamps = np.array([p["stamp"] for p in poses])
@@ -111,12 +87,7 @@ def test_node_matches_lineslam_run_on_sena(ros2: Ros2Session, sena_ros2: Path) -
     )
 
     # Markers kept flowing during playback, not in one burst at the end.
-    maps = probe.messages(MAP)
-    assert len(maps) >= 0.9 * expected.steps
-    during = [m for m in maps if start <= m["received"] <= end]
-    assert len(during) >= 0.3 * expected.steps
-    assert maps[-1]["namespaces"].get("segments") == 1
-    assert maps[-1]["namespaces"].get("ids", 0) == len(expected.map)
+    assert_markers_flowed(probe.messages(MAP), expected, start, end, during_share=0.3)
 
 
 def test_node_survives_dropped_late_reordered_and_broken_messages(
@@ -130,7 +101,7 @@ def test_node_survives_dropped_late_reordered_and_broken_messages(
     node = ros2.node({"laser_pose": [0.78, 0.0, 0.0]})
     probe = ros2.probe(OUTPUTS)
     play(ros2, bad, rate=5.0)
-    settle(probe, POSE)
+    settle(probe, POSE, quiet=4.0, timeout=180.0, need_messages=True)
 
     assert node.running(), node.tail()
     log = node.output()
