@@ -16,8 +16,6 @@ a demo can run without a keyboard. The world steps ``~rate`` times per second of
 from __future__ import annotations
 
 import sys
-import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -39,7 +37,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 
 from lineslam.config import load_config
 from lineslam.ros import convert
-from lineslam.ros_common.sim import RouteFollower
+from lineslam.ros_common.sim import RouteFollower, VelocityCommand
 from lineslam.sim.robot import SimConfig, SimulatedRobot, default_route
 from lineslam.sim.world import World, default_world
 
@@ -61,13 +59,10 @@ class SimNode:
         self.config = config
         self.world = world
         self.rate = rate
-        self.cmd_timeout = cmd_timeout
         self.frames = frames
         self.robot = SimulatedRobot(world, config)
-        self.follower = RouteFollower(default_route(), config.speed_mps) if autodrive else None
-        self._cmd = (0.0, 0.0)
-        self._cmd_time = -np.inf
-        self._lock = threading.Lock()
+        follower = RouteFollower(default_route(), config.speed_mps) if autodrive else None
+        self.commands = VelocityCommand(cmd_timeout, follower)
         self._stamp0 = rospy.Time.now().to_sec()
         self._sim0 = self.robot.stamp
         self._velocity = (0.0, 0.0)
@@ -90,24 +85,12 @@ class SimNode:
         )
 
     def _on_cmd(self, msg: Twist) -> None:
-        v, omega = float(msg.linear.x), float(msg.angular.z)
-        if not (np.isfinite(v) and np.isfinite(omega)):
+        if not self.commands.receive(float(msg.linear.x), float(msg.angular.z)):
             rospy.logwarn_throttle(5.0, "simulator: ignoring a non-finite /cmd_vel")
-            return
-        with self._lock:
-            self._cmd = (v, omega)
-            self._cmd_time = time.monotonic()
 
     def command(self) -> tuple[float, float]:
         """The velocity to apply now: the latest fresh /cmd_vel, else autodrive, else stop."""
-        with self._lock:
-            fresh = time.monotonic() - self._cmd_time <= self.cmd_timeout
-            cmd = self._cmd
-        if fresh:
-            return cmd
-        if self.follower is not None:
-            return self.follower.command(self.robot.pose)
-        return (0.0, 0.0)
+        return self.commands.now(self.robot.pose)
 
     def ros_time(self, sim_stamp: float) -> rospy.Time:
         return rospy.Time.from_sec(self._stamp0 + (sim_stamp - self._sim0))
@@ -179,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "simulator: %d walls, %.0f Hz, autodrive %s; drive it on /cmd_vel",
         len(node.world),
         node.rate,
-        "on" if node.follower is not None else "off",
+        "on" if node.commands.follower is not None else "off",
     )
     node.spin()
     return 0

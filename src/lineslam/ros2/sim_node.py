@@ -14,7 +14,6 @@ Run: ``python -m lineslam.ros2.sim_node --ros-args -p rate:=10.0 -p autodrive:=t
 from __future__ import annotations
 
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,7 +39,7 @@ from lineslam.config import load_config
 from lineslam.records import OdometryRecord, ScanRecord, TruthRecord
 from lineslam.ros2 import convert
 from lineslam.ros2.node import scan_qos, spin_in_background
-from lineslam.ros_common.sim import RouteFollower
+from lineslam.ros_common.sim import RouteFollower, VelocityCommand
 from lineslam.sim.robot import SimConfig, SimulatedRobot, default_route
 from lineslam.sim.world import default_world
 
@@ -75,14 +74,11 @@ class SimNode(Node):
             sim = SimConfig.model_validate({**sim.model_dump(), "seed": int(p["seed"])})
         self.frames = {k: str(p[f"{k}_frame"]) for k in ("odom", "base", "laser", "truth")}
         self.frames["truth_child"] = str(p["truth_child_frame"])
-        self.cmd_timeout = float(p["cmd_timeout"])
         self.world = default_world()
         self.robot = SimulatedRobot(self.world, sim)
-        self.follower = RouteFollower(default_route(), sim.speed_mps) if p["autodrive"] else None
+        follower = RouteFollower(default_route(), sim.speed_mps) if p["autodrive"] else None
+        self.commands = VelocityCommand(float(p["cmd_timeout"]), follower)
         self.laser_pose = np.asarray(sim.laser_pose, dtype=float)
-        self._cmd = (0.0, 0.0)
-        self._cmd_time = -np.inf
-        self._lock = threading.Lock()
         self._velocity = (0.0, 0.0)
         self._stamp0 = time.time()
         self._sim0 = self.robot.stamp
@@ -117,24 +113,12 @@ class SimNode(Node):
             self.tf_static_pub.publish(tf_type(transforms=[mount]))
 
     def _on_cmd(self, msg: Twist) -> None:
-        v, omega = float(msg.linear.x), float(msg.angular.z)
-        if not (np.isfinite(v) and np.isfinite(omega)):
+        if not self.commands.receive(float(msg.linear.x), float(msg.angular.z)):
             self.get_logger().warning("simulator: ignoring a non-finite /cmd_vel")
-            return
-        with self._lock:
-            self._cmd = (v, omega)
-            self._cmd_time = time.monotonic()
 
     def command(self) -> tuple[float, float]:
         """The velocity to apply now: the latest fresh /cmd_vel, else autodrive, else stop."""
-        with self._lock:
-            fresh = time.monotonic() - self._cmd_time <= self.cmd_timeout
-            cmd = self._cmd
-        if fresh:
-            return cmd
-        if self.follower is not None:
-            return self.follower.command(self.robot.pose)
-        return (0.0, 0.0)
+        return self.commands.now(self.robot.pose)
 
     def publish(self, record: object) -> None:
         build, frames = convert.BUILD, self.frames
@@ -188,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     node.get_logger().info(
         f"simulator: {len(node.world)} walls, {node.rate:g} Hz, autodrive "
-        f"{'on' if node.follower is not None else 'off'}, laser at "
+        f"{'on' if node.commands.follower is not None else 'off'}, laser at "
         f"{[round(float(v), 4) for v in node.laser_pose]} in {node.frames['base']}; "
         "drive it on /cmd_vel"
     )
