@@ -16,7 +16,6 @@ This module is a user interface, so it prints to the terminal.
 
 from __future__ import annotations
 
-import contextlib
 import sys
 from collections.abc import Sequence
 
@@ -29,7 +28,7 @@ try:
 except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS_HINT}") from err
 
-from lineslam.ros_common.teleop import HELP, TeleopState, has_terminal, raw_terminal, read_key
+from lineslam.ros_common.teleop import TeleopState, drive_from_keyboard, has_terminal
 
 
 def twist(state: TeleopState) -> Twist:
@@ -53,25 +52,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         rospy.spin()
         return 0
     pub = rospy.Publisher(topic, Twist, queue_size=1)
-    state = TeleopState()
-    print(f"lineslam teleop on {topic}\n{HELP}")
-    period = 1.0 / rate if rate > 0 else 0.1
-    try:
-        with raw_terminal():
-            while not rospy.is_shutdown():
-                char = read_key(period)
-                if char == "\x03":  # Ctrl-C in cbreak mode
-                    break
-                if char is not None and state.key(char.lower()):
-                    print(f"\rv = {state.v:+.2f} m/s   ω = {state.omega:+.2f} rad/s   ", end="")
-                    sys.stdout.flush()
-                pub.publish(twist(state))
-    except (KeyboardInterrupt, rospy.ROSInterruptException):
-        pass
-    finally:
-        with contextlib.suppress(Exception):
-            pub.publish(Twist())  # leave the robot stopped
-        print()
+    drive_from_keyboard(
+        topic,
+        rate,
+        publish=lambda state: pub.publish(twist(state)),
+        running=lambda: not rospy.is_shutdown(),
+        interrupts=(KeyboardInterrupt, rospy.ROSInterruptException),
+    )
     return 0
 
 

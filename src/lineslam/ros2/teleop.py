@@ -25,7 +25,7 @@ try:
 except ImportError as err:  # pragma: no cover - depends on the machine
     raise DependencyError(f"{err.name or err}: {ROS2_HINT}") from err
 
-from lineslam.ros_common.teleop import HELP, TeleopState, has_terminal, raw_terminal, read_key
+from lineslam.ros_common.teleop import TeleopState, drive_from_keyboard, has_terminal
 
 
 def twist(state: TeleopState) -> Twist:
@@ -52,25 +52,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 0
     pub = node.create_publisher(Twist, topic, 1)
-    state = TeleopState()
-    print(f"lineslam teleop on {topic}\n{HELP}")
-    period = 1.0 / rate if rate > 0 else 0.1
     try:
-        with raw_terminal():
-            while rclpy.ok():
-                char = read_key(period)
-                if char == "\x03":  # Ctrl-C in cbreak mode
-                    break
-                if char is not None and state.key(char.lower()):
-                    print(f"\rv = {state.v:+.2f} m/s   ω = {state.omega:+.2f} rad/s   ", end="")
-                    sys.stdout.flush()
-                pub.publish(twist(state))
-    except KeyboardInterrupt:
-        pass
+        drive_from_keyboard(
+            topic, rate, publish=lambda state: pub.publish(twist(state)), running=rclpy.ok
+        )
     finally:
-        with contextlib.suppress(Exception):
-            pub.publish(Twist())  # leave the robot stopped
-        print()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

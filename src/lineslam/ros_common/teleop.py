@@ -13,7 +13,7 @@ import select
 import sys
 import termios
 import tty
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 HELP = __doc__.split("\n\n")[1] if __doc__ else ""
@@ -81,3 +81,36 @@ def read_key(timeout: float) -> str | None:
     if not ready:
         return None
     return sys.stdin.read(1)
+
+
+def drive_from_keyboard(
+    topic: str,
+    rate: float,
+    publish: Callable[[TeleopState], None],
+    running: Callable[[], bool],
+    interrupts: tuple[type[BaseException], ...] = (KeyboardInterrupt,),
+) -> None:
+    """Read keys until Ctrl-C (or ``running()`` turns false), publishing the command at ``rate`` Hz.
+
+    The command is republished even without a key, since the simulator, like a real base, stops
+    when commands stop coming. On the way out a stop is published, so the robot is left still.
+    """
+    state = TeleopState()
+    print(f"lineslam teleop on {topic}\n{HELP}")
+    period = 1.0 / rate if rate > 0 else 0.1
+    try:
+        with raw_terminal():
+            while running():
+                char = read_key(period)
+                if char == "\x03":  # Ctrl-C in cbreak mode
+                    break
+                if char is not None and state.key(char.lower()):
+                    print(f"\rv = {state.v:+.2f} m/s   ω = {state.omega:+.2f} rad/s   ", end="")
+                    sys.stdout.flush()
+                publish(state)
+    except interrupts:
+        pass
+    finally:
+        with contextlib.suppress(Exception):
+            publish(TeleopState())  # leave the robot stopped
+        print()
