@@ -9,6 +9,7 @@ writes one JSON line per received message; ``Probe`` reads that file while the p
 from __future__ import annotations
 
 import contextlib
+import importlib
 import importlib.util
 import json
 import math
@@ -18,10 +19,10 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, TypeVar
 
 PYTHON = sys.executable
 
@@ -238,6 +239,9 @@ class ProcessSession:
     def base_env(self) -> dict[str, str]:
         return dict(os.environ)
 
+    def open(self) -> None:
+        """What must run before the test's processes (a ROS master, say); nothing by default."""
+
     def start(
         self,
         name: str,
@@ -344,3 +348,62 @@ class Probe:
 def yaw(q: Any) -> float:
     """The heading of quaternion ``q`` (x, y, z, w attributes), radians."""
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+S = TypeVar("S", bound=ProcessSession)
+
+
+@contextlib.contextmanager
+def session_scope(session: S) -> Iterator[S]:
+    """``session`` opened in its folder (made here); every process it started is stopped on exit."""
+    session.workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        session.open()
+        yield session
+    finally:
+        session.stop_all()
+
+
+def session_fixture(name: str, require: Callable[[], None], make: Callable[[Path], S]) -> Any:
+    """A pytest fixture ``name``: a session in ``tmp_path/name`` (``require`` skips or fails)."""
+    import pytest
+
+    def fixture(tmp_path: Path) -> Iterator[S]:
+        require()
+        with session_scope(make(tmp_path / name)) as session:
+            yield session
+
+    return pytest.fixture(name=name)(fixture)
+
+
+# The probe process's side (it runs with rospy or rclpy, which the caller imports)
+
+
+def probe_topics(
+    specs: Sequence[str], out: IO[str], summarize: Callable[[str, Any], dict[str, Any]]
+) -> Iterator[tuple[str, Any, Callable[[Any], None]]]:
+    """For each ``topic=package/Type``: (topic, message class, callback writing one JSON row).
+
+    Each row is the topic, the wall time it arrived and ``summarize(kind, msg)``.
+    """
+    for spec in specs:
+        topic, kind = spec.split("=", 1)
+        package, name = kind.split("/", 1)
+        msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
+        yield topic, msg_class, _row_writer(out, topic, kind, summarize)
+
+
+def _row_writer(
+    out: IO[str], topic: str, kind: str, summarize: Callable[[str, Any], dict[str, Any]]
+) -> Callable[[Any], None]:
+    # A callback of exactly one parameter: rclpy passes message info to two-parameter ones.
+    def callback(msg: Any) -> None:
+        row = {"topic": topic, "received": time.time(), **summarize(kind, msg)}
+        out.write(json.dumps(row) + "\n")
+
+    return callback
+
+
+def probe_ready(out: IO[str]) -> None:
+    """Tell the test (``Probe.ready``) that every subscription is in place."""
+    out.write(json.dumps({"event": "ready", "received": time.time()}) + "\n")

@@ -19,14 +19,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import shutil
 import sys
-import time
 import xmlrpc.client
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +40,11 @@ from tests.proc_harness import (
     descendants,
     free_port,
     missing_modules,
+    probe_ready,
+    probe_topics,
     require,
+    session_fixture,
+    session_scope,
     stop_process,
     wait_until,
     yaw,
@@ -148,6 +150,9 @@ class RosSession(ProcessSession):
 
     def __exit__(self, *exc: object) -> None:
         self.stop_all()
+
+    def open(self) -> None:
+        self.start_master()
 
     def _make_env(self) -> dict[str, str]:
         home = self.workdir / "ros_home"
@@ -271,32 +276,13 @@ class RosSession(ProcessSession):
         wait_until(lambda: bool(self.publishers(topic)), timeout, what=f"a publisher of {topic}")
 
 
-@contextlib.contextmanager
-def ros_session(workdir: Path) -> Iterator[RosSession]:
+def ros_session(workdir: Path) -> contextlib.AbstractContextManager[RosSession]:
     """A RosSession with its master running; every process is stopped on exit."""
-    workdir.mkdir(parents=True, exist_ok=True)
-    session = RosSession(workdir=workdir)
-    try:
-        session.start_master()
-        yield session
-    finally:
-        session.stop_all()
+    return session_scope(RosSession(workdir=workdir))
 
 
-def _fixture() -> Any:
-    import pytest
-
-    @pytest.fixture
-    def ros(tmp_path: Path) -> Iterator[RosSession]:
-        """A private ROS master for one test (skips or fails without ROS, see require_ros)."""
-        require_ros()
-        with ros_session(tmp_path / "ros") as session:
-            yield session
-
-    return ros
-
-
-ros = _fixture()
+ros = session_fixture("ros", require_ros, lambda workdir: RosSession(workdir=workdir))
+"""A private ROS master for one test (skips or fails without ROS, see require_ros)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,8 +367,6 @@ def _summarize(kind: str, msg: Any, full: bool = False) -> dict[str, Any]:
 
 def _probe_main(argv: Sequence[str]) -> int:
     """Subscribe to TOPIC=TYPE pairs and append one JSON line per message to --out."""
-    import importlib
-
     import rospy
 
     parser = argparse.ArgumentParser(prog="ros_harness probe")
@@ -393,19 +377,11 @@ def _probe_main(argv: Sequence[str]) -> int:
     rospy.init_node("lineslam_test_probe", anonymous=True, disable_signals=False)
     out = args.out.open("a", buffering=1)
 
-    def writer(topic: str, kind: str) -> Callable[[Any], None]:
-        def callback(msg: Any) -> None:
-            row = {"topic": topic, "received": time.time(), **_summarize(kind, msg, args.full)}
-            out.write(json.dumps(row) + "\n")
-
-        return callback
-
-    for spec in args.topics:
-        topic, kind = spec.split("=", 1)
-        package, name = kind.split("/", 1)
-        msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
-        rospy.Subscriber(topic, msg_class, writer(topic, kind), queue_size=1000)
-    out.write(json.dumps({"event": "ready", "received": time.time()}) + "\n")
+    for topic, msg_class, callback in probe_topics(
+        args.topics, out, lambda kind, msg: _summarize(kind, msg, args.full)
+    ):
+        rospy.Subscriber(topic, msg_class, callback, queue_size=1000)
+    probe_ready(out)
     rospy.spin()
     out.close()
     return 0

@@ -19,11 +19,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
-import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,8 +37,11 @@ from tests.proc_harness import (
     ProcessSession,
     descendants,
     missing_modules,
+    probe_ready,
+    probe_topics,
     require,
     same_process_alive,
+    session_fixture,
     yaw,
 )
 
@@ -140,30 +142,8 @@ def _param_text(value: Any) -> str:
     return str(value)
 
 
-@contextlib.contextmanager
-def ros2_session(workdir: Path) -> Iterator[Ros2Session]:
-    workdir.mkdir(parents=True, exist_ok=True)
-    session = Ros2Session(workdir=workdir)
-    try:
-        yield session
-    finally:
-        session.stop_all()
-
-
-def _fixture() -> Any:
-    import pytest
-
-    @pytest.fixture
-    def ros2(tmp_path: Path) -> Iterator[Ros2Session]:
-        """A private ROS 2 domain for one test (skips or fails without ROS 2)."""
-        require_ros2()
-        with ros2_session(tmp_path / "ros2") as session:
-            yield session
-
-    return ros2
-
-
-ros2 = _fixture()
+ros2 = session_fixture("ros2", require_ros2, lambda workdir: Ros2Session(workdir=workdir))
+"""A private ROS 2 domain for one test (skips or fails without ROS 2)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,8 +188,6 @@ def _summarize(kind: str, msg: Any, full: bool) -> dict[str, Any]:
 
 
 def _probe_main(argv: Sequence[str]) -> int:
-    import importlib
-
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -223,17 +201,9 @@ def _probe_main(argv: Sequence[str]) -> int:
     node = Node("lineslam_test_probe")
     out = args.out.open("a", buffering=1)
 
-    def writer(topic: str, kind: str) -> Callable[[Any], None]:
-        def callback(msg: Any) -> None:
-            row = {"topic": topic, "received": time.time(), **_summarize(kind, msg, args.full)}
-            out.write(json.dumps(row) + "\n")
-
-        return callback
-
-    for spec in args.topics:
-        topic, kind = spec.split("=", 1)
-        package, name = kind.split("/", 1)
-        msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
+    for topic, msg_class, callback in probe_topics(
+        args.topics, out, lambda kind, msg: _summarize(kind, msg, args.full)
+    ):
         # Requested QoS must not exceed what the publisher offers: scans are best effort, and
         # only lineslam's outputs (and the simulator's world) are latched (transient local).
         qos = QoSProfile(
@@ -245,8 +215,8 @@ def _probe_main(argv: Sequence[str]) -> int:
             if topic in LATCHED
             else DurabilityPolicy.VOLATILE,
         )
-        node.create_subscription(msg_class, topic, writer(topic, kind), qos)
-    out.write(json.dumps({"event": "ready", "received": time.time()}) + "\n")
+        node.create_subscription(msg_class, topic, callback, qos)
+    probe_ready(out)
     with contextlib.suppress(KeyboardInterrupt, Exception):
         rclpy.spin(node)
     out.close()
