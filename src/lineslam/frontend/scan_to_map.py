@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from lineslam.errors import LineslamError
+from lineslam.errors import require
 from lineslam.geometry import between, compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -107,13 +107,7 @@ def _body_jacobian(u: FloatArray) -> FloatArray:
 
 
 def _small_gicp() -> Any:
-    try:
-        import small_gicp
-    except ImportError as err:  # pragma: no cover - small-gicp is a dependency
-        raise LineslamError(
-            "motion.model scan_to_map needs small_gicp: pip install small-gicp"
-        ) from err
-    return small_gicp
+    return require("small_gicp", "scan-to-map")
 
 
 class ScanToMapMatcher:
