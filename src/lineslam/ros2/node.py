@@ -153,6 +153,10 @@ class _RclpyLog:
         self._logger.error(text)
 
 
+#: Poses kept for slow readers and late joiners of /lineslam/pose.
+POSE_HISTORY = 200
+
+
 def _latched(depth: int) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
@@ -212,8 +216,10 @@ class LineslamNode(Node):
             _RclpyLog(self.get_logger()),
         )
 
+        # Deep enough for a burst: one odometry message can complete many waiting scans, and a
+        # reliable KEEP_LAST writer drops what a slow reader has not yet acknowledged.
         self.pose_pub = self.create_publisher(
-            PoseWithCovarianceStamped, "/lineslam/pose", _latched(10)
+            PoseWithCovarianceStamped, "/lineslam/pose", _latched(POSE_HISTORY)
         )
         self.path_pub = self.create_publisher(PathMsg, "/lineslam/path", _latched(1))
         self.map_pub = self.create_publisher(MarkerArray, "/lineslam/map", _latched(1))
