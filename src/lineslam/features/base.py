@@ -54,3 +54,8 @@ class FeatureModel(Protocol):
         """Vectorized ``normalize`` for (n, 2) features, whose D is a diagonal of ±1: the
         canonical values and which components changed sign (n, 2)."""
         ...
+
+    def off_canonical(self, features: FloatArray) -> NDArray[np.bool_]:
+        """Which of (n, 2) features ``canonical`` would change (n,): the others are left
+        bit-identical by it, so only these need the (costlier) pass."""
+        ...

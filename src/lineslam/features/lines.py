@@ -71,5 +71,11 @@ class LineModel:
         negate[:, 0] = flip
         return out, negate
 
+    def off_canonical(self, features: FloatArray) -> np.ndarray:
+        # wrap_angle is not the identity on every in-range φ (e.g. tiny |φ|), so compare with
+        # it rather than with the bounds: rows left out stay exactly what canonical gives.
+        phi = features[:, 1]
+        return np.asarray((features[:, 0] < 0.0) | (wrap_angle(phi) != phi))
+
 
 LINE_MODEL = LineModel()

@@ -80,5 +80,8 @@ class PointModel:
         out = np.array(features, dtype=float).reshape(-1, 2)
         return out, np.zeros(out.shape, dtype=bool)
 
+    def off_canonical(self, features: FloatArray) -> NDArray[np.bool_]:
+        return np.zeros(features.shape[0], dtype=bool)
+
 
 POINT_MODEL = PointModel()

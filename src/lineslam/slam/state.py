@@ -33,6 +33,11 @@ from lineslam.geometry import compound, wrap_angle
 from lineslam.slam.blas import syrk_lower_inplace
 
 POSE_DIM = 3
+#: The robot block's entries as read from the lower triangle: P[max(i, j), min(i, j)].
+_ROBOT_LOWER = (
+    np.maximum.outer(np.arange(POSE_DIM), np.arange(POSE_DIM)),
+    np.minimum.outer(np.arange(POSE_DIM), np.arange(POSE_DIM)),
+)
 
 Indices = Sequence[int] | NDArray[np.integer]
 
@@ -102,6 +107,7 @@ class JointState:
             self._P[:POSE_DIM, :POSE_DIM] = covariance
         self.features: list[FeatureInfo] = []
         self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
+        self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = None
         self._index_of_id: dict[int, int] = {}
         self._next_id = 0
 
@@ -186,12 +192,22 @@ class JointState:
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
 
     def robot_feature_blocks(self, indices: Indices) -> FloatArray:
-        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
+        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``.
+
+        Read from the lower triangle as strided gathers (the robot block once, each feature's
+        robot rows and its 2 × 2 block), not one fancy index per entry."""
         idx = np.asarray(indices, dtype=int)
-        rows = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM), dtype=int)
-        rows[:, :POSE_DIM] = np.arange(POSE_DIM)
-        rows[:, POSE_DIM:] = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
-        return self._lower_take(rows[:, :, None], rows[:, None, :])
+        k, n = idx.shape[0], self._dim
+        out = np.empty((k, POSE_DIM + FEATURE_DIM, POSE_DIM + FEATURE_DIM))
+        out[:, :POSE_DIM, :POSE_DIM] = self._P[_ROBOT_LOWER]
+        cross = self._P[POSE_DIM:n, :POSE_DIM].reshape(-1, FEATURE_DIM, POSE_DIM)[idx]
+        out[:, POSE_DIM:, :POSE_DIM] = cross
+        out[:, :POSE_DIM, POSE_DIM:] = cross.transpose(0, 2, 1)
+        first = POSE_DIM + FEATURE_DIM * idx
+        out[:, POSE_DIM, POSE_DIM] = self._P[first, first]
+        out[:, POSE_DIM + 1, POSE_DIM] = out[:, POSE_DIM, POSE_DIM + 1] = self._P[first + 1, first]
+        out[:, POSE_DIM + 1, POSE_DIM + 1] = self._P[first + 1, first + 1]
+        return out
 
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
@@ -268,7 +284,14 @@ class JointState:
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = 0.5 * (p_new + p_new.T)
         self._dim = n + FEATURE_DIM * k
+        first_new = self._kinds.shape[0]
         self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
+        if self._kind_indices is not None:
+            old = self._kind_indices.get(kind, np.zeros(0, dtype=np.intp))
+            self._kind_indices = {
+                **self._kind_indices,
+                kind: np.concatenate([old, np.arange(first_new, first_new + k, dtype=np.intp)]),
+            }
         ids = []
         for i in range(k):
             fid = self._next_id
@@ -330,31 +353,45 @@ class JointState:
         syrk_lower_inplace(self._P, n, w, -1.0)
         # Keep the robot rows and the robot block whole (predict and augment read them).
         p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
-        p[:POSE_DIM, :POSE_DIM] = (
-            np.tril(p[:POSE_DIM, :POSE_DIM]) + np.tril(p[:POSE_DIM, :POSE_DIM], -1).T
-        )
+        p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
         self._upper_stale = n > POSE_DIM
         self._canonicalize()
         return UpdateReport(float(white @ white), k)
 
     def _canonicalize(self) -> None:
-        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
+        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines).
+
+        An update moves every feature (through the correlations), so any of them may leave its
+        canonical form, but few do: one vectorized test finds them and only those are redone
+        (the rest are already what ``canonical`` would return, bit for bit)."""
         self._x[2] = wrap_angle(self._x[2])
         if not self.features:
             return
         n = self._dim
         values = self._x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
-        for kind in set(self._kinds.tolist()):
-            mask = self._kinds == kind
-            canon, negate = model_for(FeatureKind(kind)).canonical(values[mask])
-            values[mask] = canon
+        for kind, of_kind in self._indices_by_kind().items():
+            model = model_for(kind)
+            if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
+                moved = np.flatnonzero(model.off_canonical(values))
+            else:
+                moved = of_kind[model.off_canonical(values[of_kind])]
+            if moved.size == 0:
+                continue
+            canon, negate = model.canonical(values[moved])
+            values[moved] = canon
             if negate.any():
                 # A sign flip of one component negates its row and column of P.
-                rows = (POSE_DIM + FEATURE_DIM * np.flatnonzero(mask)[:, None] + np.arange(2))[
-                    negate
-                ]
+                rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
                 self._P[rows, :n] *= -1.0
                 self._P[:n, rows] *= -1.0
+
+    def _indices_by_kind(self) -> dict[FeatureKind, NDArray[np.intp]]:
+        """The feature indices of each kind present, kept until the feature list changes."""
+        if self._kind_indices is None:
+            self._kind_indices = {
+                FeatureKind(k): np.flatnonzero(self._kinds == k) for k in np.unique(self._kinds)
+            }
+        return self._kind_indices
 
     # -- removal ----------------------------------------------------------------------------
 
@@ -380,6 +417,7 @@ class JointState:
         keep_features = np.setdiff1d(np.arange(self.n_features), drop).tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
+        self._kind_indices = None
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
 
 
@@ -426,9 +464,8 @@ def _block_diagonal(blocks: FloatArray) -> FloatArray:
     """The block-diagonal matrix (2m × 2m) of m 2×2 blocks."""
     m = blocks.shape[0]
     out = np.zeros((FEATURE_DIM * m, FEATURE_DIM * m))
-    for i in range(m):
-        b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-        out[b, b] = blocks[i]
+    diagonal = np.arange(m)
+    out.reshape(m, FEATURE_DIM, m, FEATURE_DIM)[diagonal, :, diagonal, :] = blocks
     return out
 
 
