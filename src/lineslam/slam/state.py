@@ -239,9 +239,10 @@ class JointState:
         p_rr = j1 @ p_rr @ j1.T + j2 @ q @ j2.T
         self._P[:POSE_DIM, :POSE_DIM] = 0.5 * (p_rr + p_rr.T)
         if n > POSE_DIM:
-            cross = j1 @ self._P[:POSE_DIM, POSE_DIM:n]
-            self._P[:POSE_DIM, POSE_DIM:n] = cross
-            self._P[POSE_DIM:n, :POSE_DIM] = cross.T
+            # From the robot columns (contiguous in the Fortran buffer), not the strided rows.
+            cross_t = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
+            self._P[POSE_DIM:n, :POSE_DIM] = cross_t
+            self._P[:POSE_DIM, POSE_DIM:n] = cross_t.T
 
     # -- augmentation -----------------------------------------------------------------------
 
