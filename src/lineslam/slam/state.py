@@ -24,8 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor
-from scipy.linalg.lapack import dtrtri
+from scipy.linalg.lapack import dpotrf, dtrtri
 
 from lineslam.arrays import FloatArray
 from lineslam.features import FEATURE_DIM, FeatureKind, model_for
@@ -107,7 +106,8 @@ class JointState:
             self._P[:POSE_DIM, :POSE_DIM] = covariance
         self.features: list[FeatureInfo] = []
         self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
-        self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = None
+        #: The feature indices of each kind, kept up to date by augment (remove resets it).
+        self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = {}
         self._index_of_id: dict[int, int] = {}
         self._next_id = 0
 
@@ -473,8 +473,11 @@ def _block_diagonal(blocks: FloatArray) -> FloatArray:
 def _inverse_cholesky(s: FloatArray) -> FloatArray:
     """L⁻¹ for S = L Lᵀ (S symmetrized first). S is only 2m × 2m: inverting L once is cheaper
     than a triangular solve per column of P Hᵀ."""
-    chol, _ = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
-    l_inv, info = dtrtri(chol, lower=1)
+    # LAPACK directly: scipy's cho_factor wrapper costs more than this 2m × 2m factorization.
+    chol, info = dpotrf(0.5 * (s + s.T), lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"S is not positive definite (dpotrf info {info})")
+    l_inv, info = dtrtri(chol, lower=1, overwrite_c=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
     return np.asarray(np.tril(l_inv))
