@@ -192,22 +192,8 @@ class JointState:
         return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
 
     def robot_feature_blocks(self, indices: Indices) -> FloatArray:
-        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``.
-
-        Read from the lower triangle as strided gathers (the robot block once, each feature's
-        robot rows and its 2 × 2 block), not one fancy index per entry."""
-        idx = np.asarray(indices, dtype=int)
-        k, n = idx.shape[0], self._dim
-        out = np.empty((k, POSE_DIM + FEATURE_DIM, POSE_DIM + FEATURE_DIM))
-        out[:, :POSE_DIM, :POSE_DIM] = self._P[_ROBOT_LOWER]
-        cross = self._P[POSE_DIM:n, :POSE_DIM].reshape(-1, FEATURE_DIM, POSE_DIM)[idx]
-        out[:, POSE_DIM:, :POSE_DIM] = cross
-        out[:, :POSE_DIM, POSE_DIM:] = cross.transpose(0, 2, 1)
-        first = POSE_DIM + FEATURE_DIM * idx
-        out[:, POSE_DIM, POSE_DIM] = self._P[first, first]
-        out[:, POSE_DIM + 1, POSE_DIM] = out[:, POSE_DIM, POSE_DIM + 1] = self._P[first + 1, first]
-        out[:, POSE_DIM + 1, POSE_DIM + 1] = self._P[first + 1, first + 1]
-        return out
+        """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
+        return _robot_feature_blocks(self._P, self._dim, np.asarray(indices, dtype=int))
 
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
@@ -287,12 +273,10 @@ class JointState:
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
         self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
-        if self._kind_indices is not None:
-            old = self._kind_indices.get(kind, np.zeros(0, dtype=np.intp))
-            self._kind_indices = {
-                **self._kind_indices,
-                kind: np.concatenate([old, np.arange(first_new, first_new + k, dtype=np.intp)]),
-            }
+        if self._kind_indices is not None:  # a new dict: copies of the state share the old one
+            added = np.arange(first_new, first_new + k, dtype=np.intp)
+            old = self._kind_indices.get(kind, added[:0])
+            self._kind_indices = {**self._kind_indices, kind: np.concatenate([old, added])}
         ids = []
         for i in range(k):
             fid = self._next_id
@@ -360,31 +344,10 @@ class JointState:
         return UpdateReport(float(white @ white), k)
 
     def _canonicalize(self) -> None:
-        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines).
-
-        An update moves every feature (through the correlations), so any of them may leave its
-        canonical form, but few do: one vectorized test finds them and only those are redone
-        (the rest are already what ``canonical`` would return, bit for bit)."""
+        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
         self._x[2] = wrap_angle(self._x[2])
-        if not self.features:
-            return
-        n = self._dim
-        values = self._x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
-        for kind, of_kind in self._indices_by_kind().items():
-            model = model_for(kind)
-            if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
-                moved = np.flatnonzero(model.off_canonical(values))
-            else:
-                moved = of_kind[model.off_canonical(values[of_kind])]
-            if moved.size == 0:
-                continue
-            canon, negate = model.canonical(values[moved])
-            values[moved] = canon
-            if negate.any():
-                # A sign flip of one component negates its row and column of P.
-                rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
-                self._P[rows, :n] *= -1.0
-                self._P[:n, rows] *= -1.0
+        if self.features:
+            _canonicalize_features(self._x, self._P, self._dim, self._indices_by_kind())
 
     def _indices_by_kind(self) -> dict[FeatureKind, NDArray[np.intp]]:
         """The feature indices of each kind present, kept until the feature list changes."""
@@ -423,6 +386,47 @@ class JointState:
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
+
+
+def _robot_feature_blocks(p: FloatArray, n: int, idx: NDArray[np.integer]) -> FloatArray:
+    """Joint covariances (k, 5, 5) of the robot and features ``idx`` from p's lower triangle:
+    the robot block once, each feature's robot rows and its 2 × 2 block as strided reads."""
+    out = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM, POSE_DIM + FEATURE_DIM))
+    out[:, :POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
+    cross = p[POSE_DIM:n, :POSE_DIM].reshape(-1, FEATURE_DIM, POSE_DIM)[idx]
+    out[:, POSE_DIM:, :POSE_DIM] = cross
+    out[:, :POSE_DIM, POSE_DIM:] = cross.transpose(0, 2, 1)
+    first = POSE_DIM + FEATURE_DIM * idx
+    out[:, POSE_DIM, POSE_DIM] = p[first, first]
+    out[:, POSE_DIM + 1, POSE_DIM] = out[:, POSE_DIM, POSE_DIM + 1] = p[first + 1, first]
+    out[:, POSE_DIM + 1, POSE_DIM + 1] = p[first + 1, first + 1]
+    return out
+
+
+def _canonicalize_features(
+    x: FloatArray, p: FloatArray, n: int, kind_indices: dict[FeatureKind, NDArray[np.intp]]
+) -> None:
+    """Bring the features of x[:n] to their canonical form, negating P's row and column of
+    every component whose sign flips.
+
+    An update moves every feature (through the correlations), so any of them may leave its
+    canonical form, but few do: one vectorized test finds them and only those are redone
+    (the rest are already what ``canonical`` would return, bit for bit)."""
+    values = x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
+    for kind, of_kind in kind_indices.items():
+        model = model_for(kind)
+        if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
+            moved = np.flatnonzero(model.off_canonical(values))
+        else:
+            moved = of_kind[model.off_canonical(values[of_kind])]
+        if moved.size == 0:
+            continue
+        canon, negate = model.canonical(values[moved])
+        values[moved] = canon
+        if negate.any():
+            rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
+            p[rows, :n] *= -1.0
+            p[:n, rows] *= -1.0
 
 
 def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
