@@ -24,8 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor
-from scipy.linalg.lapack import dtrtri
+from scipy.linalg.lapack import dpotrf, dtrtri
 
 from lineslam.arrays import FloatArray
 from lineslam.features import FEATURE_DIM, FeatureKind, model_for
@@ -33,6 +32,11 @@ from lineslam.geometry import compound, wrap_angle
 from lineslam.slam.blas import syrk_lower_inplace
 
 POSE_DIM = 3
+#: The robot block's entries as read from the lower triangle: P[max(i, j), min(i, j)].
+_ROBOT_LOWER = (
+    np.maximum.outer(np.arange(POSE_DIM), np.arange(POSE_DIM)),
+    np.minimum.outer(np.arange(POSE_DIM), np.arange(POSE_DIM)),
+)
 
 Indices = Sequence[int] | NDArray[np.integer]
 
@@ -102,6 +106,8 @@ class JointState:
             self._P[:POSE_DIM, :POSE_DIM] = covariance
         self.features: list[FeatureInfo] = []
         self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
+        #: The feature indices of each kind, kept up to date by augment (remove resets it).
+        self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = {}
         self._index_of_id: dict[int, int] = {}
         self._next_id = 0
 
@@ -187,11 +193,7 @@ class JointState:
 
     def robot_feature_blocks(self, indices: Indices) -> FloatArray:
         """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
-        idx = np.asarray(indices, dtype=int)
-        rows = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM), dtype=int)
-        rows[:, :POSE_DIM] = np.arange(POSE_DIM)
-        rows[:, POSE_DIM:] = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)
-        return self._lower_take(rows[:, :, None], rows[:, None, :])
+        return _robot_feature_blocks(self._P, self._dim, np.asarray(indices, dtype=int))
 
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
@@ -223,9 +225,10 @@ class JointState:
         p_rr = j1 @ p_rr @ j1.T + j2 @ q @ j2.T
         self._P[:POSE_DIM, :POSE_DIM] = 0.5 * (p_rr + p_rr.T)
         if n > POSE_DIM:
-            cross = j1 @ self._P[:POSE_DIM, POSE_DIM:n]
-            self._P[:POSE_DIM, POSE_DIM:n] = cross
-            self._P[POSE_DIM:n, :POSE_DIM] = cross.T
+            # From the robot columns (contiguous in the Fortran buffer), not the strided rows.
+            cross_t = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
+            self._P[POSE_DIM:n, :POSE_DIM] = cross_t
+            self._P[:POSE_DIM, POSE_DIM:n] = cross_t.T
 
     # -- augmentation -----------------------------------------------------------------------
 
@@ -268,7 +271,12 @@ class JointState:
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = 0.5 * (p_new + p_new.T)
         self._dim = n + FEATURE_DIM * k
+        first_new = self._kinds.shape[0]
         self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
+        if self._kind_indices is not None:  # a new dict: copies of the state share the old one
+            added = np.arange(first_new, first_new + k, dtype=np.intp)
+            old = self._kind_indices.get(kind, added[:0])
+            self._kind_indices = {**self._kind_indices, kind: np.concatenate([old, added])}
         ids = []
         for i in range(k):
             fid = self._next_id
@@ -330,9 +338,7 @@ class JointState:
         syrk_lower_inplace(self._P, n, w, -1.0)
         # Keep the robot rows and the robot block whole (predict and augment read them).
         p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
-        p[:POSE_DIM, :POSE_DIM] = (
-            np.tril(p[:POSE_DIM, :POSE_DIM]) + np.tril(p[:POSE_DIM, :POSE_DIM], -1).T
-        )
+        p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
         self._upper_stale = n > POSE_DIM
         self._canonicalize()
         return UpdateReport(float(white @ white), k)
@@ -340,21 +346,16 @@ class JointState:
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
         self._x[2] = wrap_angle(self._x[2])
-        if not self.features:
-            return
-        n = self._dim
-        values = self._x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
-        for kind in set(self._kinds.tolist()):
-            mask = self._kinds == kind
-            canon, negate = model_for(FeatureKind(kind)).canonical(values[mask])
-            values[mask] = canon
-            if negate.any():
-                # A sign flip of one component negates its row and column of P.
-                rows = (POSE_DIM + FEATURE_DIM * np.flatnonzero(mask)[:, None] + np.arange(2))[
-                    negate
-                ]
-                self._P[rows, :n] *= -1.0
-                self._P[:n, rows] *= -1.0
+        if self.features:
+            _canonicalize_features(self._x, self._P, self._dim, self._indices_by_kind())
+
+    def _indices_by_kind(self) -> dict[FeatureKind, NDArray[np.intp]]:
+        """The feature indices of each kind present, kept until the feature list changes."""
+        if self._kind_indices is None:
+            self._kind_indices = {
+                FeatureKind(k): np.flatnonzero(self._kinds == k) for k in np.unique(self._kinds)
+            }
+        return self._kind_indices
 
     # -- removal ----------------------------------------------------------------------------
 
@@ -380,10 +381,52 @@ class JointState:
         keep_features = np.setdiff1d(np.arange(self.n_features), drop).tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
+        self._kind_indices = None
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
+
+
+def _robot_feature_blocks(p: FloatArray, n: int, idx: NDArray[np.integer]) -> FloatArray:
+    """Joint covariances (k, 5, 5) of the robot and features ``idx`` from p's lower triangle:
+    the robot block once, each feature's robot rows and its 2 × 2 block as strided reads."""
+    out = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM, POSE_DIM + FEATURE_DIM))
+    out[:, :POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
+    cross = p[POSE_DIM:n, :POSE_DIM].reshape(-1, FEATURE_DIM, POSE_DIM)[idx]
+    out[:, POSE_DIM:, :POSE_DIM] = cross
+    out[:, :POSE_DIM, POSE_DIM:] = cross.transpose(0, 2, 1)
+    first = POSE_DIM + FEATURE_DIM * idx
+    out[:, POSE_DIM, POSE_DIM] = p[first, first]
+    out[:, POSE_DIM + 1, POSE_DIM] = out[:, POSE_DIM, POSE_DIM + 1] = p[first + 1, first]
+    out[:, POSE_DIM + 1, POSE_DIM + 1] = p[first + 1, first + 1]
+    return out
+
+
+def _canonicalize_features(
+    x: FloatArray, p: FloatArray, n: int, kind_indices: dict[FeatureKind, NDArray[np.intp]]
+) -> None:
+    """Bring the features of x[:n] to their canonical form, negating P's row and column of
+    every component whose sign flips.
+
+    An update moves every feature (through the correlations), so any of them may leave its
+    canonical form, but few do: one vectorized test finds them and only those are redone
+    (the rest are already what ``canonical`` would return, bit for bit)."""
+    values = x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
+    for kind, of_kind in kind_indices.items():
+        model = model_for(kind)
+        if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
+            moved = np.flatnonzero(model.off_canonical(values))
+        else:
+            moved = of_kind[model.off_canonical(values[of_kind])]
+        if moved.size == 0:
+            continue
+        canon, negate = model.canonical(values[moved])
+        values[moved] = canon
+        if negate.any():
+            rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
+            p[rows, :n] *= -1.0
+            p[:n, rows] *= -1.0
 
 
 def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
@@ -426,17 +469,19 @@ def _block_diagonal(blocks: FloatArray) -> FloatArray:
     """The block-diagonal matrix (2m × 2m) of m 2×2 blocks."""
     m = blocks.shape[0]
     out = np.zeros((FEATURE_DIM * m, FEATURE_DIM * m))
-    for i in range(m):
-        b = slice(FEATURE_DIM * i, FEATURE_DIM * (i + 1))
-        out[b, b] = blocks[i]
+    diagonal = np.arange(m)
+    out.reshape(m, FEATURE_DIM, m, FEATURE_DIM)[diagonal, :, diagonal, :] = blocks
     return out
 
 
 def _inverse_cholesky(s: FloatArray) -> FloatArray:
     """L⁻¹ for S = L Lᵀ (S symmetrized first). S is only 2m × 2m: inverting L once is cheaper
     than a triangular solve per column of P Hᵀ."""
-    chol, _ = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
-    l_inv, info = dtrtri(chol, lower=1)
+    # LAPACK directly: scipy's cho_factor wrapper costs more than this 2m × 2m factorization.
+    chol, info = dpotrf(0.5 * (s + s.T), lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"S is not positive definite (dpotrf info {info})")
+    l_inv, info = dtrtri(chol, lower=1, overwrite_c=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
     return np.asarray(np.tril(l_inv))
