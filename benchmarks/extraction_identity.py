@@ -1,6 +1,6 @@
 """Check that line extraction returns the same lines as a reference copy of the module.
 
-Usage: python benchmarks/extraction_identity.py OLD_MODULE.py [--per-log N]
+Usage: python benchmarks/extraction_identity.py OLD_MODULE.py [--per-log N] [--speed]
 
 OLD_MODULE.py is a copy of an earlier line_extraction.py, e.g.
 ``git show main:src/lineslam/frontend/line_extraction.py > /tmp/old_le.py``. Every scan of Intel,
@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import os
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -78,10 +80,30 @@ def compare(old: ModuleType, scans: Iterator[ScanRecord], cap: float | None) -> 
     return n, worst
 
 
+def speed_table(old: ModuleType, intel: Path, repeats: int = 7) -> None:
+    """Scans/s of both versions, interleaved pass by pass so that both see the same load."""
+    sets = [(f"synthetic {b}", synthetic_room_scans(b, count=50)) for b in (361, 682, 1080)]
+    if intel.exists():
+        sets.append(("intel", list(log_scans(intel, None))))
+    print(f"{'scans':>16} {'before/s':>9} {'after/s':>9} {'after/before':>12}")
+    for name, scans in sets:
+        best = {"old": math.inf, "new": math.inf}
+        for _ in range(repeats):
+            for key, module in (("old", old), ("new", new)):
+                params = module.LineExtractionParams()
+                start = time.perf_counter()
+                for scan in scans:
+                    module.extract_lines(scan, params)
+                best[key] = min(best[key], (time.perf_counter() - start) / len(scans))
+        ratio = best["old"] / best["new"]
+        print(f"{name:>16} {1 / best['old']:9.0f} {1 / best['new']:9.0f} {ratio:12.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("reference", type=Path, help="copy of the earlier line_extraction.py")
     parser.add_argument("--per-log", type=int, default=1000, help="scans per Radish log")
+    parser.add_argument("--speed", action="store_true", help="also time both versions")
     args = parser.parse_args(argv)
     old = load_reference(args.reference)
     data = Path(os.environ.get("LINESLAM_DATA", "../shared/data"))
@@ -102,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         worst = max(worst, diff)
         print(f"{name:>28}  {n:6d} scans  max |Δ| {diff:.3g}")
     print(f"identical: {total} scans, max |Δ| {worst:.3g} (tolerance {TOLERANCE:g})")
+    if args.speed:
+        speed_table(old, intel)
     return 0
 
 
