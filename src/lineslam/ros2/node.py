@@ -31,9 +31,9 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
@@ -75,6 +75,8 @@ from lineslam.ros_common.core import (
 from lineslam.ros_common.messages import pose_from_transform
 from lineslam.ros_common.profiles import node_config
 from lineslam.slam.telemetry import StepOutput
+
+NodeT = TypeVar("NodeT", bound=Node)
 
 #: Parameters and their defaults ("" and None: unset).
 DEFAULTS: dict[str, Any] = {
@@ -364,31 +366,49 @@ def spin_in_background(node: Node) -> tuple[SingleThreadedExecutor, threading.Th
     return executor, thread
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: ``python -m lineslam.ros2.node [--ros-args -p name:=value ...]``."""
+def run_node(
+    make: Callable[[], NodeT],
+    name: str,
+    work: Callable[[NodeT], None],
+    argv: Sequence[str] | None = None,
+    report: Callable[[NodeT], None] | None = None,
+) -> int:
+    """A node's whole life for an entry point: init, build (a LineslamError is one fatal log
+    line and exit code 1), callbacks spinning in the background while ``work`` runs until it
+    returns or Ctrl-C, ``report``, then shutdown."""
     rclpy.init(args=list(sys.argv if argv is None else argv))
     try:
-        node = LineslamNode()
+        node = make()
     except LineslamError as err:
-        rclpy.logging.get_logger("lineslam").fatal(f"lineslam: {err}")
+        rclpy.logging.get_logger(name).fatal(f"{name}: {err}")
         rclpy.try_shutdown()
         return 1
     executor, thread = spin_in_background(node)
     try:
-        node.work()
+        work(node)
     except KeyboardInterrupt:
         pass
+    if report is not None:
+        report(node)
+    executor.shutdown(timeout_sec=1.0)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    thread.join(timeout=2.0)
+    return 0
+
+
+def _report_counts(node: LineslamNode) -> None:
     core = node.core
     # stderr, not the logger: after Ctrl-C the context (and /rosout with it) is gone
     sys.stderr.write(
         f"lineslam: {core.scans_in} scans in, {core.steps} steps, {core.drops.total} messages "
         f"dropped, {core.invalid} invalid, {core.errors} skipped on errors\n"
     )
-    executor.shutdown(timeout_sec=1.0)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    thread.join(timeout=2.0)
-    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python -m lineslam.ros2.node [--ros-args -p name:=value ...]``."""
+    return run_node(LineslamNode, "lineslam", LineslamNode.work, argv, _report_counts)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ from lineslam.errors import DependencyError, LineslamError
 from lineslam.ros2 import ROS2_HINT
 
 try:
-    import rclpy
     from geometry_msgs.msg import Twist
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
@@ -38,7 +37,7 @@ except ImportError as err:  # pragma: no cover - depends on the machine
 from lineslam.config import load_config
 from lineslam.records import OdometryRecord, ScanRecord, TruthRecord
 from lineslam.ros2 import convert
-from lineslam.ros2.node import scan_qos, spin_in_background
+from lineslam.ros2.node import run_node, scan_qos
 from lineslam.ros_common.sim import RouteFollower, VelocityCommand
 from lineslam.sim.robot import SimConfig, SimulatedRobot, default_route
 from lineslam.sim.world import default_world
@@ -161,31 +160,19 @@ class SimNode(Node):
             time.sleep(max(0.0, next_time - time.monotonic()))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: ``python -m lineslam.ros2.sim_node [--ros-args -p name:=value ...]``."""
-    rclpy.init(args=list(sys.argv if argv is None else argv))
-    try:
-        node = SimNode()
-    except LineslamError as err:
-        rclpy.logging.get_logger("simulator").fatal(f"simulator: {err}")
-        rclpy.try_shutdown()
-        return 1
+def _announce_and_run(node: SimNode) -> None:
     node.get_logger().info(
         f"simulator: {len(node.world)} walls, {node.rate:g} Hz, autodrive "
         f"{'on' if node.commands.follower is not None else 'off'}, laser at "
         f"{[round(float(v), 4) for v in node.laser_pose]} in {node.frames['base']}; "
         "drive it on /cmd_vel"
     )
-    executor, thread = spin_in_background(node)
-    try:
-        node.run()
-    except KeyboardInterrupt:
-        pass
-    executor.shutdown(timeout_sec=1.0)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    thread.join(timeout=2.0)
-    return 0
+    node.run()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python -m lineslam.ros2.sim_node [--ros-args -p name:=value ...]``."""
+    return run_node(SimNode, "simulator", _announce_and_run, argv)
 
 
 if __name__ == "__main__":
