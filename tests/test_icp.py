@@ -4,9 +4,10 @@ of poor and degenerate matches, the odometry prior, and its use as the filter's 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lineslam.config import MotionConfig, load_config
-from lineslam.frontend.icp import IcpParams, icp, prepare_reference
+from lineslam.frontend.icp import IcpParams, NearestIndex, icp, prepare_reference
 from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
 from lineslam.geometry import between, compose, transform_points
 from lineslam.records import LineObservations, OdometryRecord, ScanRecord, TruthRecord
@@ -81,6 +82,49 @@ def test_covariance_is_consistent_on_simulated_scans() -> None:
         nees.append(float(e @ np.linalg.solve(res.covariance, e)))
     assert failures == 0
     assert np.mean(nees) < 3.0
+
+
+def test_both_nearest_neighbour_backends_find_the_same_points() -> None:
+    """small_gicp's tree and scipy's cKDTree: the same nearest point, the same gate decision
+    and the same k nearest distances on random clouds (no ties among random doubles)."""
+    pytest.importorskip("small_gicp")
+    rng = np.random.default_rng(4)
+    for size in (1, 5, 300):
+        pts = rng.uniform(-5.0, 5.0, (size, 2))
+        queries = np.zeros((400, 3))
+        queries[:, :2] = rng.uniform(-6.0, 6.0, (400, 2))
+        fast, slow = NearestIndex(pts), NearestIndex(pts, use_small_gicp=False)
+        idx_f, in_f = fast.nearest(queries, 0.7)
+        idx_s, in_s = slow.nearest(queries, 0.7)
+        assert 0 < in_s.sum() < 400
+        np.testing.assert_array_equal(in_f, in_s)
+        np.testing.assert_array_equal(idx_f[in_f], idx_s[in_s])
+        k = min(4, size)
+        d_f, i_f = fast.k_nearest(queries[:, :2], k)
+        d_s, i_s = slow.k_nearest(queries[:, :2], k)
+        np.testing.assert_array_equal(i_f, i_s)
+        np.testing.assert_allclose(d_f, d_s, rtol=1e-15)
+
+
+def test_icp_gives_the_same_match_with_either_backend() -> None:
+    """The backend is an implementation detail: on noisy simulated scans (no exact distance
+    ties among neighbours) the match, its covariance and its statistics agree."""
+    pytest.importorskip("small_gicp")
+    world = default_world()
+    a = np.array([1.0, 0.5, 0.2])
+    u_true = np.array([0.3, 0.05, 0.08])
+    pts_a, pts_b = _scan_at(world, a, 1), _scan_at(world, compose(a, u_true), 2)
+    seed = u_true + np.array([0.1, -0.05, np.deg2rad(3.0)])
+    q = MotionConfig().covariance(seed)
+    for prior in (None, q):
+        fast = icp(prepare_reference(pts_a, PARAMS), pts_b, seed, PARAMS, prior)
+        slow = icp(
+            prepare_reference(pts_a, PARAMS, use_small_gicp=False), pts_b, seed, PARAMS, prior
+        )
+        assert fast.ok and slow.ok
+        assert (fast.iterations, fast.correspondences) == (slow.iterations, slow.correspondences)
+        np.testing.assert_allclose(fast.delta, slow.delta, atol=1e-12)
+        np.testing.assert_allclose(fast.covariance, slow.covariance, rtol=1e-9, atol=1e-15)
 
 
 def test_random_points_are_a_poor_match() -> None:

@@ -34,12 +34,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from lineslam.arrays import FloatArray
+from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import wrap_angle
 
 
@@ -100,13 +103,74 @@ class IcpParams(BaseModel):
     min_sigma_theta_deg: float = Field(0.1, ge=0.0, description="floor of the θ σ")
 
 
+@cache
+def _small_gicp() -> Any:
+    """small_gicp when installed (the scan-to-map extra), else None."""
+    try:
+        import small_gicp
+    except ImportError:
+        return None
+    return small_gicp
+
+
+class NearestIndex:
+    """Exact nearest-neighbour queries over 2D points.
+
+    small_gicp's k-d tree (points as z = 0 in 3D, one thread) answers a scan's queries about
+    3× faster than scipy's cKDTree at scan sizes (≈ 15 µs vs 45 µs for 180 points; its per-call
+    overhead is smaller), and a tree costs 5 µs to build instead of 19 µs. Both searches are
+    exact and both compute d² = Δx² + Δy², so neighbours and distances are the same;
+    ``use_small_gicp=False`` (or small_gicp missing) selects cKDTree.
+    """
+
+    def __init__(self, points: FloatArray, use_small_gicp: bool = True) -> None:
+        self.size = int(points.shape[0])
+        lib = _small_gicp() if use_small_gicp else None
+        self._sg: Any = None
+        self._ck: cKDTree | None = None
+        if lib is not None and self.size > 0:
+            self._sg = lib.KdTree(_lift(points), num_threads=1)
+        else:
+            self._ck = cKDTree(points if self.size else np.zeros((1, 2)))
+
+    def nearest(self, queries: FloatArray, gate: float) -> tuple[IntArray, NDArray[np.bool_]]:
+        """Index of each query's nearest point, and whether it is closer than ``gate``.
+
+        ``queries`` are (n, 3) with z = 0 (see :func:`_lift`), the form the ICP loop keeps.
+        """
+        if self._sg is not None:
+            idx, d2 = self._sg.batch_knn_search(queries, 1, num_threads=1)
+            return idx.reshape(-1), d2.reshape(-1) < gate * gate
+        assert self._ck is not None
+        dist, idx = self._ck.query(queries[:, :2], k=1, distance_upper_bound=gate)
+        return idx, np.isfinite(dist)
+
+    def k_nearest(self, queries: FloatArray, k: int) -> tuple[FloatArray, IntArray]:
+        """Distances (n, k) and indices (n, k) of each query's k nearest points, nearest first."""
+        if self._sg is not None:
+            idx, d2 = self._sg.batch_knn_search(_lift(queries), k, num_threads=1)
+            return np.sqrt(d2), np.asarray(idx, dtype=np.intp)
+        assert self._ck is not None
+        dist, idx = self._ck.query(queries, k=k)
+        return dist.reshape(-1, k), idx.reshape(-1, k)
+
+
+def _lift(points: FloatArray) -> FloatArray:
+    """(n, 2) points as (n, 3) with z = 0, the form small_gicp takes."""
+    out = np.zeros((points.shape[0], 3))
+    out[:, :2] = points
+    return out
+
+
 @dataclass(frozen=True)
 class ReferenceScan:
     """A scan prepared as an ICP target: points with fitted normals and a k-d tree."""
 
     points: FloatArray  # (k, 2) base frame, only those with a good normal
     normals: FloatArray  # (k, 2) unit
-    tree: cKDTree
+    tree: NearestIndex
+    #: (k, 3) rows (n_x, n_y, n·q): a point's residual is (n_x, n_y)·p − n·q, one gather.
+    lines: FloatArray
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -126,20 +190,21 @@ class IcpResult:
     rms_m: float
 
 
-def prepare_reference(points: FloatArray, params: IcpParams) -> ReferenceScan:
+def prepare_reference(
+    points: FloatArray, params: IcpParams, use_small_gicp: bool = True
+) -> ReferenceScan:
     """Fit a normal to each point's neighbourhood (closed-form 2×2 PCA, all points at once).
 
     A point keeps its normal only when enough neighbours lie within ``normal_radius_m`` and the
     neighbourhood is elongated (a wall, not a corner or clutter): point-to-line residuals with
-    a wrong normal would pull the match sideways.
+    a wrong normal would pull the match sideways. ``use_small_gicp``: see :class:`NearestIndex`.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     k = min(params.normal_neighbours, pts.shape[0])
     if k < 3:
         empty = np.zeros((0, 2))
-        return ReferenceScan(empty, empty, cKDTree(np.zeros((1, 2))))
-    tree = cKDTree(pts)
-    dist, idx = tree.query(pts, k=k)
+        return ReferenceScan(empty, empty, NearestIndex(empty, use_small_gicp), np.zeros((0, 3)))
+    dist, idx = NearestIndex(pts, use_small_gicp).k_nearest(pts, k)
     near = dist <= params.normal_radius_m  # (n, k)
     count = near.sum(axis=1)
     nb = pts[idx]  # (n, k, 2)
@@ -160,9 +225,21 @@ def prepare_reference(points: FloatArray, params: IcpParams) -> ReferenceScan:
         spread = np.sqrt(lam_min / lam_max)
     good = (count >= 3) & (lam_max > 0.0) & (spread <= params.max_normal_spread)
     ref_pts = pts[good]
-    if ref_pts.shape[0] == 0:
-        return ReferenceScan(np.zeros((0, 2)), np.zeros((0, 2)), cKDTree(np.zeros((1, 2))))
-    return ReferenceScan(ref_pts, normals[good], cKDTree(ref_pts))
+    ref_normals = normals[good]
+    lines = np.empty((ref_pts.shape[0], 3))
+    lines[:, :2] = ref_normals
+    lines[:, 2] = np.einsum("ij,ij->i", ref_normals, ref_pts)
+    return ReferenceScan(ref_pts, ref_normals, NearestIndex(ref_pts, use_small_gicp), lines)
+
+
+_NAN = float("nan")
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(angle: float) -> float:
+    """:func:`lineslam.geometry.wrap_angle` of one float (the same formula, Python's % is the
+    same floored modulo as np.mod)."""
+    return math.pi - (math.pi - angle) % _TWO_PI
 
 
 def _voxel_subsample(points: FloatArray, voxel: float) -> FloatArray:
@@ -206,41 +283,37 @@ def icp(
     if len(reference) < params.min_correspondences or n_src < params.min_correspondences:
         return _poor(u, "too few points", 0, 0, 0.0, float("nan"))
     gate = max(params.initial_max_distance_m, params.max_distance_m)
+    # Homogeneous source points (x, y, 1): one 3×3 product moves them into the lifted (x, y, 0)
+    # form the tree takes, another gives R'(θ)p for the θ column of the Jacobian.
+    src_h = np.ones((n_src, 3))
+    src_h[:, :2] = src
+    x, y, theta = u.tolist()
+    x0, y0, theta0 = x, y, theta
     it = 0
-    e = np.zeros(0)
+    e_all, match = np.zeros(0), np.zeros(0, dtype=bool)
     info = np.zeros((3, 3))
     for it in range(1, params.max_iterations + 1):
-        c, s = math.cos(u[2]), math.sin(u[2])
-        rp = np.column_stack([c * src[:, 0] - s * src[:, 1], s * src[:, 0] + c * src[:, 1]])
-        moved = rp + u[:2]
-        dist, idx = reference.tree.query(moved, k=1, distance_upper_bound=gate)
-        match = np.isfinite(dist)
-        n = int(match.sum())
+        c, s = math.cos(theta), math.sin(theta)
+        moved = src_h @ np.array([[c, s, 0.0], [-s, c, 0.0], [x, y, 0.0]])
+        idx, match = reference.tree.nearest(moved, gate)
+        n = int(np.count_nonzero(match))
         if n < params.min_correspondences:
-            return _poor(u, "too few correspondences", it, n, n / n_src, float("nan"))
-        nrm = reference.normals[idx[match]]
-        e = np.einsum("ij,ij->i", nrm, moved[match] - reference.points[idx[match]])
-        # ∂e/∂θ = n · R'(θ) p = n · (−(Rp)_y, (Rp)_x).
-        jac = np.column_stack(
-            [nrm[:, 0], nrm[:, 1], nrm[:, 1] * rp[match, 0] - nrm[:, 0] * rp[match, 1]]
-        )
-        abs_e = np.abs(e)
-        wts = np.where(abs_e <= params.huber_m, 1.0, params.huber_m / np.maximum(abs_e, 1e-12))
-        sigma2 = max(float(np.sum(wts * e * e)) / max(n - 3, 1), 1e-8)
-        info = (jac.T @ (jac * wts[:, None])) / sigma2  # Λ_icp = Jᵀ W J / σ²
-        grad = (jac.T @ (wts * e)) / sigma2
+            return _poor(np.array([x, y, theta]), "too few correspondences", it, n, n / n_src, _NAN)
+        moments, e_all = _normal_moments(reference, src_h, moved, idx, match, (c, s), params)
+        sigma2 = max(moments[3][3] / max(n - 3, 1), 1e-8)
+        info = np.array([r[:3] for r in moments[:3]]) / sigma2  # Λ_icp = Jᵀ W J / σ²
+        grad = np.array([moments[0][3], moments[1][3], moments[2][3]]) / sigma2
         lhs = info
         if prior is not None:
-            d = u - u0
-            d[2] = float(wrap_angle(d[2]))
             lhs = info + prior
-            grad = grad + prior @ d
+            grad += prior @ np.array([x - x0, y - y0, _wrap(theta - theta0)])
         try:
-            step = -np.linalg.solve(lhs, grad)
+            step = np.linalg.solve(lhs, grad).tolist()
         except np.linalg.LinAlgError:
-            return _poor(u, "singular normal equations", it, n, n / n_src, float("nan"))
-        u = u + step
-        u[2] = float(wrap_angle(u[2]))
+            return _poor(
+                np.array([x, y, theta]), "singular normal equations", it, n, n / n_src, _NAN
+            )
+        x, y, theta = x - step[0], y - step[1], _wrap(theta - step[2])
         small = max(abs(step[0]), abs(step[1]), abs(step[2])) < params.tolerance
         if small and gate <= params.max_distance_m:
             break
@@ -248,6 +321,57 @@ def icp(
         gate = (
             params.max_distance_m if small else max(params.max_distance_m, gate * params.gate_decay)
         )
+    return _judge(np.array([x, y, theta]), u0, e_all[match], n_src, info, prior, it, params)
+
+
+def _normal_moments(
+    reference: ReferenceScan,
+    src_h: FloatArray,
+    moved: FloatArray,
+    idx: IntArray,
+    match: NDArray[np.bool_],
+    cos_sin: tuple[float, float],
+    params: IcpParams,
+) -> tuple[list[list[float]], FloatArray]:
+    """Huber-weighted Σ w r rᵀ over the rows r = (∂e/∂t_x, ∂e/∂t_y, ∂e/∂θ, e) of one
+    iteration (a 4×4 nested list: Jᵀ W J, Jᵀ W e and Σ w e²), and every point's residual e.
+
+    e = n·(R p + t − q) and ∂e/∂θ = n · R'(θ) p. Every point gets a row and unmatched ones
+    weight 0: cheaper than selecting the matched ones (three boolean gathers), and zero
+    terms leave the sums unchanged.
+    """
+    c, s = cos_sin
+    lines = reference.lines.take(idx, axis=0, mode="clip")  # cKDTree marks misses by k
+    nx, ny = lines[:, 0], lines[:, 1]
+    turned = src_h @ np.array([[-s, c], [-c, -s], [0.0, 0.0]])
+    rows = np.empty((src_h.shape[0], 4))
+    rows[:, :2] = lines[:, :2]
+    d_theta = rows[:, 2]
+    np.multiply(nx, turned[:, 0], out=d_theta)
+    d_theta += ny * turned[:, 1]
+    e_all = rows[:, 3]
+    np.multiply(nx, moved[:, 0], out=e_all)
+    e_all += ny * moved[:, 1]
+    e_all -= lines[:, 2]
+    # Huber weights: 1 inside the threshold, h / |e| outside (exactly 1.0 at |e| = h).
+    wts = np.abs(e_all)
+    np.maximum(wts, params.huber_m, out=wts)
+    np.divide(params.huber_m, wts, out=wts)
+    wts *= match
+    return (rows.T @ (rows * wts[:, None])).tolist(), e_all
+
+
+def _judge(
+    u: FloatArray,
+    u0: FloatArray,
+    e: FloatArray,
+    n_src: int,
+    info: FloatArray,
+    prior: NDArray[np.floating[Any]] | None,
+    it: int,
+    params: IcpParams,
+) -> IcpResult:
+    """The converged match's quality checks and covariance (``e``: the matched residuals)."""
     n = int(e.shape[0])
     overlap = n / n_src
     rms = math.sqrt(float(np.mean(e * e))) if n else float("nan")
