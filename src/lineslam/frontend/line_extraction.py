@@ -40,11 +40,10 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 
 from lineslam.arrays import FloatArray, IntArray
-from lineslam.geometry import wrap_angle
 from lineslam.records import LineObservations, ScanRecord
 
 #: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
@@ -138,6 +137,22 @@ class _Points:
         )
 
 
+@lru_cache(maxsize=16)
+def _beam_directions(n: int, angle_min: float, increment: float, laser_theta: float) -> FloatArray:
+    """Every beam's direction in the base frame with its cosine and sine, shape (3, n).
+
+    They depend on the scan geometry only, which a log keeps from scan to scan: computed once,
+    the cos and sin of a scan's valid beams are a gather instead of two transcendental passes.
+    """
+    table = np.empty((3, n))
+    np.multiply(np.arange(n), increment, out=table[0], dtype=np.float64)
+    table[0] += angle_min + laser_theta
+    np.cos(table[0], out=table[1])
+    np.sin(table[0], out=table[2])
+    table.flags.writeable = False
+    return table
+
+
 def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     """The valid readings as base-frame points; see :func:`scan_points`."""
     ranges = np.asarray(scan.ranges, dtype=np.float64).reshape(-1)
@@ -152,12 +167,12 @@ def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     beams = valid.nonzero()[0]
     r = ranges[beams]
     lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
-    directions = np.multiply(beams, scan.angle_increment, dtype=np.float64)
-    directions += scan.angle_min + lt
-    x = np.cos(directions)
+    table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
+    directions = table[0, beams]
+    x = table[1, beams]
     x *= r
     x += lx
-    y = np.sin(directions)
+    y = table[2, beams]
     y *= r
     y += ly
     return _Points(beams, r, directions, x, y)
@@ -324,6 +339,7 @@ def _split(
     min_points = params.min_points
     budget = params.max_segments
     prefix = _prefix_sums(x, y)
+    xy = np.vstack((x, y))
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
     stack = [
         (c.start, c.end, i, c.ring)
@@ -347,13 +363,20 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            rho, phi = _tls(prefix, s, e)
-            d = x[s:e] * math.cos(phi)
-            d += y[s:e] * math.sin(phi)
-            if max(d[d.argmax()] - rho, rho - d[d.argmin()]) > threshold:
+            sx, sy, sxx, sxy, syy = (prefix[e] - prefix[s]).tolist()
+            mx, my = sx / (e - s), sy / (e - s)
+            phi = 0.5 * math.atan2(2.0 * (sx * my - sxy), (syy - sy * my) - (sxx - sx * mx))
+            cos, sin = math.cos(phi), math.sin(phi)
+            rho = mx * cos + my * sin
+            seg = xy[:, s:e]
+            d = np.array((cos, sin)) @ seg  # one product per visit: the visits are many
+            if d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold:
                 x0, y0 = float(x[s]), float(y[s])
                 vx, vy = float(x[e - 1]) - x0, float(y[e - 1]) - y0
-                cross = x[s:e] * vy  # |chord| × signed distance to the chord, + c0
+                # |chord| × signed distance to the chord, + c0. Element-wise, not one product:
+                # readings in mirror image tie exactly here, and a product's rounding (FMA)
+                # would break the tie the other way (seen on the Infinite Corridor).
+                cross = x[s:e] * vy
                 cross -= y[s:e] * vx
                 c0 = x0 * vy - y0 * vx
                 kmax, kmin = int(cross.argmax()), int(cross.argmin())
@@ -451,72 +474,50 @@ def _moments(
     return np.add.reduceat(f, segments.bounds, axis=1)[:, ::2]
 
 
-class _Fit(NamedTuple):
-    """Lines fitted from moment sums, one entry per segment (row layout: cheap to slice)."""
+class _Line(NamedTuple):
+    """A line fitted from moment sums (see :func:`fit_line`)."""
 
-    rho: FloatArray
-    phi: FloatArray
-    var_rho: FloatArray
-    cov_rho_phi: FloatArray
-    var_phi: FloatArray
-    ok: NDArray[np.bool_]  # False for a degenerate segment (all points coincide)
-    cos: FloatArray  # cos φ, sin φ: reused for the end points
-    sin: FloatArray
-
-    def lines(self) -> FloatArray:
-        out = np.empty((self.rho.shape[0], 2))
-        out[:, 0] = self.rho
-        out[:, 1] = self.phi
-        return out
-
-    def covariances(self) -> FloatArray:
-        out = np.empty((self.rho.shape[0], 2, 2))
-        out[:, 0, 0] = self.var_rho
-        out[:, 0, 1] = self.cov_rho_phi
-        out[:, 1, 0] = self.cov_rho_phi
-        out[:, 1, 1] = self.var_phi
-        return out
+    rho: float
+    phi: float
+    var_rho: float
+    cov_rho_phi: float
+    var_phi: float
+    ok: bool  # False for a degenerate segment (all points coincide)
+    cos: float  # cos φ, sin φ: reused for the end points
+    sin: float
 
 
-def _fit_moments(mom: FloatArray) -> _Fit:
-    """Weighted LSQ lines and their covariances from moment sums (6, k); see :func:`fit_line`.
+def _fit_sums(sums: list[float]) -> _Line:
+    """Weighted LSQ line and its covariance from one segment's moment sums (Σw, Σwx, Σwy, Σwx²,
+    Σwxy, Σwy²); see :func:`fit_line`. A scan has a handful of segments, so plain floats beat
+    numpy's per-call cost here.
 
     S_aa = Σ w (a − ā)² is the larger eigenvalue of the weighted scatter matrix.
     """
-    w, sx, sy = mom[0], mom[1], mom[2]
-    mx = sx / w
-    my = sy / w
-    sxx = mom[3] - sx * mx
-    sxy = mom[4] - sx * my
-    syy = mom[5] - sy * my
+    w, sx, sy, sxx_0, sxy_0, syy_0 = sums
+    mx, my = sx / w, sy / w
+    sxx = sxx_0 - sx * mx
+    syy = syy_0 - sy * my
     dyx = syy - sxx
-    sxy *= -2.0
-    phi = np.arctan2(sxy, dyx)
-    phi *= 0.5
-    c, s = np.cos(phi), np.sin(phi)
-    rho = mx * c
-    rho += my * s
-    flip = rho < 0.0
-    if flip.any():
-        np.abs(rho, out=rho)
-        phi = wrap_angle(phi + np.pi * flip)
-        sign = 1.0 - 2.0 * flip
-        c *= sign
-        s *= sign
-    a_bar = my * c
-    a_bar -= mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
-    saa = np.hypot(dyx, sxy)
-    saa += sxx
-    saa += syy
-    saa *= 0.5
+    sxy2 = -2.0 * (sxy_0 - sx * my)
+    phi = 0.5 * math.atan2(sxy2, dyx)
+    c, s = math.cos(phi), math.sin(phi)
+    rho = mx * c + my * s
+    if rho < 0.0:
+        rho, phi, c, s = -rho, _wrap(phi + math.pi), -c, -s
+    a_bar = my * c - mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
+    saa = 0.5 * (math.hypot(dyx, sxy2) + sxx + syy)
     # A spread along the line below 1e-9 of the points' mean square distance from the origin
     # is rounding noise of the moment sums: the points coincide and there is no line.
-    ok = saa > 1e-9 * (mom[3] + mom[5])
-    var_phi = 1.0 / np.maximum(saa, 1e-300)
+    ok = saa > 1e-9 * (sxx_0 + syy_0)
+    var_phi = 1.0 / max(saa, 1e-300)
     cross = a_bar * var_phi
-    a_bar *= cross
-    a_bar += 1.0 / w
-    return _Fit(rho, phi, a_bar, cross, var_phi, ok, c, s)
+    return _Line(rho, phi, a_bar * cross + 1.0 / w, cross, var_phi, ok, c, s)
+
+
+def _wrap(angle: float) -> float:
+    """:func:`lineslam.geometry.wrap_angle` of one float."""
+    return math.pi - (math.pi - angle) % _FULL_TURN
 
 
 def fit_line(
@@ -571,11 +572,11 @@ def fit_line(
     phi = _tls(_prefix_sums(pts.x, pts.y), 0, m)[1]
     bearing_term = (bearing_sigma * bearing_sigma) * r * r if bearing_sigma > 0.0 else None
     mom = _moments(pts, _Segments.of([0], [m], m), np.array([phi]), sigma * sigma, bearing_term)
-    fit = _fit_moments(mom)
-    cov = fit.covariances()[0]
-    if not (fit.ok[0] and np.all(np.isfinite(cov))):
+    fit = _fit_sums(mom[:, 0].tolist())
+    cov = np.array([[fit.var_rho, fit.cov_rho_phi], [fit.cov_rho_phi, fit.var_phi]])
+    if not (fit.ok and np.all(np.isfinite(cov))):
         raise ValueError("the readings do not span a line (all points coincide)")
-    return fit.lines()[0], cov
+    return np.array([fit.rho, fit.phi]), cov
 
 
 # ---------------------------------------------------------------------------------------------
@@ -608,20 +609,27 @@ def _pair_chi2(
     return (d * e_rho * e_rho - 2.0 * b * e_rho * e_phi + a * e_phi * e_phi) / (a * d - b * b)
 
 
+def _sum_rows(rows: list[list[float]]) -> list[float]:
+    """Element-wise sum of moment rows, left to right (as ``np.add.reduceat`` adds them)."""
+    total = list(rows[0])
+    for row in rows[1:]:
+        total = [a + b for a, b in zip(total, row, strict=True)]
+    return total
+
+
 def _merge(
-    moments: FloatArray, owner: list[int], params: LineExtractionParams
-) -> tuple[list[int], FloatArray, _Fit]:
+    moments: list[list[float]], owner: list[int], params: LineExtractionParams
+) -> tuple[list[int], list[_Line]]:
     """Merge runs of adjacent segments of one cluster that pass the χ²(2) collinearity test.
 
-    ``moments`` (6, k) are the segments' moment sums; the moments of a merged group are their
-    sums. Each round merges every passing pair whose χ² is a local minimum among its
-    neighbours (so no segment takes part in two merges at once and the most collinear pairs
-    go first), refits, and tests again: at most k − 1 rounds. The few pairs of a scan are
-    tested in plain Python, which beats numpy's per-call cost at this size.
+    ``moments`` are the segments' moment sums (one row of six per segment); the moments of a
+    merged group are their sums. Each round merges every passing pair whose χ² is a local
+    minimum among its neighbours (so no segment takes part in two merges at once and the most
+    collinear pairs go first), refits, and tests again: at most k − 1 rounds.
 
-    Returns the index of each group's first segment, the groups' moment sums and their fit.
+    Returns the index of each group's first segment and the groups' fits.
     """
-    fit = _fit_moments(moments)
+    fits = [_fit_sums(row) for row in moments]
     first = list(range(len(owner)))
     groups = list(owner)
     threshold = params.merge_chi2
@@ -630,15 +638,14 @@ def _merge(
         candidates = [i for i in range(n - 1) if groups[i] == groups[i + 1]]
         if not candidates:
             break
-        rho, phi = fit.rho.tolist(), fit.phi.tolist()
-        var_rho, cov, var_phi = fit.var_rho.tolist(), fit.cov_rho_phi.tolist(), fit.var_phi.tolist()
         chi2 = [math.inf] * (n + 1)  # chi2[i + 1] tests groups i and i + 1; padded both ends
         for i in candidates:
+            a, b = fits[i], fits[i + 1]
             chi2[i + 1] = _pair_chi2(
-                (rho[i], phi[i]),
-                (var_rho[i], cov[i], var_phi[i]),
-                (rho[i + 1], phi[i + 1]),
-                (var_rho[i + 1], cov[i + 1], var_phi[i + 1]),
+                (a.rho, a.phi),
+                (a.var_rho, a.cov_rho_phi, a.var_phi),
+                (b.rho, b.phi),
+                (b.var_rho, b.cov_rho_phi, b.var_phi),
             )
         chosen = {
             i + 1
@@ -648,11 +655,12 @@ def _merge(
         if not chosen:
             break
         heads = [i for i in range(n) if i not in chosen]
-        moments = np.add.reduceat(moments, heads, axis=1)
+        bounds = [*heads[1:], n]
+        moments = [_sum_rows(moments[h:t]) for h, t in zip(heads, bounds, strict=True)]
         first = [first[i] for i in heads]
         groups = [groups[i] for i in heads]
-        fit = _fit_moments(moments)
-    return first, moments, fit
+        fits = [_fit_sums(row) for row in moments]
+    return first, fits
 
 
 # ---------------------------------------------------------------------------------------------
@@ -710,45 +718,59 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
     bearing_term = bearing_var * pts.ranges * pts.ranges if bearing_var > 0.0 else None
 
     # Fit every segment with weights at its total-least-squares normal (as fit_line does) and
-    # merge. A merged group's parts were weighted at their own normals, so merged groups are
-    # refitted with weights at the group's normal.
+    # merge. A merged group's parts were weighted at their own normals, so when any merge
+    # happened every group is refitted with weights at its fitted normal.
     moments = _moments(pts, segments, np.array(seg_normal), range_var, bearing_term)
-    first_list, moments, fit = _merge(moments, seg_owner, params)
-    n_groups = len(first_list)
-    first = np.array(first_list, dtype=np.int64)
-    sizes = np.empty(n_groups, dtype=np.int64)
-    sizes[:-1] = first[1:] - first[:-1]
-    sizes[-1] = k - first_list[-1]
+    first, fits = _merge(moments.T.tolist(), seg_owner, params)
+    n_groups = len(first)
+    last = [*(f - 1 for f in first[1:]), k - 1]  # each group's last segment
     if n_groups < k:
-        group_of_segment = np.arange(n_groups).repeat(sizes)
-        moments = _moments(pts, segments, fit.phi[group_of_segment], range_var, bearing_term)
-        fit = _fit_moments(np.add.reduceat(moments, first, axis=1))
+        phi = np.array([fit.phi for fit in fits]).repeat(np.subtract(last, first) + 1)
+        rows = _moments(pts, segments, phi, range_var, bearing_term).T.tolist()
+        fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
+    return _observations(scan, pts, segments, first, last, fits, params)
 
-    # End points: projections of the first point of a group's first segment and of the last
-    # point of its last segment, both computed at once as a (2, k) batch.
-    idx = np.empty((2, n_groups), dtype=np.int64)
-    idx[0] = segments.starts[first]
-    idx[1] = segments.ends[first + sizes - 1] - 1
-    px, py = pts.x[idx], pts.y[idx]
-    off = px * fit.cos
-    off += py * fit.sin
-    off -= fit.rho
-    px -= off * fit.cos
-    py -= off * fit.sin
-    endpoints = np.empty((n_groups, 2, 2))
-    endpoints[:, :, 0] = px.T
-    endpoints[:, :, 1] = py.T
-    # Every segment holds at least min_points points (_split drops smaller pieces), so only
-    # the length and degenerate fits remain to filter.
-    keep = (np.hypot(px[1] - px[0], py[1] - py[0]) >= params.min_length_m) & fit.ok
 
+def _observations(
+    scan: ScanRecord,
+    pts: _Points,
+    segments: _Segments,
+    first: list[int],
+    last: list[int],
+    fits: list[_Line],
+    params: LineExtractionParams,
+) -> LineObservations:
+    """The groups' lines, covariances and end points (the projections of the first point of a
+    group's first segment and the last point of its last segment onto its line), without the
+    groups shorter than ``min_length_m`` or degenerate; their majority labels when labelled.
+    """
+    n_groups = len(first)
+    ends = np.concatenate((segments.starts[first], segments.ends[last] - 1))
+    ex, ey = pts.x[ends].tolist(), pts.y[ends].tolist()
+    lines, covs, endpoints, keep = [], [], [], []
+    for g, fit in enumerate(fits):
+        c, s = fit.cos, fit.sin
+        pair = []
+        for j in (g, g + n_groups):
+            off = ex[j] * c + ey[j] * s - fit.rho
+            pair.append((ex[j] - off * c, ey[j] - off * s))
+        (x0, y0), (x1, y1) = pair
+        # Every segment holds at least min_points points (_split drops smaller pieces), so
+        # only the length and degenerate fits remain to filter.
+        if not (fit.ok and math.hypot(x1 - x0, y1 - y0) >= params.min_length_m):
+            continue
+        keep.append(g)
+        lines.append((fit.rho, fit.phi))
+        covs.append(((fit.var_rho, fit.cov_rho_phi), (fit.cov_rho_phi, fit.var_phi)))
+        endpoints.append(pair)
+    if not keep:
+        return _empty(scan.stamp, scan.beam_labels is not None)
     truth_ids: IntArray | None = None
     if scan.beam_labels is not None:
         labels = np.asarray(scan.beam_labels, dtype=np.int64).reshape(-1)[pts.beams]
-        group_of_segment = np.arange(n_groups).repeat(sizes)
-        group_of_point = segments.spread(group_of_segment, fill=n_groups).astype(np.int64)
-        truth_ids = _majority_labels(labels, group_of_point, n_groups)[keep]
-    lines, covs = fit.lines(), fit.covariances()
-    if keep.all():
-        return LineObservations(scan.stamp, lines, covs, endpoints, truth_ids)
-    return LineObservations(scan.stamp, lines[keep], covs[keep], endpoints[keep], truth_ids)
+        sizes = np.subtract(last, first) + 1
+        group_of_point = segments.spread(np.arange(n_groups).repeat(sizes), fill=n_groups)
+        truth_ids = _majority_labels(labels, group_of_point.astype(np.int64), n_groups)[keep]
+    return LineObservations(
+        scan.stamp, np.array(lines), np.array(covs), np.array(endpoints), truth_ids
+    )
