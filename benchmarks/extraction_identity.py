@@ -81,20 +81,21 @@ def compare(old: ModuleType, scans: Iterator[ScanRecord], cap: float | None) -> 
 
 
 def speed_table(old: ModuleType, intel: Path, repeats: int = 7) -> None:
-    """Scans/s of both versions, interleaved pass by pass so that both see the same load."""
+    """Scans/s of both versions by CPU time, interleaved pass by pass so that both see the same
+    load (wall time on a shared machine mostly measures the other processes)."""
     sets = [(f"synthetic {b}", synthetic_room_scans(b, count=50)) for b in (361, 682, 1080)]
     if intel.exists():
         sets.append(("intel", list(log_scans(intel, None))))
-    print(f"{'scans':>16} {'before/s':>9} {'after/s':>9} {'after/before':>12}")
+    print(f"{'scans':>16} {'before/s':>9} {'after/s':>9} {'after/before':>12}  (CPU time)")
     for name, scans in sets:
         best = {"old": math.inf, "new": math.inf}
         for _ in range(repeats):
             for key, module in (("old", old), ("new", new)):
                 params = module.LineExtractionParams()
-                start = time.perf_counter()
+                start = time.process_time()
                 for scan in scans:
                     module.extract_lines(scan, params)
-                best[key] = min(best[key], (time.perf_counter() - start) / len(scans))
+                best[key] = min(best[key], (time.process_time() - start) / len(scans))
         ratio = best["old"] / best["new"]
         print(f"{name:>16} {1 / best['old']:9.0f} {1 / best['new']:9.0f} {ratio:12.2f}")
 

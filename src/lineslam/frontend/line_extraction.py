@@ -40,7 +40,7 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from lineslam.arrays import FloatArray, IntArray
@@ -293,30 +293,33 @@ def _clusters(
 # ---------------------------------------------------------------------------------------------
 
 
-def _prefix_sums(x: FloatArray, y: FloatArray) -> FloatArray:
-    """Running sums of (x, y, x², xy, y²) with a leading zero row, shape (m + 1, 5).
+def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
+    """Running sums of z = x + iy and z² = (x² − y²) + 2ixy with a leading zero row, (m + 1, 2).
 
     The sums over any index range [s, e) are one row difference away, so the split loop gets
-    each segment's total-least-squares line in O(1).
+    each segment's total-least-squares line in O(1). The line's direction needs only
+    Σ(x² − y²) and Σxy of the scatter (its trace does not matter): two complex running sums,
+    which numpy adds twice as fast as the five real ones.
     """
-    m = x.shape[0]
-    f = np.empty((m + 1, 5))
-    f[0] = 0.0
-    f[1:, 0] = x
-    f[1:, 1] = y
-    np.multiply(x, x, out=f[1:, 2])
-    np.multiply(x, y, out=f[1:, 3])
-    np.multiply(y, y, out=f[1:, 4])
+    f = np.zeros((x.shape[0] + 1, 2), dtype=np.complex128)
+    z = f[1:, 0]
+    z.real = x
+    z.imag = y
+    np.multiply(z, z, out=f[1:, 1])
     return np.cumsum(f, axis=0, out=f)
 
 
-def _tls(prefix: FloatArray, s: int, e: int) -> tuple[float, float]:
-    """Unweighted total-least-squares line (ρ, φ) of points [s, e), ρ possibly negative."""
-    sx, sy, sxx, sxy, syy = (prefix[e] - prefix[s]).tolist()
-    n = e - s
-    mx, my = sx / n, sy / n
-    phi = 0.5 * math.atan2(2.0 * (sx * my - sxy), (syy - sy * my) - (sxx - sx * mx))
-    return mx * math.cos(phi) + my * math.sin(phi), phi
+def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
+    """Unweighted total-least-squares line (ρ, φ) of points [s, e), ρ possibly negative.
+
+    With the centred second moment C = Σz² − (Σz)²/n = (S_xx − S_yy) + 2i S_xy, the normal is
+    φ = ½ arg(−C): the direction of least spread.
+    """
+    z1, z2 = (prefix[e] - prefix[s]).tolist()
+    mean = z1 / (e - s)
+    c = z1 * mean - z2
+    phi = 0.5 * math.atan2(c.imag, c.real)
+    return mean.real * math.cos(phi) + mean.imag * math.sin(phi), phi
 
 
 def _split(
@@ -363,11 +366,12 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            sx, sy, sxx, sxy, syy = (prefix[e] - prefix[s]).tolist()
-            mx, my = sx / (e - s), sy / (e - s)
-            phi = 0.5 * math.atan2(2.0 * (sx * my - sxy), (syy - sy * my) - (sxx - sx * mx))
+            z1, z2 = (prefix[e] - prefix[s]).tolist()  # _tls, inlined: visits are many
+            mean = z1 / (e - s)
+            c = z1 * mean - z2
+            phi = 0.5 * math.atan2(c.imag, c.real)
             cos, sin = math.cos(phi), math.sin(phi)
-            rho = mx * cos + my * sin
+            rho = mean.real * cos + mean.imag * sin
             seg = xy[:, s:e]
             d = np.array((cos, sin)) @ seg  # one product per visit: the visits are many
             if d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold:
@@ -414,27 +418,21 @@ class _Segments:
     form ``np.repeat`` spreads one value per segment over its points with.
     """
 
-    starts: IntArray
-    ends: IntArray
-    bounds: IntArray
-    runs: IntArray
+    starts: list[int]
+    ends: list[int]
+    bounds: list[int]
+    runs: list[int]
 
     @staticmethod
     def of(starts: list[int], ends: list[int], m: int) -> _Segments:
-        s = np.array(starts, dtype=np.int64)
-        e = np.array(ends, dtype=np.int64)
-        bounds = np.empty(2 * s.shape[0], dtype=np.int64)
-        bounds[0::2] = s
-        bounds[1::2] = e
-        runs = np.empty(2 * s.shape[0] + 1, dtype=np.int64)
-        runs[0] = s[0]
-        runs[1:-1] = bounds[1:] - bounds[:-1]
-        runs[-1] = m - e[-1]
-        return _Segments(s, e, bounds, runs)
+        # Plain lists: a scan has a handful of segments, and numpy takes lists as indices.
+        bounds = [i for pair in zip(starts, ends, strict=True) for i in pair]
+        runs = [b - a for a, b in zip([0, *bounds], [*bounds, m], strict=True)]
+        return _Segments(starts, ends, bounds, runs)
 
     def spread(self, values: FloatArray | IntArray, fill: float = 0.0) -> FloatArray:
         """One value per segment repeated over its points; points between segments get fill."""
-        out = np.full(2 * self.starts.shape[0] + 1, fill)
+        out = np.full(len(self.runs), fill)
         out[1::2] = values
         return out.repeat(self.runs)
 
@@ -745,24 +743,27 @@ def _observations(
     groups shorter than ``min_length_m`` or degenerate; their majority labels when labelled.
     """
     n_groups = len(first)
-    ends = np.concatenate((segments.starts[first], segments.ends[last] - 1))
+    ends = [*(segments.starts[f] for f in first), *(segments.ends[t] - 1 for t in last)]
     ex, ey = pts.x[ends].tolist(), pts.y[ends].tolist()
-    lines, covs, endpoints, keep = [], [], [], []
+    # Flat rows, reshaped once: numpy builds arrays from nested sequences slowly.
+    lines: list[float] = []
+    covs: list[float] = []
+    endpoints: list[float] = []
+    keep: list[int] = []
     for g, fit in enumerate(fits):
-        c, s = fit.cos, fit.sin
-        pair = []
-        for j in (g, g + n_groups):
-            off = ex[j] * c + ey[j] * s - fit.rho
-            pair.append((ex[j] - off * c, ey[j] - off * s))
-        (x0, y0), (x1, y1) = pair
+        c, s, rho = fit.cos, fit.sin, fit.rho
+        x0, y0, x1, y1 = ex[g], ey[g], ex[g + n_groups], ey[g + n_groups]
+        off0 = x0 * c + y0 * s - rho
+        off1 = x1 * c + y1 * s - rho
+        x0, y0, x1, y1 = x0 - off0 * c, y0 - off0 * s, x1 - off1 * c, y1 - off1 * s
         # Every segment holds at least min_points points (_split drops smaller pieces), so
         # only the length and degenerate fits remain to filter.
         if not (fit.ok and math.hypot(x1 - x0, y1 - y0) >= params.min_length_m):
             continue
         keep.append(g)
-        lines.append((fit.rho, fit.phi))
-        covs.append(((fit.var_rho, fit.cov_rho_phi), (fit.cov_rho_phi, fit.var_phi)))
-        endpoints.append(pair)
+        lines += (rho, fit.phi)
+        covs += (fit.var_rho, fit.cov_rho_phi, fit.cov_rho_phi, fit.var_phi)
+        endpoints += (x0, y0, x1, y1)
     if not keep:
         return _empty(scan.stamp, scan.beam_labels is not None)
     truth_ids: IntArray | None = None
@@ -771,6 +772,11 @@ def _observations(
         sizes = np.subtract(last, first) + 1
         group_of_point = segments.spread(np.arange(n_groups).repeat(sizes), fill=n_groups)
         truth_ids = _majority_labels(labels, group_of_point.astype(np.int64), n_groups)[keep]
+    k = len(keep)
     return LineObservations(
-        scan.stamp, np.array(lines), np.array(covs), np.array(endpoints), truth_ids
+        scan.stamp,
+        np.array(lines).reshape(k, 2),
+        np.array(covs).reshape(k, 2, 2),
+        np.array(endpoints).reshape(k, 2, 2),
+        truth_ids,
     )
