@@ -205,25 +205,30 @@ def prepare_reference(
         empty = np.zeros((0, 2))
         return ReferenceScan(empty, empty, NearestIndex(empty, use_small_gicp), np.zeros((0, 3)))
     dist, idx = NearestIndex(pts, use_small_gicp).k_nearest(pts, k)
-    near = dist <= params.normal_radius_m  # (n, k)
-    count = near.sum(axis=1)
-    nb = pts[idx]  # (n, k, 2)
-    w = near.astype(float)
-    mean = (nb * w[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
-    d = (nb - mean[:, None, :]) * w[..., None]
-    sxx = (d[..., 0] ** 2).sum(axis=1)
-    syy = (d[..., 1] ** 2).sum(axis=1)
-    sxy = (d[..., 0] * d[..., 1]).sum(axis=1)
-    # Eigen-decomposition of [[sxx, sxy], [sxy, syy]]: the line direction is at angle α with
-    # tan 2α = 2 sxy / (sxx − syy); the normal is perpendicular to it.
-    half = 0.5 * (sxx + syy)
-    root = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy**2, 0.0))
-    lam_max, lam_min = half + root, np.maximum(half - root, 0.0)
-    alpha = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    w = (dist <= params.normal_radius_m).astype(float)  # (n, k)
+    count = w.sum(axis=1)
+    # Neighbours as complex offsets from their query point (the sums stay small and exact
+    # enough in one pass): with W = Σw, the centred scatter gives
+    # C = Σ w z² − (Σ w z)² / W = (S_xx − S_yy) + 2i S_xy and S_xx + S_yy = Σ w |z|² − |Σ w z|² / W.
+    z = pts[:, 0] + 1j * pts[:, 1]
+    local = z[idx]
+    local -= z[:, None]
+    weighted = local * w
+    s1 = weighted.sum(axis=1)
+    mean = s1 / np.maximum(count, 1.0)
+    c = (weighted * local).sum(axis=1)
+    c -= s1 * mean
+    trace = (weighted.real * local.real + weighted.imag * local.imag).sum(axis=1)
+    trace -= (s1 * mean.conj()).real
+    # Eigenvalues of [[S_xx, S_xy], [S_xy, S_yy]]: (trace ± |C|) / 2. The line direction is at
+    # angle α = ½ arg C; the normal is perpendicular to it.
+    root = np.abs(c)
+    lam_max = trace + root  # both eigenvalues ×2: only their ratio matters below
+    lam_min = np.maximum(trace - root, 0.0)
+    alpha = 0.5 * np.angle(c)
     normals = np.column_stack([-np.sin(alpha), np.cos(alpha)])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        spread = np.sqrt(lam_min / lam_max)
-    good = (count >= 3) & (lam_max > 0.0) & (spread <= params.max_normal_spread)
+    # √(λmin / λmax) ≤ max_normal_spread, without the division.
+    good = (count >= 3) & (lam_max > 0.0) & (lam_min <= params.max_normal_spread**2 * lam_max)
     ref_pts = pts[good]
     ref_normals = normals[good]
     lines = np.empty((ref_pts.shape[0], 3))
