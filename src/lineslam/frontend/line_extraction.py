@@ -119,22 +119,37 @@ class LineExtractionParams(BaseModel):
 
 @dataclass(frozen=True, slots=True)
 class _Points:
-    """The valid beams of a scan, in scan order, with their end points in the base frame."""
+    """The valid beams of a scan, in scan order, with their end points in the base frame.
+
+    The per-beam values are the rows of one (4, m) array, so that reordering them is one
+    gather and the (x, y) rows are one (2, m) view.
+    """
 
     beams: IntArray  # (m,) beam index into scan.ranges
-    ranges: FloatArray  # (m,)
-    directions: FloatArray  # (m,) beam direction in the base frame (bearing + laser θ)
-    x: FloatArray  # (m,)
-    y: FloatArray  # (m,)
+    rows: FloatArray  # (4, m): direction in the base frame (bearing + laser θ), x, y, range
+
+    @property
+    def directions(self) -> FloatArray:
+        return self.rows[0]
+
+    @property
+    def x(self) -> FloatArray:
+        return self.rows[1]
+
+    @property
+    def y(self) -> FloatArray:
+        return self.rows[2]
+
+    @property
+    def xy(self) -> FloatArray:
+        return self.rows[1:3]
+
+    @property
+    def ranges(self) -> FloatArray:
+        return self.rows[3]
 
     def take(self, order: IntArray) -> _Points:
-        return _Points(
-            self.beams[order],
-            self.ranges[order],
-            self.directions[order],
-            self.x[order],
-            self.y[order],
-        )
+        return _Points(self.beams[order], self.rows[:, order])
 
 
 @lru_cache(maxsize=16)
@@ -165,17 +180,15 @@ def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     if not math.isfinite(cap):
         valid &= np.isfinite(ranges)
     beams = valid.nonzero()[0]
-    r = ranges[beams]
     lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
     table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
-    directions = table[0, beams]
-    x = table[1, beams]
-    x *= r
-    x += lx
-    y = table[2, beams]
-    y *= r
-    y += ly
-    return _Points(beams, r, directions, x, y)
+    rows = np.empty((4, beams.shape[0]))
+    np.take(table, beams, axis=1, out=rows[:3])  # direction, cos, sin
+    np.take(ranges, beams, out=rows[3])
+    rows[1:3] *= rows[3]
+    rows[1] += lx
+    rows[2] += ly
+    return _Points(beams, rows)
 
 
 def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatArray, IntArray]:
@@ -185,7 +198,7 @@ def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatAr
     ``params.max_valid_range_m``. Points keep scan order.
     """
     pts = _valid_points(scan, params)
-    return np.column_stack((pts.x, pts.y)), pts.beams
+    return np.ascontiguousarray(pts.xy.T), pts.beams
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,10 +254,10 @@ def _clusters(
     jump = params.cluster_jump_m
     max_step = params.max_gap_beams + 1
 
-    x, y, r, beams = pts.x, pts.y, pts.ranges, pts.beams
+    r, beams = pts.ranges, pts.beams
     gaps = beams[1:] - beams[:-1]
-    dx = x[1:] - x[:-1]
-    dy = y[1:] - y[:-1]
+    step_xy = np.diff(pts.xy, axis=1)
+    step_xy *= step_xy
     allowed = np.minimum(r[:-1], r[1:])
     table = _jump_table(step, grazing, max_step)
     if int(gaps.max()) > 1:  # missing beams widen the angle between neighbours
@@ -253,7 +266,8 @@ def _clusters(
         allowed *= float(table[1])
     allowed += noise
     np.maximum(allowed, jump, out=allowed)
-    cut = (gaps > max_step) | (dx * dx + dy * dy > allowed * allowed)
+    allowed *= allowed
+    cut = (gaps > max_step) | (step_xy.sum(axis=0) > allowed)
     starts = [0, *(cut.nonzero()[0] + 1).tolist()]
 
     joined = False
@@ -323,7 +337,7 @@ def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
 
 
 def _split(
-    x: FloatArray, y: FloatArray, clusters: list[_Cluster], params: LineExtractionParams
+    xy: FloatArray, clusters: list[_Cluster], params: LineExtractionParams
 ) -> tuple[list[int], list[int], list[int], list[float]]:
     """Cut clusters into segments whose points all lie within ``split_distance_m`` of a line.
 
@@ -341,8 +355,8 @@ def _split(
     threshold = params.split_distance_m
     min_points = params.min_points
     budget = params.max_segments
+    x, y = xy[0], xy[1]
     prefix = _prefix_sums(x, y)
-    xy = np.vstack((x, y))
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
     stack = [
         (c.start, c.end, i, c.ring)
@@ -566,7 +580,7 @@ def fit_line(
     if not (math.isfinite(bearing_sigma) and bearing_sigma >= 0.0):
         raise ValueError("bearing_sigma must be finite and non-negative")
     m = r.shape[0]
-    pts = _Points(np.arange(m), r, b, r * np.cos(b), r * np.sin(b))
+    pts = _Points(np.arange(m), np.stack((b, r * np.cos(b), r * np.sin(b), r)))
     phi = _tls(_prefix_sums(pts.x, pts.y), 0, m)[1]
     bearing_term = (bearing_sigma * bearing_sigma) * r * r if bearing_sigma > 0.0 else None
     mom = _moments(pts, _Segments.of([0], [m], m), np.array([phi]), sigma * sigma, bearing_term)
@@ -706,7 +720,7 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
         return _empty(scan.stamp, labelled)
     pts, clusters = _clusters(pts, scan, params)
     m = pts.x.shape[0]
-    seg_start, seg_end, seg_owner, seg_normal = _split(pts.x, pts.y, clusters, params)
+    seg_start, seg_end, seg_owner, seg_normal = _split(pts.xy, clusters, params)
     if not seg_start:
         return _empty(scan.stamp, labelled)
     segments = _Segments.of(seg_start, seg_end, m)
