@@ -7,6 +7,7 @@ true line of every wall, and which wall every beam hit, is known exactly.
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from scipy import stats
 from lineslam.frontend.bench import benchmark_line_extraction, synthetic_room_scans
 from lineslam.frontend.line_extraction import (
     LineExtractionParams,
+    _Cluster,
+    _split,
     extract_lines,
     fit_line,
     scan_points,
@@ -788,3 +791,55 @@ def test_synthetic_room_scans_are_reproducible() -> None:
     a, b = synthetic_room_scans(361, count=3), synthetic_room_scans(361, count=3)
     assert all(np.array_equal(x.ranges, y.ranges) for x, y in zip(a, b, strict=True))
     assert all(x.ranges.shape == (361,) for x in a)
+
+
+def _reference_split(xy: FloatArray, start: int, end: int, p: LineExtractionParams) -> list[int]:
+    """The split rule of :func:`extract_lines` done directly: every visit measures each point's
+    distance to the segment's total-least-squares line (SVD) and cuts at the point farthest
+    from the chord. Returns the kept segments as a flat list of (start, end) pairs."""
+    out: list[int] = []
+    stack = [(start, end)]
+    while stack:
+        s, e = stack.pop()
+        pts = xy[:, s:e].T
+        centred = pts - pts.mean(axis=0)
+        normal = np.linalg.svd(centred, full_matrices=False)[2][1]
+        k = -1
+        if np.abs(centred @ normal).max() > p.split_distance_m:
+            chord = pts[-1] - pts[0]
+            k = int(np.abs((pts - pts[0]) @ np.array([chord[1], -chord[0]])).argmax())
+        if 0 < k < e - s - 1:
+            j = s + k
+            if e - j - 1 >= p.min_points:
+                stack.append((j + 1, e))
+            if j - s >= p.min_points:
+                stack.append((s, j))
+        else:
+            out += [s, e]
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    corners=st.lists(st.tuples(st.floats(-4.0, 4.0), st.floats(-4.0, 4.0)), min_size=2, max_size=5),
+    noise=st.sampled_from([0.0, 0.01, 0.03, 0.05]),
+    seed=st.integers(0, 2**16),
+)
+def test_split_decides_as_the_per_point_rule(
+    corners: list[tuple[float, float]], noise: float, seed: int
+) -> None:
+    """The split decides from running sums (the segment's sum of squared distances to its line
+    bounds the largest distance both ways) and looks at the points only in between: the
+    segments must be those of the per-point rule, on noisy polylines of every shape."""
+    rng = np.random.default_rng(seed)
+    vertices = np.array(corners)
+    pieces = [
+        a + np.linspace(0.0, 1.0, 20 + int(60 * rng.random()), endpoint=False)[:, None] * (b - a)
+        for a, b in itertools.pairwise(vertices)
+    ]
+    xy = np.ascontiguousarray(np.concatenate(pieces).T)
+    xy += rng.normal(0.0, noise, xy.shape) if noise > 0.0 else 0.0
+    p = params()
+    starts, ends, _, _ = _split(xy, [_Cluster(0, xy.shape[1], False)], p)
+    got = [i for pair in zip(starts, ends, strict=True) for i in pair]
+    assert got == _reference_split(xy, 0, xy.shape[1], p)

@@ -308,18 +308,19 @@ def _clusters(
 
 
 def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
-    """Running sums of z = x + iy and z² = (x² − y²) + 2ixy with a leading zero row, (m + 1, 2).
+    """Running sums of z = x + iy, z² = (x² − y²) + 2ixy and |z|² with a leading zero row,
+    shape (m + 1, 3), complex (numpy adds a complex column as fast as a real one).
 
     The sums over any index range [s, e) are one row difference away, so the split loop gets
-    each segment's total-least-squares line in O(1). The line's direction needs only
-    Σ(x² − y²) and Σxy of the scatter (its trace does not matter): two complex running sums,
-    which numpy adds twice as fast as the five real ones.
+    each segment's total-least-squares line, and its sum of squared distances, in O(1).
     """
-    f = np.zeros((x.shape[0] + 1, 2), dtype=np.complex128)
+    f = np.zeros((x.shape[0] + 1, 3), dtype=np.complex128)
     z = f[1:, 0]
     z.real = x
     z.imag = y
     np.multiply(z, z, out=f[1:, 1])
+    np.multiply(x, x, out=f[1:, 2].real)
+    f[1:, 2].real += y * y
     return np.cumsum(f, axis=0, out=f)
 
 
@@ -329,7 +330,7 @@ def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
     With the centred second moment C = Σz² − (Σz)²/n = (S_xx − S_yy) + 2i S_xy, the normal is
     φ = ½ arg(−C): the direction of least spread.
     """
-    z1, z2 = (prefix[e] - prefix[s]).tolist()
+    z1, z2, _ = (prefix[e] - prefix[s]).tolist()
     mean = z1 / (e - s)
     c = z1 * mean - z2
     phi = 0.5 * math.atan2(c.imag, c.real)
@@ -357,6 +358,11 @@ def _split(
     budget = params.max_segments
     x, y = xy[0], xy[1]
     prefix = _prefix_sums(x, y)
+    # Rounding of the running sums, far above their error (≈ 1e-16 of the total) and far
+    # below the threshold's square.
+    guard = 1e-12 * prefix[-1, 2].real
+    threshold2 = threshold * threshold
+    within = threshold2 - guard
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
     stack = [
         (c.start, c.end, i, c.ring)
@@ -380,15 +386,23 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            z1, z2 = (prefix[e] - prefix[s]).tolist()  # _tls, inlined: visits are many
+            z1, z2, z3 = (prefix[e] - prefix[s]).tolist()  # _tls, inlined: visits are many
             mean = z1 / (e - s)
             c = z1 * mean - z2
             phi = 0.5 * math.atan2(c.imag, c.real)
-            cos, sin = math.cos(phi), math.sin(phi)
-            rho = mean.real * cos + mean.imag * sin
-            seg = xy[:, s:e]
-            d = np.array((cos, sin)) @ seg  # one product per visit: the visits are many
-            if d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold:
+            # The sum of squared distances to the line (the scatter's smaller eigenvalue)
+            # bounds the largest one both ways: most visits need no pass over their points.
+            residual = 0.5 * (z3.real - (z1 * mean.conjugate()).real - abs(c))
+            if residual <= within:
+                cut = False
+            elif residual > (e - s) * threshold2 + guard:
+                cut = True
+            else:
+                cos, sin = math.cos(phi), math.sin(phi)
+                rho = mean.real * cos + mean.imag * sin
+                d = np.array((cos, sin)) @ xy[:, s:e]
+                cut = d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold
+            if cut:
                 x0, y0 = float(x[s]), float(y[s])
                 vx, vy = float(x[e - 1]) - x0, float(y[e - 1]) - y0
                 # |chord| × signed distance to the chord, + c0. Element-wise, not one product:
