@@ -148,8 +148,12 @@ class _Points:
     def ranges(self) -> FloatArray:
         return self.rows[3]
 
-    def take(self, order: IntArray) -> _Points:
-        return _Points(self.beams[order], self.rows[:, order])
+    def rotate(self, shift: int) -> _Points:
+        """The points from index ``shift`` on, then those before it."""
+        return _Points(
+            np.concatenate((self.beams[shift:], self.beams[:shift])),
+            np.concatenate((self.rows[:, shift:], self.rows[:, :shift]), axis=1),
+        )
 
 
 @lru_cache(maxsize=16)
@@ -292,14 +296,12 @@ def _clusters(
         # cut at the start falls on a corner, never across a wall.
         d2_all = (pts.x - pts.x[0]) ** 2 + (pts.y - pts.y[0]) ** 2
         shift = int(np.argmax(d2_all))
-        order = (np.arange(m) + shift) % m
-        return pts.take(order), [_Cluster(0, m, True)]
+        return pts.rotate(shift), [_Cluster(0, m, True)]
     # Rotate so the last cluster runs straight on into the first one.
     shift = starts[-1]
-    order = (np.arange(m) + shift) % m
     new_starts = [0, *(s + m - shift for s in starts[1:-1])]
     ends = [*new_starts[1:], m]
-    return pts.take(order), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
+    return pts.rotate(shift), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,20 +310,20 @@ def _clusters(
 
 
 def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
-    """Running sums of z = x + iy, z² = (x² − y²) + 2ixy and |z|² with a leading zero row,
-    shape (m + 1, 3), complex (numpy adds a complex column as fast as a real one).
+    """Running sums of z = x + iy, z² = (x² − y²) + 2ixy and |z|² with a leading zero, shape
+    (3, m + 1), complex (numpy adds a complex row as fast as a real one).
 
-    The sums over any index range [s, e) are one row difference away, so the split loop gets
-    each segment's total-least-squares line, and its sum of squared distances, in O(1).
+    The sums over any index range [s, e) are one column difference away, so the split loop
+    gets each segment's total-least-squares line, and its sum of squared distances, in O(1).
     """
-    f = np.zeros((x.shape[0] + 1, 3), dtype=np.complex128)
-    z = f[1:, 0]
+    f = np.empty((3, x.shape[0] + 1), dtype=np.complex128)
+    f[:, 0] = 0.0
+    z = f[0, 1:]
     z.real = x
     z.imag = y
-    np.multiply(z, z, out=f[1:, 1])
-    np.multiply(x, x, out=f[1:, 2].real)
-    f[1:, 2].real += y * y
-    return np.cumsum(f, axis=0, out=f)
+    np.multiply(z, z, out=f[1, 1:])
+    np.multiply(z, z.conj(), out=f[2, 1:])  # x² + y², imaginary part exactly 0
+    return np.cumsum(f, axis=1, out=f)
 
 
 def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
@@ -330,7 +332,7 @@ def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
     With the centred second moment C = Σz² − (Σz)²/n = (S_xx − S_yy) + 2i S_xy, the normal is
     φ = ½ arg(−C): the direction of least spread.
     """
-    z1, z2, _ = (prefix[e] - prefix[s]).tolist()
+    z1, z2, _ = (prefix[:, e] - prefix[:, s]).tolist()
     mean = z1 / (e - s)
     c = z1 * mean - z2
     phi = 0.5 * math.atan2(c.imag, c.real)
@@ -360,7 +362,7 @@ def _split(
     prefix = _prefix_sums(x, y)
     # Rounding of the running sums, far above their error (≈ 1e-16 of the total) and far
     # below the threshold's square.
-    guard = 1e-12 * prefix[-1, 2].real
+    guard = 1e-12 * prefix[2, -1].real
     threshold2 = threshold * threshold
     within = threshold2 - guard
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
@@ -386,7 +388,7 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            z1, z2, z3 = (prefix[e] - prefix[s]).tolist()  # _tls, inlined: visits are many
+            z1, z2, z3 = (prefix[:, e] - prefix[:, s]).tolist()  # _tls, inlined: visits are many
             mean = z1 / (e - s)
             c = z1 * mean - z2
             phi = 0.5 * math.atan2(c.imag, c.real)
