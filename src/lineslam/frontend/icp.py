@@ -7,7 +7,8 @@ minimizes the point-to-line cost
 
     E(u) = Σ_i ρ(e_i),   e_i = n_k(i) · (R(θ) p_i + t − q_k(i)),
 
-where k(i) is the nearest reference point of the moved p_i (scipy cKDTree) and ρ a Huber loss.
+where k(i) is the nearest reference point of the moved p_i (small_gicp's k-d tree when installed,
+else scipy's cKDTree; :class:`NearestIndex`) and ρ a Huber loss.
 Each iteration is one Gauss–Newton step on the 3 parameters: ∂e_i/∂(t_x, t_y, θ) =
 (n_x, n_y, n · R'(θ) p_i), all correspondences at once in numpy. The correspondence distance
 gate shrinks geometrically from ``initial_max_distance_m`` to ``max_distance_m``, which lets a
