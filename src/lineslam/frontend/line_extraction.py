@@ -121,32 +121,33 @@ class LineExtractionParams(BaseModel):
 class _Points:
     """The valid beams of a scan, in scan order, with their end points in the base frame.
 
-    The per-beam values are the rows of one (4, m) array, so that reordering them is one
-    gather and the (x, y) rows are one (2, m) view.
+    The per-beam values are the rows of one (5, m) array, so that reordering them is one
+    operation and the (x, y) rows are one (2, m) view.
     """
 
     beams: IntArray  # (m,) beam index into scan.ranges
-    rows: FloatArray  # (4, m): direction in the base frame (bearing + laser θ), x, y, range
-
-    @property
-    def directions(self) -> FloatArray:
-        return self.rows[0]
+    rows: FloatArray  # (5, m): x, y, range, and the beam direction's (cos, sin) in the base frame
 
     @property
     def x(self) -> FloatArray:
-        return self.rows[1]
+        return self.rows[0]
 
     @property
     def y(self) -> FloatArray:
-        return self.rows[2]
+        return self.rows[1]
 
     @property
     def xy(self) -> FloatArray:
-        return self.rows[1:3]
+        return self.rows[0:2]
 
     @property
     def ranges(self) -> FloatArray:
-        return self.rows[3]
+        return self.rows[2]
+
+    @property
+    def directions(self) -> FloatArray:
+        """(2, m): unit vectors along the beams."""
+        return self.rows[3:5]
 
     def rotate(self, shift: int) -> _Points:
         """The points from index ``shift`` on, then those before it."""
@@ -158,16 +159,15 @@ class _Points:
 
 @lru_cache(maxsize=16)
 def _beam_directions(n: int, angle_min: float, increment: float, laser_theta: float) -> FloatArray:
-    """Every beam's direction in the base frame with its cosine and sine, shape (3, n).
+    """Every beam's direction in the base frame as (cos, sin), shape (2, n).
 
     They depend on the scan geometry only, which a log keeps from scan to scan: computed once,
-    the cos and sin of a scan's valid beams are a gather instead of two transcendental passes.
+    a scan's are a gather instead of two transcendental passes (and the incidence angles of
+    the weights are products with them instead of a third).
     """
-    table = np.empty((3, n))
-    np.multiply(np.arange(n), increment, out=table[0], dtype=np.float64)
-    table[0] += angle_min + laser_theta
-    np.cos(table[0], out=table[1])
-    np.sin(table[0], out=table[2])
+    angles = np.multiply(np.arange(n), increment, dtype=np.float64)
+    angles += angle_min + laser_theta
+    table = np.stack((np.cos(angles), np.sin(angles)))
     table.flags.writeable = False
     return table
 
@@ -186,12 +186,12 @@ def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     beams = valid.nonzero()[0]
     lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
     table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
-    rows = np.empty((4, beams.shape[0]))
-    np.take(table, beams, axis=1, out=rows[:3])  # direction, cos, sin
-    np.take(ranges, beams, out=rows[3])
-    rows[1:3] *= rows[3]
-    rows[1] += lx
-    rows[2] += ly
+    rows = np.empty((5, beams.shape[0]))
+    np.take(table, beams, axis=1, out=rows[3:5])
+    np.take(ranges, beams, out=rows[2])
+    np.multiply(rows[3:5], rows[2], out=rows[0:2])
+    rows[0] += lx
+    rows[1] += ly
     return _Points(beams, rows)
 
 
@@ -482,7 +482,13 @@ def _moments(
     """
     x, y = pts.x, pts.y
     m = x.shape[0]
-    c2 = np.cos(pts.directions - segments.spread(phi))
+    # cos α_i = (cos θ_i, sin θ_i) · (cos φ, sin φ), θ_i the beam direction.
+    normals = np.zeros((2, len(segments.runs)))
+    normals[0, 1::2] = np.cos(phi)
+    normals[1, 1::2] = np.sin(phi)
+    spread = normals.repeat(segments.runs, axis=1)
+    spread *= pts.directions
+    c2 = spread.sum(axis=0)
     c2 *= c2
     f = np.zeros((6, m + 1))
     w = f[0, :m]
@@ -596,7 +602,8 @@ def fit_line(
     if not (math.isfinite(bearing_sigma) and bearing_sigma >= 0.0):
         raise ValueError("bearing_sigma must be finite and non-negative")
     m = r.shape[0]
-    pts = _Points(np.arange(m), np.stack((b, r * np.cos(b), r * np.sin(b), r)))
+    cos, sin = np.cos(b), np.sin(b)
+    pts = _Points(np.arange(m), np.stack((r * cos, r * sin, r, cos, sin)))
     phi = _tls(_prefix_sums(pts.x, pts.y), 0, m)[1]
     bearing_term = (bearing_sigma * bearing_sigma) * r * r if bearing_sigma > 0.0 else None
     mom = _moments(pts, _Segments.of([0], [m], m), np.array([phi]), sigma * sigma, bearing_term)
