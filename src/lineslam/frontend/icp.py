@@ -106,7 +106,7 @@ class IcpParams(BaseModel):
 
 @cache
 def _small_gicp() -> Any:
-    """small_gicp when installed (the scan-to-map extra), else None."""
+    """small_gicp (a core dependency), or None in an environment installed without it."""
     try:
         import small_gicp
     except ImportError:
