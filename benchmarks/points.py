@@ -65,9 +65,13 @@ def main() -> None:
     parser.add_argument("--robots", default="1,2,3,4,5")
     parser.add_argument("--methods", default="nn,jcbb")
     parser.add_argument("--set", action="append", default=[], help="override for unknown rows")
+    parser.add_argument(
+        "--set-all", action="append", default=[], help="override for MRCLAM rows, known too"
+    )
     parser.add_argument("--skip-victoria", action="store_true")
     args = parser.parse_args()
     extra = _overrides(args.set)
+    every = _overrides(args.set_all)
     methods = [m for m in args.methods.split(",") if m]
     lines = [
         _row("run", "features (true)", "trajectory", "pairings wrong / all", "time"),
@@ -97,7 +101,7 @@ def main() -> None:
             print(lines[-1], flush=True)
     folder = args.data / "mrclam" / "MRCLAM_Dataset6"
     for robot in (int(v) for v in args.robots.split(",") if v):
-        src = {"source": {"robot": robot}}
+        src = merge_overrides({"source": {"robot": robot}}, every)
         _, known, dt = _run(
             folder, "mrclam", merge_overrides(src, {"association": {"known": True}})
         )

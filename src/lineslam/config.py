@@ -167,6 +167,10 @@ class PointsConfig(_Section):
     unique_pairings: bool = False
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
+    #: Tentative points are refined by each of their sightings (a consider update of the point
+    #: alone: the robot and the map do not move) and a sighting counts only when it fits one
+    #: tentative point alone (see point_association.decide_tentative_sightings).
+    refine_tentatives: bool = False
 
 
 class EkfConfig(_Section):

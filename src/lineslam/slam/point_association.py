@@ -18,6 +18,11 @@ of a landmark already mapped. What this module adds, for points only (lines keep
   otherwise it is ambiguous and neither paired nor added.
 - **Tentative points** (``points.min_observations``), as Guivant & Nebot's tentative landmark
   list: in x and P from the first sighting, out of association and the map until confirmed.
+  With ``points.refine_tentatives`` every sighting of a tentative point refines it by a
+  Schmidt (consider) update that leaves the robot and the map alone (``consider_update`` in
+  slam/state.py), so later sightings are gated against the fitted point rather than its first
+  sighting, and only sightings that fit one tentative point alone count (a delayed, batch
+  initialization in the spirit of Bailey's and of Lemaire et al.'s delayed initialization).
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ class PointGates:
     unique: bool = False
     break_ties: bool = False
     same_scan_exclusion: bool = False
+    refine_tentatives: bool = False
 
     @property
     def pair(self) -> float:
@@ -80,6 +86,7 @@ class PointGates:
             unique=p.unique_pairings,
             break_ties=p.break_ties,
             same_scan_exclusion=p.same_scan_exclusion,
+            refine_tentatives=p.refine_tentatives,
         )
 
 
@@ -186,6 +193,44 @@ def _rows(compat: Compatibility, rows: np.ndarray) -> Compatibility:
         compat.h_r,
         compat.h_f,
     )
+
+
+# -- sightings of tentative points ---------------------------------------------------------------
+
+
+def decide_tentative_sightings(compat: Compatibility, gates: PointGates) -> Association:
+    """Which tentative point each sighting (unpaired with confirmed points) is a sighting of.
+
+    Without ``gates.refine_tentatives``: gated nearest neighbour (pairing gate, then the
+    new-landmark gate). With it, a sighting must be unambiguous to count: inside the pairing
+    gate of exactly one tentative point and outside the new-landmark gate of every other one;
+    a sighting that fits two candidates is held back (ambiguous), not given to the nearer, so
+    sightings of two landmarks 0.18 m apart do not grow one tentative point between them.
+    """
+    if not gates.refine_tentatives:
+        return nearest_neighbour(compat, gates.pair, gates.new)
+    m, n = compat.shape
+    result = Association()
+    if n == 0:
+        result.new = list(range(m))
+        return result
+    d2 = compat.d2
+    taken: set[int] = set()
+    for i in np.argsort(d2.min(axis=1), kind="stable"):
+        i = int(i)
+        inside = np.flatnonzero(d2[i] < gates.pair)
+        near = np.flatnonzero(d2[i] < gates.new)
+        if inside.size == 1 and near.size == 1 and int(inside[0]) not in taken:
+            taken.add(int(inside[0]))
+            result.pairs.append((i, int(inside[0])))
+        elif near.size:
+            result.ambiguous.append(i)
+        else:
+            result.new.append(i)
+    result.pairs.sort()
+    result.ambiguous.sort()
+    result.new.sort()
+    return result
 
 
 # -- the window of held scans -------------------------------------------------------------------

@@ -385,6 +385,42 @@ class JointState:
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
 
 
+# -- the consider update: refine one feature, leave the rest of the state alone ----------------
+
+
+def consider_update(
+    state: JointState,
+    feature_index: int,
+    innovation: FloatArray,
+    h_r: FloatArray,
+    h_f: FloatArray,
+    r: FloatArray,
+) -> float:
+    """Schmidt–Kalman update of one feature from one observation of it: only that feature's
+    rows of x and P change; the robot and the other features are *consider* states (their gain
+    is zero). A tentative landmark is refined by its sightings without moving the robot.
+
+    With M = H P (2 × N), S = M Hᵀ + R and K_f = M[:, f]ᵀ S⁻¹: x_f += K_f v and
+    P[f, :] −= K_f M (P[:, f] mirrored), so P_ff becomes P_ff − M_fᵀ S⁻¹ M_f. O(N²) for the
+    whole P (it is mirrored once). Returns the observation's squared Mahalanobis distance.
+    """
+    p = state.P  # mirrors the upper triangle once
+    c = POSE_DIM + FEATURE_DIM * int(feature_index) + np.arange(FEATURE_DIM)
+    m = h_r @ p[:POSE_DIM] + h_f @ p[c]
+    s = m[:, :POSE_DIM] @ h_r.T + m[:, c] @ h_f.T + r
+    s = 0.5 * (s + s.T)
+    s_inv = np.linalg.inv(s)
+    gain = m[:, c].T @ s_inv
+    v = np.asarray(innovation, dtype=float)
+    state._x[c] += gain @ v
+    row = p[c] - gain @ m
+    row[:, c] = 0.5 * (row[:, c] + row[:, c].T)
+    p[c, :] = row
+    p[:, c] = row.T
+    state._upper_stale = False
+    return float(v @ s_inv @ v)
+
+
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
 
 

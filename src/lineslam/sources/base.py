@@ -105,9 +105,17 @@ class SourceOptions(BaseModel):
     #: MRCLAM range noise (σ, m). Residuals of robots 1–3 against the Vicon truth have a
     #: standard deviation of 0.12–0.19 m.
     mrclam_range_sigma_m: Annotated[float, Field(gt=0.0)] = 0.15
+    #: MRCLAM range noise growth (σ grows by this many m per m of range, on top of
+    #: ``mrclam_range_sigma_m``): the residuals of all five robots of dataset 6 grow with the
+    #: range (their 95% quantile is ≈ 1.96 × (0.02 + 0.045 r), see sources/recommended.py).
+    mrclam_range_sigma_per_m: Annotated[float, Field(ge=0.0)] = 0.0
     #: MRCLAM bearing noise (σ, degrees, like every angle in the config). The residuals have a
     #: standard deviation of 0.7–1.1° (robust estimate 0.35–0.65°).
     mrclam_bearing_sigma_deg: Annotated[float, Field(gt=0.0)] = 1.0
+    #: MRCLAM command latency (s): each odometry command (v, ω) acts this long after its
+    #: stamp. The Vicon motion of all five robots of dataset 6 follows the commands by
+    #: 0.20–0.25 s in ω (0.3–0.4 s in v): the RMS difference of the rates is smallest there.
+    mrclam_command_delay_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.0
     #: Victoria Park: scale of the σ of the odometry covariance the file gives (1 reads it as
     #: it is; the recommended profile sets its own value, see sources/recommended.py).
     victoria_odometry_sigma_scale: Annotated[float, Field(gt=0.0)] = 1.0

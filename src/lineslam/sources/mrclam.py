@@ -152,6 +152,16 @@ class MrclamSource(FileSource):
         self.measurement_covariance = np.diag([sigma_r**2, sigma_b**2])
         self.skipped: Counter[str] = Counter()
 
+    def covariances(self, ranges: FloatArray) -> FloatArray:
+        """(k, 2, 2) noise of sightings at these ranges: σ_r = σ₀ + (σ per m) · range."""
+        k = len(ranges)
+        out = np.broadcast_to(self.measurement_covariance, (k, 2, 2)).copy()
+        per_m = self.options.mrclam_range_sigma_per_m
+        if per_m > 0.0:
+            sigma_r = self.options.mrclam_range_sigma_m + per_m * np.asarray(ranges, dtype=float)
+            out[:, 0, 0] = sigma_r**2
+        return out
+
     # -- metadata -------------------------------------------------------------------------
 
     @staticmethod
@@ -187,12 +197,14 @@ class MrclamSource(FileSource):
 
     def _motions(self) -> Iterator[tuple[float, int, Record]]:
         previous: FloatArray | None = None
+        delay = self.options.mrclam_command_delay_s
         for _, values in _timed(self.odometry_file, 3, "t v ω"):
             if previous is not None:
                 t0, v, omega = previous
                 dt = float(values[0] - t0)
                 delta = arc_increment(float(v), float(omega), dt)
-                yield float(values[0]), 0, MotionRecord(float(values[0]), delta)
+                stamp = float(values[0]) + delay
+                yield stamp, 0, MotionRecord(stamp, delta)
             previous = values
 
     def _truth(self) -> Iterator[tuple[float, int, Record]]:
@@ -221,11 +233,11 @@ class MrclamSource(FileSource):
         def emit() -> tuple[float, int, Record] | None:
             if stamp is None or not group:
                 return None
-            k = len(group)
+            z = np.array([(r, b) for r, b, _ in group], dtype=np.float64)
             record = PointObservations(
                 stamp=stamp,
-                measurements=np.array([(r, b) for r, b, _ in group], dtype=np.float64),
-                covariances=np.broadcast_to(self.measurement_covariance, (k, 2, 2)).copy(),
+                measurements=z,
+                covariances=self.covariances(z[:, 0]),
                 ids=np.array([i for *_, i in group], dtype=np.int64),
             )
             return stamp, 2, record
