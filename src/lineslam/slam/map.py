@@ -31,8 +31,12 @@ from lineslam.slam.associate import (
     gate_by_extent,
     nearest_neighbour,
 )
-from lineslam.slam.point_association import PointGates, decide_tentative_sightings
-from lineslam.slam.state import JointState, consider_update
+from lineslam.slam.point_association import (
+    PointGates,
+    decide_tentative_sightings,
+    refine_tentative,
+)
+from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import AssociationCounts, mapped_truth
 from lineslam.slam.update import update_with_pairs
 from lineslam.visibility import lines_in_view, points_in_view
@@ -270,17 +274,9 @@ class MapKeeper:
             assoc = decide_tentative_sightings(compat, gates)
             confirming: list[tuple[int, int]] = []
             for r, col in assoc.pairs:
-                j = int(compat.feature_indices[col])
-                info = state.features[j]
+                info = state.features[int(compat.feature_indices[col])]
                 if info.sighted(step) < min_obs and gates.refine_tentatives:
-                    consider_update(
-                        state,
-                        j,
-                        compat.innovations[r, col],
-                        compat.h_r[col],
-                        compat.h_f[col],
-                        compat.observation_covariances[r, col],
-                    )
+                    refine_tentative(state, compat, r, col)
                 if info.observed >= min_obs:
                     # A duplicate when a confirmed point already stands for its landmark.
                     self.counts.count_duplicates(

@@ -42,7 +42,7 @@ from lineslam.slam.associate import (
     jcbb_search,
     nearest_neighbour,
 )
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, consider_update
 
 if TYPE_CHECKING:
     from lineslam.config import Config
@@ -231,6 +231,18 @@ def decide_tentative_sightings(compat: Compatibility, gates: PointGates) -> Asso
     result.ambiguous.sort()
     result.new.sort()
     return result
+
+
+def refine_tentative(state: JointState, compat: Compatibility, row: int, col: int) -> None:
+    """Sighting ``row`` of tentative point ``col`` refines that point alone (consider update)."""
+    consider_update(
+        state,
+        int(compat.feature_indices[col]),
+        compat.innovations[row, col],
+        compat.h_r[col],
+        compat.h_f[col],
+        compat.observation_covariances[row, col],
+    )
 
 
 # -- the window of held scans -------------------------------------------------------------------
