@@ -218,3 +218,27 @@ def test_subject_ids_are_detected(copy: Path) -> None:
     with source:
         obs = [r for r in source if isinstance(r, PointObservations)]
     assert sum(len(r) for r in obs) == 1942 - 1 - 407
+
+
+def test_command_delay_and_range_dependent_noise(folder: Path) -> None:
+    def first(options: SourceOptions) -> tuple[list[MotionRecord], list[PointObservations]]:
+        with MrclamSource(folder, options) as source:
+            records = list(source)
+        motions = [r for r in records if isinstance(r, MotionRecord)][:50]
+        return motions, [r for r in records if isinstance(r, PointObservations)][:20]
+
+    plain_m, plain_o = first(SourceOptions())
+    options = SourceOptions(
+        mrclam_command_delay_s=0.25, mrclam_range_sigma_m=0.02, mrclam_range_sigma_per_m=0.045
+    )
+    late_m, late_o = first(options)
+    for a, b in zip(plain_m, late_m, strict=True):
+        assert b.stamp == pytest.approx(a.stamp + 0.25)
+        np.testing.assert_array_equal(a.delta, b.delta)
+    ranges = np.concatenate([o.measurements[:, 0] for o in late_o])
+    sigma_r = np.sqrt(np.concatenate([o.covariances[:, 0, 0] for o in late_o]))
+    np.testing.assert_allclose(sigma_r, 0.02 + 0.045 * ranges)
+    assert np.ptp(sigma_r) > 0.01  # sightings at different ranges get different noise
+    bearing = np.concatenate([o.covariances[:, 1, 1] for o in late_o])
+    np.testing.assert_allclose(bearing, math.radians(1.0) ** 2)
+    assert [o.stamp for o in plain_o] == [o.stamp for o in late_o]

@@ -171,6 +171,9 @@ class PointsConfig(_Section):
     #: alone: the robot and the map do not move) and a sighting counts only when it fits one
     #: tentative point alone (see point_association.decide_tentative_sightings).
     refine_tentatives: bool = False
+    #: A scan's only pairing is not made when its predicted bearing σ (robot heading and
+    #: landmark together) exceeds this (degrees): one sighting cannot check itself.
+    lone_pairing_max_bearing_sigma_deg: float | None = Field(None, gt=0.0)
 
 
 class EkfConfig(_Section):

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 
 from lineslam.config import load_config
 from lineslam.features.base import FeatureKind
@@ -203,3 +204,120 @@ def test_sightings_of_different_held_scans_may_pair_with_one_landmark() -> None:
         assert grouped.pairs == [(0, 0), (1, 0), (2, 1)]
         single = associate_points(compat, state, _gates(method))
         assert len(single.pairs) == 2 and single.ambiguous == [1]
+
+
+# -- refined tentative points and lone pairings -------------------------------------------------
+
+
+def _correlated_state(seed: int) -> JointState:
+    """Robot and three points seen from two poses: a P with robot–feature correlations."""
+    rng = np.random.default_rng(seed)
+    state = JointState(np.array([0.2, -0.1, 0.3]), covariance=np.diag([0.01, 0.02, 0.003]))
+    pts = rng.uniform(-4.0, 4.0, size=(3, 2)) + np.array([5.0, 0.0])
+    state.augment(POINT_MODEL.predict(state.pose, pts)[0], np.tile(R_POINT, (3, 1, 1)), 1)
+    state.predict(np.array([0.5, 0.1, 0.05]), np.diag([0.004, 0.004, 0.002]))
+    return state
+
+
+def test_consider_update_refines_the_feature_alone_as_a_schmidt_kalman_filter() -> None:
+    from lineslam.slam.state import consider_update
+
+    state = _correlated_state(3)
+    f = 1
+    _, h_r, h_f = POINT_MODEL.predict(state.pose, state.feature_values([f]))
+    v = np.array([0.07, -0.01])
+    x0, p0 = state.x.copy(), state.P.copy()
+    # Dense reference: the optimal gain with every row but the feature's set to zero.
+    n = state.dim
+    h = np.zeros((2, n))
+    h[:, :3] = h_r[0]
+    c = slice(3 + 2 * f, 5 + 2 * f)
+    h[:, c] = h_f[0]
+    s = h @ p0 @ h.T + R_POINT
+    k = np.zeros((n, 2))
+    k[c] = (p0 @ h.T @ np.linalg.inv(s))[c]
+    a = np.eye(n) - k @ h
+    p_ref = a @ p0 @ a.T + k @ R_POINT @ k.T
+    d2 = consider_update(state, f, v, h_r[0], h_f[0], R_POINT)
+    np.testing.assert_allclose(state.x, x0 + k @ v, atol=1e-12)
+    np.testing.assert_allclose(state.P, p_ref, atol=1e-12)
+    assert d2 == pytest.approx(float(v @ np.linalg.solve(s, v)))
+    others = np.r_[0:3, 3 : 3 + 2 * f, 5 + 2 * f : n]
+    np.testing.assert_array_equal(state.x[others], x0[others])  # robot and map stay put
+    np.testing.assert_allclose(state.P[np.ix_(others, others)], p0[np.ix_(others, others)])
+    assert np.linalg.eigvalsh(state.P).min() > 0.0
+    assert np.trace(state.P[c, c]) < np.trace(p0[c, c])
+
+
+def _two_tentatives(refine: bool) -> tuple[PointGates, JointState, np.ndarray]:
+    """Two tentative points 0.18 m apart across the line of sight, 3 m ahead, and a robot whose
+    heading is uncertain: a sighting between them fits both pairing gates."""
+    gates = _gates("jcbb", refine_tentatives=refine, min_observations=3)
+    pts = np.array([[3.0, -0.09], [3.0, 0.09]])
+    state = _mapped(pts, np.diag([1e-4, 1e-4, np.deg2rad(2.0) ** 2]))
+    for info in state.features:
+        info.confirmed = False
+    return gates, state, pts
+
+
+def test_a_sighting_that_fits_two_tentative_points_is_held_not_counted() -> None:
+    from lineslam.slam.point_association import decide_tentative_sightings
+
+    z_between = POINT_MODEL.predict(np.zeros(3), np.array([[3.0, -0.02]]))[0]
+    z_far = POINT_MODEL.predict(np.zeros(3), np.array([[1.0, 2.5]]))[0]
+    decided = {}
+    for refine in (False, True):
+        gates, state, _ = _two_tentatives(refine)
+        z = np.vstack([z_between, z_far])
+        compat = compatibility(
+            state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)), np.arange(2)
+        )
+        assert (compat.d2[0] < gates.pair).all()  # both tentative points fit the first
+        decided[refine] = decide_tentative_sightings(compat, gates)
+    assert decided[False].pairs == [(0, 0)]  # nearest neighbour counts it for the nearer
+    assert decided[True].pairs == [] and decided[True].ambiguous == [0]
+    assert decided[False].new == decided[True].new == [1]
+
+
+def test_an_unambiguous_sighting_refines_its_tentative_point() -> None:
+    from lineslam.slam.point_association import decide_tentative_sightings, refine_tentative
+
+    gates = _gates("jcbb", refine_tentatives=True, min_observations=3)
+    pts = np.array([[3.0, -0.09], [3.0, 0.09]])
+    state = _mapped(pts, np.diag([1e-6, 1e-6, 1e-8]))
+    for info in state.features:
+        info.confirmed = False
+    z = POINT_MODEL.predict(np.zeros(3), pts[:1] + np.array([0.0, -0.01]))[0]
+    compat = compatibility(state, FeatureKind.POINT, z, R_POINT[None], np.arange(2))
+    assoc = decide_tentative_sightings(compat, gates)
+    if assoc.pairs != [(0, 0)]:
+        pytest.fail(f"expected the sighting to count for tentative 0, got {assoc}")
+    pose0, before = state.pose.copy(), state.feature_covariances([0])[0].copy()
+    refine_tentative(state, compat, 0, 0)
+    np.testing.assert_array_equal(state.pose, pose0)
+    assert np.trace(state.feature_covariances([0])[0]) < np.trace(before)
+
+
+def test_refined_tentative_points_confirm_at_the_kth_sighting() -> None:
+    slam = _slam(min_observations=3, refine_tentatives=True)
+    lm = np.array([[4.0, 1.0], [-2.0, 3.0]])
+    for k in range(3):
+        _sight(slam, 1.0 + k, np.zeros(3), lm)
+        assert len(slam.snapshot()) == (2 if k == 2 else 0)
+    np.testing.assert_allclose(
+        np.sort(slam.snapshot().values, axis=0), np.sort(lm, axis=0), atol=0.02
+    )
+
+
+def test_a_lone_pairing_under_a_wide_heading_gate_is_not_made() -> None:
+    pts = np.array([[3.0, 0.0], [3.0, 2.0]])
+    state = _mapped(pts, np.diag([1e-4, 1e-4, np.deg2rad(8.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), pts)[0]
+    r = np.tile(R_POINT, (2, 1, 1))
+    lone = compatibility(state, FeatureKind.POINT, z[:1], r[:1], np.arange(2))
+    both = compatibility(state, FeatureKind.POINT, z, r, np.arange(2))
+    plain, strict = _gates("jcbb"), _gates("jcbb", lone_pairing_max_bearing_sigma_deg=4.0)
+    assert associate_points(lone, state, plain).pairs == [(0, 0)]
+    held = associate_points(lone, state, strict)
+    assert held.pairs == [] and held.ambiguous == [0]
+    assert associate_points(both, state, strict).pairs == [(0, 0), (1, 1)]

@@ -60,6 +60,7 @@ class PointGates:
     break_ties: bool = False
     same_scan_exclusion: bool = False
     refine_tentatives: bool = False
+    lone_max_bearing_sigma: float | None = None  # radians
 
     @property
     def pair(self) -> float:
@@ -87,6 +88,11 @@ class PointGates:
             break_ties=p.break_ties,
             same_scan_exclusion=p.same_scan_exclusion,
             refine_tentatives=p.refine_tentatives,
+            lone_max_bearing_sigma=(
+                None
+                if p.lone_pairing_max_bearing_sigma_deg is None
+                else float(np.radians(p.lone_pairing_max_bearing_sigma_deg))
+            ),
         )
 
 
@@ -131,6 +137,7 @@ def associate_points(
                 for hypothesis in search.ties[1:]:
                     shared &= set(hypothesis)
                 pairs = sorted(shared)
+            pairs = _without_lone_wide_pairing(compat, pairs, gates)
             return _with_new_and_ambiguous(
                 compat, pairs, gates.new, groups, gates.same_scan_exclusion
             )
@@ -138,7 +145,22 @@ def associate_points(
     if gates.unique:
         rivals = (compat.d2 < gates.pair).sum(axis=1)
         pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
+    pairs = _without_lone_wide_pairing(compat, pairs, gates)
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def _without_lone_wide_pairing(
+    compat: Compatibility, pairs: list[tuple[int, int]], gates: PointGates
+) -> list[tuple[int, int]]:
+    """Drop a hypothesis of one pairing whose predicted bearing σ exceeds
+    ``gates.lone_max_bearing_sigma``: with the robot's heading that uncertain (after a long
+    stretch without sightings) one sighting fits whichever landmark the gate happens to hold,
+    and nothing in the scan checks it; two or more pairings check each other (JCBB)."""
+    limit = gates.lone_max_bearing_sigma
+    if limit is None or len(pairs) != 1:
+        return pairs
+    i, c = pairs[0]
+    return [] if float(compat.covariances[i, c, 1, 1]) > limit**2 else pairs
 
 
 def _with_new_and_ambiguous(
