@@ -18,7 +18,10 @@ Records, merged in time order (ties: motion, truth, observations):
   (subjects 1–5) are dropped by default, as are barcodes missing from Barcodes.dat (robot 1 of
   dataset 6 has one, barcode 43); ``skipped`` counts both. Covariance diag(σ_r², σ_b²) from
   ``options.mrclam_range_sigma_m`` (0.15 m) and ``mrclam_bearing_sigma_deg`` (1°), the scale of
-  the residuals against the Vicon truth.
+  the residuals against the Vicon truth; ``mrclam_range_sigma_per_m`` > 0 makes σ_r grow with
+  the range, σ_r = σ₀ + k·r (the residuals do: benchmarks/mrclam_calibration.py).
+- ``mrclam_command_delay_s`` stamps each motion that much later: the commands lead the Vicon
+  motion by 0.20–0.25 s on all five robots of dataset 6 (off by default, see the option).
 - TruthRecord per ground-truth line, at its own rate (robot 1 of dataset 6: 772 of 888 s).
 
 ``truth_map`` holds the surveyed landmarks (points, point_ids = subjects).
