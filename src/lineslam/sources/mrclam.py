@@ -18,7 +18,10 @@ Records, merged in time order (ties: motion, truth, observations):
   (subjects 1–5) are dropped by default, as are barcodes missing from Barcodes.dat (robot 1 of
   dataset 6 has one, barcode 43); ``skipped`` counts both. Covariance diag(σ_r², σ_b²) from
   ``options.mrclam_range_sigma_m`` (0.15 m) and ``mrclam_bearing_sigma_deg`` (1°), the scale of
-  the residuals against the Vicon truth.
+  the residuals against the Vicon truth; ``mrclam_range_sigma_per_m`` > 0 makes σ_r grow with
+  the range, σ_r = σ₀ + k·r (the residuals do: benchmarks/mrclam_calibration.py).
+- ``mrclam_command_delay_s`` stamps each motion that much later: the commands lead the Vicon
+  motion by 0.20–0.25 s on all five robots of dataset 6 (off by default, see the option).
 - TruthRecord per ground-truth line, at its own rate (robot 1 of dataset 6: 772 of 888 s).
 
 ``truth_map`` holds the surveyed landmarks (points, point_ids = subjects).
@@ -152,6 +155,16 @@ class MrclamSource(FileSource):
         self.measurement_covariance = np.diag([sigma_r**2, sigma_b**2])
         self.skipped: Counter[str] = Counter()
 
+    def covariances(self, ranges: FloatArray) -> FloatArray:
+        """(k, 2, 2) noise of sightings at these ranges: σ_r = σ₀ + (σ per m) · range."""
+        k = len(ranges)
+        out = np.broadcast_to(self.measurement_covariance, (k, 2, 2)).copy()
+        per_m = self.options.mrclam_range_sigma_per_m
+        if per_m > 0.0:
+            sigma_r = self.options.mrclam_range_sigma_m + per_m * np.asarray(ranges, dtype=float)
+            out[:, 0, 0] = sigma_r**2
+        return out
+
     # -- metadata -------------------------------------------------------------------------
 
     @staticmethod
@@ -187,12 +200,14 @@ class MrclamSource(FileSource):
 
     def _motions(self) -> Iterator[tuple[float, int, Record]]:
         previous: FloatArray | None = None
+        delay = self.options.mrclam_command_delay_s
         for _, values in _timed(self.odometry_file, 3, "t v ω"):
             if previous is not None:
                 t0, v, omega = previous
                 dt = float(values[0] - t0)
                 delta = arc_increment(float(v), float(omega), dt)
-                yield float(values[0]), 0, MotionRecord(float(values[0]), delta)
+                stamp = float(values[0]) + delay
+                yield stamp, 0, MotionRecord(stamp, delta)
             previous = values
 
     def _truth(self) -> Iterator[tuple[float, int, Record]]:
@@ -221,11 +236,11 @@ class MrclamSource(FileSource):
         def emit() -> tuple[float, int, Record] | None:
             if stamp is None or not group:
                 return None
-            k = len(group)
+            z = np.array([(r, b) for r, b, _ in group], dtype=np.float64)
             record = PointObservations(
                 stamp=stamp,
-                measurements=np.array([(r, b) for r, b, _ in group], dtype=np.float64),
-                covariances=np.broadcast_to(self.measurement_covariance, (k, 2, 2)).copy(),
+                measurements=z,
+                covariances=self.covariances(z[:, 0]),
                 ids=np.array([i for *_, i in group], dtype=np.int64),
             )
             return stamp, 2, record
