@@ -10,7 +10,8 @@ whose pose NEES against the reference lies inside the 99% χ²(3) bound (unalign
 reference anchored at the run's first pose, which the drift logs share with the reference);
 features; duplicate walls (lines within 2σ of each other whose extents overlap, as a share of
 the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies show too); loop
-closures (associations to a line last seen more than 30 s before); run time. Intel adds
+closures (associations to a line last seen more than 30 s before); copies fused into an older
+line (``association.fuse``, slam/fuse.py); run time. Intel adds
 Kümmerle's relation error (m). The references are grid-SLAM results, not truth: on Intel
 GMapping's own relation error is 0.036 m.
 """
@@ -128,9 +129,11 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
         overrides = merge_overrides(overrides, {"source": {"max_scans": max_scans}})
     config = load_config(None, overrides, base=recommended_config(kind, path))
     counter = LoopClosureCounter(30.0)
+    fused: list[int] = []
 
     def on_step(step: Any) -> None:
         counter.add(step.stamp, step.associations[:, 1])
+        fused.extend(step.fused_feature_ids)
 
     started = time.perf_counter()
     result = run_source(path, kind, config, on_step=on_step)
@@ -156,6 +159,7 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
         ),
         "loop_closures": counter.closures,
         "loop_closure_steps": counter.steps,
+        "fused": len(fused),
         "time_s": elapsed,
     }
     if building.relations is not None:
@@ -182,7 +186,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     """One markdown table: a row per building and way."""
     head = (
         "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES | features | dup |"
-        " dup+ | loops | rel m | time s |"
+        " dup+ | loops | fused | rel m | time s |"
     )
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
@@ -201,6 +205,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _fmt(r["duplicates"], 2),
                     _fmt(r["duplicates_floor"], 2),
                     _fmt(r["loop_closures"]),
+                    _fmt(r.get("fused")),
                     _fmt(r.get("relation_m")),
                     _fmt(r["time_s"], 3),
                 ]

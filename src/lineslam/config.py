@@ -96,6 +96,18 @@ class AssociationConfig(_Section):
     revisit_sigma_theta_deg: float = Field(5.0, ge=0.0)
     revisit_min_pairs: int = Field(3, ge=1)
     revisit_min_spread_deg: float = Field(30.0, ge=0.0, le=90.0)
+    #: Lines: fuse duplicate features (lineslam.slam.fuse) every ``fuse_every_steps`` steps
+    #: and right after a revisit closure: two confirmed lines whose difference is χ²(2)
+    #: compatible at ``fuse_confidence`` under the joint covariance (cross terms included; a
+    #: per-axis σ ``fuse_floor_*`` may be added to it) and whose extents lie within
+    #: ``fuse_max_gap_m`` of each other along the line become one (the younger is deleted),
+    #: the pairs fused at once being jointly compatible.
+    fuse: bool = False
+    fuse_every_steps: int = Field(10, ge=1)
+    fuse_confidence: float = Field(0.99, gt=0.0, lt=1.0)
+    fuse_max_gap_m: float = Field(0.5, ge=0.0)
+    fuse_floor_rho_m: float = Field(0.0, ge=0.0)
+    fuse_floor_phi_deg: float = Field(0.0, ge=0.0)
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are

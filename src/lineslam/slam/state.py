@@ -185,6 +185,12 @@ class JointState:
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
         return self._lower_take(rows[:, :, None], rows[:, None, :])
 
+    def feature_cross_covariances(self, first: Indices, second: Indices) -> FloatArray:
+        """Cross covariances (k, 2, 2) P[f_first(k), f_second(k)] of pairs of features."""
+        a = self.offset(0) + FEATURE_DIM * np.asarray(first, dtype=int)[:, None] + np.arange(2)
+        b = self.offset(0) + FEATURE_DIM * np.asarray(second, dtype=int)[:, None] + np.arange(2)
+        return self._lower_take(a[:, :, None], b[:, None, :])
+
     def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
         idx = np.asarray(indices, dtype=int)
@@ -331,7 +337,42 @@ class JointState:
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
-        l_inv = _inverse_cholesky(s + _block_diagonal(r))
+        return self._apply_update(pht, s + _block_diagonal(r), innovations)
+
+    def constrain_features(
+        self,
+        first: Indices,
+        second: Indices,
+        innovations: FloatArray,
+        h_first: FloatArray,
+        h_second: FloatArray,
+        r: FloatArray,
+    ) -> UpdateReport:
+        """One batched EKF update with m measurements that each relate two features and not
+        the robot: z_k = h_k(f_first(k), f_second(k)) with Jacobians h_first (m, 2, 2) and
+        h_second (m, 2, 2), innovations (m, 2) and noise r (m, 2, 2) — e.g. the constraint
+        that two features are one (duplicate fusion, slam/fuse.py). O(m·N²), like ``update``.
+        """
+        a = np.asarray(first, dtype=int)
+        b = np.asarray(second, dtype=int)
+        m = a.shape[0]
+        if m == 0:
+            return UpdateReport(0.0, 0)
+        cols_a = (POSE_DIM + FEATURE_DIM * a[:, None] + np.arange(FEATURE_DIM)).ravel()
+        cols_b = (POSE_DIM + FEATURE_DIM * b[:, None] + np.arange(FEATURE_DIM)).ravel()
+        ha = _block_diagonal(np.asarray(h_first, dtype=float))
+        hb = _block_diagonal(np.asarray(h_second, dtype=float))
+        pht = self._columns(cols_a) @ ha.T + self._columns(cols_b) @ hb.T  # (N, 2m)
+        s = ha @ pht[cols_a] + hb @ pht[cols_b]
+        return self._apply_update(pht, s + _block_diagonal(np.reshape(r, (m, 2, 2))), innovations)
+
+    def _apply_update(
+        self, pht: FloatArray, s: FloatArray, innovations: FloatArray
+    ) -> UpdateReport:
+        """x ← x + W L⁻¹ v, P ← P − W Wᵀ for P Hᵀ, S = L Lᵀ and W = P Hᵀ L⁻ᵀ (see ``update``)."""
+        n = self._dim
+        p = self._P[:n, :n]
+        l_inv = _inverse_cholesky(s)
         w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
         white = l_inv @ np.ravel(innovations)
         self._x[:n] += w @ white
@@ -341,7 +382,7 @@ class JointState:
         p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
         self._upper_stale = n > POSE_DIM
         self._canonicalize()
-        return UpdateReport(float(white @ white), k)
+        return UpdateReport(float(white @ white), int(s.shape[0]))
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""

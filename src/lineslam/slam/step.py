@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.slam.associate import Association, Compatibility, associate_observations
+from lineslam.slam.fuse import fuse_duplicates
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
 from lineslam.slam.point_association import PointGates, SightingWindow, associate_points
@@ -81,6 +82,7 @@ class _StepResult:
     deleted: list[int]
     nis: float = np.nan
     nis_dof: int = 0
+    fused: list[int] = field(default_factory=list)  # copies deleted by slam/fuse.py
 
 
 def with_model_error(lines: LineObservations | None, config: Config) -> LineObservations | None:
@@ -272,6 +274,7 @@ class Slam:
         out = self._update(line_assoc, point_assoc, lines)
         timings["update"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        closed: list[tuple[int, int]] = []
         if lines is not None and line_assoc is not None and self.config.association.revisit:
             closed = close_loops(state, lines, line_assoc[0], self._step, self.config)
             if closed:
@@ -295,6 +298,7 @@ class Slam:
                 state, self._step, event.scan, line_assoc, point_assoc
             )
         self.mapper.drop_stale_tentatives(state, self._step)
+        out.fused = fuse_duplicates(state, self._step, self.config, bool(closed))
         return out
 
     def _update(
@@ -359,6 +363,7 @@ class Slam:
             nis_dof=step.nis_dof,
             timings=timings,
             deleted_feature_ids=list(step.deleted),
+            fused_feature_ids=list(step.fused),
             motion_source=motion_source,
         )
         if self.history:

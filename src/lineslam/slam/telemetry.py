@@ -67,6 +67,8 @@ class StepOutput:
     nis_dof: int
     timings: dict[str, float]
     deleted_feature_ids: list[int] = field(default_factory=list)
+    #: Duplicate copies fused into an older line at this step (slam/fuse.py), and deleted.
+    fused_feature_ids: list[int] = field(default_factory=list)
     motion_source: str = "odometry"  # "icp" when the step's motion came from scan matching
 
 
