@@ -35,7 +35,7 @@ from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import wrap_angle
 from lineslam.slam.associate import chi2_threshold
 from lineslam.slam.map import grow_extent
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, constrain_features
 
 #: σ of the "two lines coincide" measurement (m, rad): near-perfect, but keeping S positive
 #: definite when the copies are already almost equal.
@@ -186,7 +186,7 @@ def pair_distances(
     d, sign = chart_differences(state.feature_values(a), state.feature_values(b))
     j = np.zeros((a.size, 2, 2))
     j[:, 0, 0], j[:, 1, 1] = sign, 1.0
-    p_ab = state.feature_cross_covariances(a, b)
+    p_ab = state.feature_covariances(a, others=b)
     jt = j.transpose(0, 2, 1)
     cov = (
         state.feature_covariances(a)
@@ -265,7 +265,7 @@ def fuse(state: JointState, pairs: list[Duplicate]) -> list[int]:
     d, sign = chart_differences(state.feature_values(a), state.feature_values(b))
     h_a, h_b = _jacobians(sign)
     r = np.broadcast_to(np.diag(np.square(COINCIDENT_SIGMA)), (len(pairs), 2, 2))
-    state.constrain_features(a, b, -d, h_a, h_b, r)
+    constrain_features(state, (a, b), -d, np.stack([h_a, h_b]), r)
     drop: list[int] = []
     for group in _groups(state, pairs):
         survivor = state.features[group[0]]

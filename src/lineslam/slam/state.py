@@ -179,17 +179,15 @@ class JointState:
         f = self._x[POSE_DIM : self._dim].reshape(-1, FEATURE_DIM)
         return f.copy() if indices is None else f[np.asarray(indices, dtype=int)]
 
-    def feature_covariances(self, indices: Indices | None = None) -> FloatArray:
-        """Marginal covariances (k, 2, 2) of features."""
+    def feature_covariances(
+        self, indices: Indices | None = None, others: Indices | None = None
+    ) -> FloatArray:
+        """Marginal covariances (k, 2, 2) of features (cross covariances P[f_i, f_o] of pairs
+        when ``others`` (k) is given)."""
         idx = np.arange(self.n_features) if indices is None else np.asarray(indices, dtype=int)
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        return self._lower_take(rows[:, :, None], rows[:, None, :])
-
-    def feature_cross_covariances(self, first: Indices, second: Indices) -> FloatArray:
-        """Cross covariances (k, 2, 2) P[f_first(k), f_second(k)] of pairs of features."""
-        a = self.offset(0) + FEATURE_DIM * np.asarray(first, dtype=int)[:, None] + np.arange(2)
-        b = self.offset(0) + FEATURE_DIM * np.asarray(second, dtype=int)[:, None] + np.arange(2)
-        return self._lower_take(a[:, :, None], b[:, None, :])
+        cols = rows if others is None else _feature_rows(np.asarray(others)).reshape(-1, 2)
+        return self._lower_take(rows[:, :, None], cols[:, None, :])
 
     def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
@@ -325,12 +323,10 @@ class JointState:
         m = idx.shape[0]
         if m == 0:
             return UpdateReport(0.0, 0)
-        n = self._dim
-        p = self._P[:n, :n]
         k = FEATURE_DIM * m
-        cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
+        cols = _feature_rows(idx)  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
-        pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
+        pht = self._P[: self._dim, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
         # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
         # BLAS call instead of m tiny ones.
         pht += self._columns(cols) @ _block_diagonal(h_f.transpose(0, 2, 1))
@@ -339,50 +335,11 @@ class JointState:
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
         return self._apply_update(pht, s + _block_diagonal(r), innovations)
 
-    def constrain_features(
-        self,
-        first: Indices,
-        second: Indices,
-        innovations: FloatArray,
-        h_first: FloatArray,
-        h_second: FloatArray,
-        r: FloatArray,
-    ) -> UpdateReport:
-        """One batched EKF update with m measurements that each relate two features and not
-        the robot: z_k = h_k(f_first(k), f_second(k)) with Jacobians h_first (m, 2, 2) and
-        h_second (m, 2, 2), innovations (m, 2) and noise r (m, 2, 2) — e.g. the constraint
-        that two features are one (duplicate fusion, slam/fuse.py). O(m·N²), like ``update``.
-        """
-        a = np.asarray(first, dtype=int)
-        b = np.asarray(second, dtype=int)
-        m = a.shape[0]
-        if m == 0:
-            return UpdateReport(0.0, 0)
-        cols_a = (POSE_DIM + FEATURE_DIM * a[:, None] + np.arange(FEATURE_DIM)).ravel()
-        cols_b = (POSE_DIM + FEATURE_DIM * b[:, None] + np.arange(FEATURE_DIM)).ravel()
-        ha = _block_diagonal(np.asarray(h_first, dtype=float))
-        hb = _block_diagonal(np.asarray(h_second, dtype=float))
-        pht = self._columns(cols_a) @ ha.T + self._columns(cols_b) @ hb.T  # (N, 2m)
-        s = ha @ pht[cols_a] + hb @ pht[cols_b]
-        return self._apply_update(pht, s + _block_diagonal(np.reshape(r, (m, 2, 2))), innovations)
-
-    def _apply_update(
-        self, pht: FloatArray, s: FloatArray, innovations: FloatArray
-    ) -> UpdateReport:
-        """x ← x + W L⁻¹ v, P ← P − W Wᵀ for P Hᵀ, S = L Lᵀ and W = P Hᵀ L⁻ᵀ (see ``update``)."""
-        n = self._dim
-        p = self._P[:n, :n]
-        l_inv = _inverse_cholesky(s)
-        w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
-        white = l_inv @ np.ravel(innovations)
-        self._x[:n] += w @ white
-        syrk_lower_inplace(self._P, n, w, -1.0)
-        # Keep the robot rows and the robot block whole (predict and augment read them).
-        p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
-        p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
-        self._upper_stale = n > POSE_DIM
+    def _apply_update(self, pht: FloatArray, s: FloatArray, innov: FloatArray) -> UpdateReport:
+        nis = _kalman_downdate(self._x, self._P, self._dim, pht, s, innov)
+        self._upper_stale = self._dim > POSE_DIM
         self._canonicalize()
-        return UpdateReport(float(white @ white), int(s.shape[0]))
+        return UpdateReport(nis, int(s.shape[0]))
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
@@ -424,6 +381,47 @@ class JointState:
         self._kinds = self._kinds[keep_features]
         self._kind_indices = None
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
+
+
+def constrain_features(
+    state: JointState,
+    pairs: tuple[Indices, Indices],
+    innovations: FloatArray,
+    jacobians: FloatArray,
+    r: FloatArray,
+) -> UpdateReport:
+    """One batched EKF update of ``state`` with m measurements that each relate two features,
+    not the robot (duplicate fusion, slam/fuse.py): ``pairs`` the two features' indices (m
+    each), ``jacobians`` (2, m, 2, 2) ∂h/∂ of each, innovations (m, 2), noise r (m, 2, 2).
+    O(m·N²) like ``JointState.update``; a function here, beside the class that owns x and P,
+    only to keep the class short."""
+    cols = [_feature_rows(np.asarray(f, dtype=int)) for f in pairs]
+    h = [_block_diagonal(np.asarray(j, dtype=float)) for j in jacobians]
+    pht = state._columns(cols[0]) @ h[0].T + state._columns(cols[1]) @ h[1].T  # (N, 2m)
+    s = h[0] @ pht[cols[0]] + h[1] @ pht[cols[1]] + _block_diagonal(np.asarray(r))
+    return state._apply_update(pht, s, innovations)
+
+
+def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
+    """State rows (2m,) of features ``idx``."""
+    return (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()
+
+
+def _kalman_downdate(
+    x: FloatArray, p_buf: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
+) -> float:
+    """x ← x + W L⁻¹ v, P ← P − W Wᵀ (lower triangle, dsyrk) for S = L Lᵀ and W = P Hᵀ L⁻ᵀ;
+    the robot rows and block are kept whole. Returns the NIS vᵀ S⁻¹ v."""
+    p = p_buf[:n, :n]
+    l_inv = _inverse_cholesky(s)
+    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
+    white = l_inv @ np.ravel(innov)
+    x[:n] += w @ white
+    syrk_lower_inplace(p_buf, n, w, -1.0)
+    # Keep the robot rows and the robot block whole (predict and augment read them).
+    p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+    p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
+    return float(white @ white)
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
