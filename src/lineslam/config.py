@@ -108,6 +108,8 @@ class AssociationConfig(_Section):
     fuse_max_gap_m: float = Field(0.5, ge=0.0)
     fuse_floor_rho_m: float = Field(0.0, ge=0.0)
     fuse_floor_phi_deg: float = Field(0.0, ge=0.0)
+    #: Never fuse two lines last seen at the same step: two segments of one scan, two walls.
+    fuse_skip_seen_together: bool = True
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are

@@ -156,8 +156,8 @@ def test_copies_across_the_sign_and_wrap_of_the_line_chart_are_fused(
     first: tuple[float, float], second: tuple[float, float]
 ) -> None:
     state = JointState([0.0, 0.0, 0.0], covariance=np.diag([0.01, 0.01, 1e-4]))
-    for z in (first, second):
-        (fid,) = state.augment(np.array([z]), np.array([WALL_R]), FeatureKind.LINE)
+    for step, z in enumerate((first, second)):
+        (fid,) = state.augment(np.array([z]), np.array([WALL_R]), FeatureKind.LINE, step)
         state.features[state.index_of(fid)].extent = _segment(np.array(z), -1.0, 1.0)
     found = find_duplicates(state, FuseSettings())
     assert len(found) == 1
@@ -171,6 +171,13 @@ def test_copies_across_the_sign_and_wrap_of_the_line_chart_are_fused(
         signed, dphi = (-rho, float(wrap_angle(dphi - np.pi))) if flip else (rho, dphi)
         assert abs(signed - z[0]) < 0.03 and abs(dphi) < 0.01
     assert _is_symmetric_psd(state.P)
+
+
+def test_lines_last_seen_at_the_same_step_are_two_walls() -> None:
+    state = independent_lines([5.0, 5.01])
+    state.features[1].seen(state.features[0].last_seen_step)
+    assert find_duplicates(state, FuseSettings()) == []
+    assert len(find_duplicates(state, FuseSettings(skip_seen_together=False))) == 1
 
 
 def test_three_copies_of_one_wall_become_one_line() -> None:

@@ -8,7 +8,9 @@ can tell that they are one wall: the difference d = f_a − T(f_b) of the two li
 other chart (−ρ, φ + π) when their normals point opposite ways, a wall through the origin)
 has covariance C = H P Hᵀ with H = [I, −∂T], cross terms included, and a copy makes
 dᵀ C⁻¹ d small (χ²(2)). Their observed extents must also overlap or nearly so: collinear walls
-of a corridor with a door between them are not one wall.
+of a corridor with a door between them are not one wall. Two lines last seen at the same step
+were two segments of one scan — two walls (a corridor's sides, far from the origin, have
+marginal σ of metres, and only the cross terms tell them apart) — and are not fused.
 
 The fusion is the EKF update with the measurement "the two lines coincide" (d = 0, with a
 near-zero noise): it conditions the whole state on the copies being one — every correlated
@@ -50,6 +52,7 @@ class FuseSettings:
     max_gap_m: float = 0.5
     floor_rho_m: float = 0.0
     floor_phi_rad: float = 0.0
+    skip_seen_together: bool = True
 
     @classmethod
     def from_config(cls, config: Config) -> FuseSettings:
@@ -59,6 +62,7 @@ class FuseSettings:
             cfg.fuse_max_gap_m,
             cfg.fuse_floor_rho_m,
             float(np.deg2rad(cfg.fuse_floor_phi_deg)),
+            cfg.fuse_skip_seen_together,
         )
 
     @property
@@ -166,6 +170,9 @@ def find_duplicates(state: JointState, settings: FuseSettings) -> list[Duplicate
     extents = np.array([state.features[int(j)].extent for j in lines])
     gaps = extent_gaps(extents[near[:, 0]], extents[near[:, 1]], state.feature_values(a))
     close = gaps <= settings.max_gap_m
+    if settings.skip_seen_together:
+        seen = np.array([state.features[int(j)].last_seen_step for j in lines])
+        close &= seen[near[:, 0]] != seen[near[:, 1]]
     a, b = a[close], b[close]
     d2, signs = pair_distances(state, a, b, settings.floor)
     keep = d2 < chi2_threshold(settings.confidence, 2)
