@@ -219,3 +219,34 @@ def test_pairs_given_out_of_age_order_keep_the_oldest_line() -> None:
 
 def _config(every: int = 10) -> Config:
     return Config.model_validate({"association": {"fuse": True, "fuse_every_steps": every}})
+
+
+def test_on_the_simulated_world_fusion_joins_only_copies_of_one_true_wall() -> None:
+    """The simulator labels each line with its true wall: the default run keeps 2 duplicate
+    lines; with fusion every line stands for a different wall, and the filter is as good."""
+    from lineslam.evaluate import run_metrics
+    from lineslam.jobs.runner import run
+    from lineslam.sim.source import SimulatedSource
+    from lineslam.slam.telemetry import Result
+
+    def run_sim(fuse_on: bool) -> tuple[Result, list[int]]:
+        config = Config.model_validate({"association": {"fuse": fuse_on}})
+        fused: list[int] = []
+        result = run(
+            SimulatedSource(config.sim),
+            config,
+            source_kind="sim",
+            on_step=lambda step: fused.extend(step.fused_feature_ids),
+        )
+        return result, fused
+
+    plain, none = run_sim(False)
+    fusing, fused = run_sim(True)
+    assert none == []
+    plain_truth = plain.map.truth_ids[plain.map.kinds == FeatureKind.LINE]
+    truth = fusing.map.truth_ids[fusing.map.kinds == FeatureKind.LINE]
+    assert len(set(plain_truth.tolist())) < plain_truth.size  # the plain run keeps copies
+    assert fused and len(set(truth.tolist())) == truth.size  # one line per true wall
+    assert set(truth.tolist()) == set(plain_truth.tolist())  # no wall lost
+    before, after = run_metrics(plain), run_metrics(fusing)
+    assert after["ate_rmse_m"] <= 1.05 * before["ate_rmse_m"]
