@@ -37,7 +37,7 @@ from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import wrap_angle
 from lineslam.slam.associate import chi2_threshold
 from lineslam.slam.map import grow_extent
-from lineslam.slam.state import JointState, constrain_features
+from lineslam.slam.state import JointState, constrain_features, feature_cross_covariances
 
 #: σ of the "two lines coincide" measurement (m, rad): near-perfect, but keeping S positive
 #: definite when the copies are already almost equal.
@@ -193,7 +193,7 @@ def pair_distances(
     d, sign = chart_differences(state.feature_values(a), state.feature_values(b))
     j = np.zeros((a.size, 2, 2))
     j[:, 0, 0], j[:, 1, 1] = sign, 1.0
-    p_ab = state.feature_covariances(a, others=b)
+    p_ab = feature_cross_covariances(state, a, b)
     jt = j.transpose(0, 2, 1)
     cov = (
         state.feature_covariances(a)

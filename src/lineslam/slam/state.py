@@ -179,15 +179,11 @@ class JointState:
         f = self._x[POSE_DIM : self._dim].reshape(-1, FEATURE_DIM)
         return f.copy() if indices is None else f[np.asarray(indices, dtype=int)]
 
-    def feature_covariances(
-        self, indices: Indices | None = None, others: Indices | None = None
-    ) -> FloatArray:
-        """Marginal covariances (k, 2, 2) of features (cross covariances P[f_i, f_o] of pairs
-        when ``others`` (k) is given)."""
+    def feature_covariances(self, indices: Indices | None = None) -> FloatArray:
+        """Marginal covariances (k, 2, 2) of features."""
         idx = np.arange(self.n_features) if indices is None else np.asarray(indices, dtype=int)
         rows = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        cols = rows if others is None else _feature_rows(np.asarray(others)).reshape(-1, 2)
-        return self._lower_take(rows[:, :, None], cols[:, None, :])
+        return self._lower_take(rows[:, :, None], rows[:, None, :])
 
     def robot_feature_covariances(self, indices: Indices) -> FloatArray:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
@@ -333,13 +329,7 @@ class JointState:
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
-        return self._apply_update(pht, s + _block_diagonal(r), innovations)
-
-    def _apply_update(self, pht: FloatArray, s: FloatArray, innov: FloatArray) -> UpdateReport:
-        nis = _kalman_downdate(self._x, self._P, self._dim, pht, s, innov)
-        self._upper_stale = self._dim > POSE_DIM
-        self._canonicalize()
-        return UpdateReport(nis, int(s.shape[0]))
+        return _apply_update(self, pht, s + _block_diagonal(r), innovations)
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
@@ -393,13 +383,30 @@ def constrain_features(
     """One batched EKF update of ``state`` with m measurements that each relate two features,
     not the robot (duplicate fusion, slam/fuse.py): ``pairs`` the two features' indices (m
     each), ``jacobians`` (2, m, 2, 2) ∂h/∂ of each, innovations (m, 2), noise r (m, 2, 2).
-    O(m·N²) like ``JointState.update``; a function here, beside the class that owns x and P,
-    only to keep the class short."""
+    O(m·N²) like ``JointState.update``. (This and the helpers below are functions beside the
+    class that owns x and P only to keep the class short.)"""
     cols = [_feature_rows(np.asarray(f, dtype=int)) for f in pairs]
     h = [_block_diagonal(np.asarray(j, dtype=float)) for j in jacobians]
     pht = state._columns(cols[0]) @ h[0].T + state._columns(cols[1]) @ h[1].T  # (N, 2m)
     s = h[0] @ pht[cols[0]] + h[1] @ pht[cols[1]] + _block_diagonal(np.asarray(r))
-    return state._apply_update(pht, s, innovations)
+    return _apply_update(state, pht, s, innovations)
+
+
+def feature_cross_covariances(state: JointState, first: Indices, second: Indices) -> FloatArray:
+    """Cross covariances (k, 2, 2) P[f_first(k), f_second(k)] of pairs of features."""
+    a = _feature_rows(np.asarray(first, dtype=int)).reshape(-1, FEATURE_DIM)
+    b = _feature_rows(np.asarray(second, dtype=int)).reshape(-1, FEATURE_DIM)
+    return state._lower_take(a[:, :, None], b[:, None, :])
+
+
+def _apply_update(
+    state: JointState, pht: FloatArray, s: FloatArray, innov: FloatArray
+) -> UpdateReport:
+    """The update's common end: the downdate, then the canonical form (``JointState.update``)."""
+    nis = _kalman_downdate(state._x, state._P, state._dim, pht, s, innov)
+    state._upper_stale = state._dim > POSE_DIM
+    state._canonicalize()
+    return UpdateReport(nis, int(s.shape[0]))
 
 
 def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
