@@ -319,29 +319,17 @@ class JointState:
         m = idx.shape[0]
         if m == 0:
             return UpdateReport(0.0, 0)
-        n = self._dim
-        p = self._P[:n, :n]
         k = FEATURE_DIM * m
-        cols = (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()  # (2m,)
+        cols = _feature_rows(idx)  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
-        pht = p[:, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
+        pht = self._P[: self._dim, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
         # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
         # BLAS call instead of m tiny ones.
         pht += self._columns(cols) @ _block_diagonal(h_f.transpose(0, 2, 1))
         # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
         s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
-        l_inv = _inverse_cholesky(s + _block_diagonal(r))
-        w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
-        white = l_inv @ np.ravel(innovations)
-        self._x[:n] += w @ white
-        syrk_lower_inplace(self._P, n, w, -1.0)
-        # Keep the robot rows and the robot block whole (predict and augment read them).
-        p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
-        p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
-        self._upper_stale = n > POSE_DIM
-        self._canonicalize()
-        return UpdateReport(float(white @ white), k)
+        return _apply_update(self, pht, s + _block_diagonal(r), innovations)
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
@@ -419,6 +407,64 @@ def consider_update(
     p[:, c] = row.T
     state._upper_stale = False
     return float(v @ s_inv @ v)
+
+
+def constrain_features(
+    state: JointState,
+    pairs: tuple[Indices, Indices],
+    innovations: FloatArray,
+    jacobians: FloatArray,
+    r: FloatArray,
+) -> UpdateReport:
+    """One batched EKF update of ``state`` with m measurements that each relate two features,
+    not the robot (duplicate fusion, slam/fuse.py): ``pairs`` the two features' indices (m
+    each), ``jacobians`` (2, m, 2, 2) ∂h/∂ of each, innovations (m, 2), noise r (m, 2, 2).
+    O(m·N²) like ``JointState.update``. (This and the helpers below are functions beside the
+    class that owns x and P only to keep the class short.)"""
+    cols = [_feature_rows(np.asarray(f, dtype=int)) for f in pairs]
+    h = [_block_diagonal(np.asarray(j, dtype=float)) for j in jacobians]
+    pht = state._columns(cols[0]) @ h[0].T + state._columns(cols[1]) @ h[1].T  # (N, 2m)
+    s = h[0] @ pht[cols[0]] + h[1] @ pht[cols[1]] + _block_diagonal(np.asarray(r))
+    return _apply_update(state, pht, s, innovations)
+
+
+def feature_cross_covariances(state: JointState, first: Indices, second: Indices) -> FloatArray:
+    """Cross covariances (k, 2, 2) P[f_first(k), f_second(k)] of pairs of features."""
+    a = _feature_rows(np.asarray(first, dtype=int)).reshape(-1, FEATURE_DIM)
+    b = _feature_rows(np.asarray(second, dtype=int)).reshape(-1, FEATURE_DIM)
+    return state._lower_take(a[:, :, None], b[:, None, :])
+
+
+def _apply_update(
+    state: JointState, pht: FloatArray, s: FloatArray, innov: FloatArray
+) -> UpdateReport:
+    """The update's common end: the downdate, then the canonical form (``JointState.update``)."""
+    nis = _kalman_downdate(state._x, state._P, state._dim, pht, s, innov)
+    state._upper_stale = state._dim > POSE_DIM
+    state._canonicalize()
+    return UpdateReport(nis, int(s.shape[0]))
+
+
+def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
+    """State rows (2m,) of features ``idx``."""
+    return (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()
+
+
+def _kalman_downdate(
+    x: FloatArray, p_buf: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
+) -> float:
+    """x ← x + W L⁻¹ v, P ← P − W Wᵀ (lower triangle, dsyrk) for S = L Lᵀ and W = P Hᵀ L⁻ᵀ;
+    the robot rows and block are kept whole. Returns the NIS vᵀ S⁻¹ v."""
+    p = p_buf[:n, :n]
+    l_inv = _inverse_cholesky(s)
+    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
+    white = l_inv @ np.ravel(innov)
+    x[:n] += w @ white
+    syrk_lower_inplace(p_buf, n, w, -1.0)
+    # Keep the robot rows and the robot block whole (predict and augment read them).
+    p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+    p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
+    return float(white @ white)
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
