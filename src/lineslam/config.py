@@ -86,6 +86,10 @@ class AssociationConfig(_Section):
     #: like 1/n, but real walls are not planes and neighbouring beams' errors are correlated.
     line_sigma_rho_m: float = Field(0.0, ge=0.0)
     line_sigma_phi_deg: float = Field(0.0, ge=0.0)
+    #: The turn of the wall model error is about the observed segment's middle ("segment"),
+    #: or about the line's foot point ("foot", the ρ, φ axes: as before issue 11's second
+    #: session; it inflates far segments' offsets by their distance along the line).
+    line_model_error_about: Literal["segment", "foot"] = "segment"
     #: Lines: at a revisit, search the scan's unmatched lines again among the old lines near
     #: the robot (last seen ≥ ``revisit_after_steps`` ago) with the pose covariance inflated by
     #: these σ, accepting a jointly compatible set of ≥ ``revisit_min_pairs`` pairings whose

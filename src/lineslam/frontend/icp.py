@@ -84,6 +84,23 @@ class IcpParams(BaseModel):
     max_deviation_m: float = Field(
         1.0, gt=0.0, description="farther from the seed than this: a poor match (m)"
     )
+    odometry_gate: float = Field(
+        0.0,
+        ge=0.0,
+        description="a match farther from the odometry increment than this Mahalanobis "
+        "distance² (over both covariances) is poor: a wrong match in a repetitive place "
+        "(0: no check)",
+    )
+    local_map_m: float = Field(
+        0.0,
+        ge=0.0,
+        description="match against the scans along this much of the last path, placed at "
+        "their matched poses (lineslam.frontend.local_map); 0: the previous scan only",
+    )
+    local_map_scans: int = Field(20, ge=1, description="at most this many scans in the map")
+    local_map_voxel_m: float = Field(
+        0.05, ge=0.0, description="the local map keeps one point per voxel of this size (m)"
+    )
     max_deviation_deg: float = Field(
         25.0, gt=0.0, description="farther from the seed's heading than this: a poor match"
     )

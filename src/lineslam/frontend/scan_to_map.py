@@ -67,14 +67,46 @@ class ScanToMapParams(BaseModel):
     sigma_theta_deg: float = Field(0.25, ge=0.0, description="σ floor per step (deg)")
     xy_per_m: float = Field(0.01, ge=0.0, description="σ floor growth per metre moved")
     theta_per_rad_deg: float = Field(0.5, ge=0.0, description="σ floor growth per radian turned")
-    seed: Literal["odometry", "icp"] = Field(
+    seed: Literal["odometry", "icp", "both"] = Field(
         "odometry",
-        description="seed of the match: the odometry increment, or lineslam's scan-to-scan ICP "
-        "(itself seeded by the odometry) for logs with large motions between scans",
+        description="seed of the match: the odometry increment, lineslam's scan-to-scan ICP "
+        "(itself seeded by the odometry) for logs with large motions between scans, or both "
+        "(the better-fitting of the two matches is kept)",
     )
-    fuse_odometry: bool = Field(
-        True, description="fuse with the odometry increment (degenerate directions follow it)"
+    fuse: Literal["odometry", "seed", "none"] = Field(
+        "odometry",
+        description="fuse the match with the odometry increment (degenerate directions follow "
+        "it), with the seed's (ICP's when seeded by ICP), or with nothing",
     )
+    odometry_gate: float = Field(
+        0.0,
+        ge=0.0,
+        description="Mahalanobis distance² (match + odometry covariance) beyond which the "
+        "odometry is an outlier: not fused, and with two seeds the match it agrees with is "
+        "preferred (0: always fused)",
+    )
+    prefer_odometry_agreement: bool = Field(
+        True,
+        description="with two seeds, prefer the match the odometry agrees with (else the one "
+        "matching more of the scan)",
+    )
+    max_seed_disagreement: float = Field(
+        0.0,
+        ge=0.0,
+        description="the match farther from the seed than this Mahalanobis distance² (over "
+        "the sum of both covariances) is poor and the seed is used (0: no check)",
+    )
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One VGICP alignment: where it started, where it ended, its information, its fit."""
+
+    u_start: FloatArray
+    u_match: FloatArray
+    info: FloatArray
+    inliers: int
+    error: float
 
 
 @dataclass(frozen=True)
@@ -156,49 +188,48 @@ class ScanToMapMatcher:
         u_odom: FloatArray,
         q_odom: FloatArray | None,
         u_seed: FloatArray | None = None,
+        q_seed: FloatArray | None = None,
     ) -> MatchResult:
         """Register ``points`` (base frame) seeded by ``u_seed`` (default: the odometry
-        increment ``u_odom``), fused with the odometry increment when it has a covariance."""
+        increment ``u_odom``), fused with the seed when it has a covariance (``q_seed``, or
+        ``q_odom`` for the odometry seed). A poor match falls back to the seed."""
+        u_odom = np.asarray(u_odom, dtype=float)
+        if u_seed is None:
+            u_prior, q_prior = u_odom, q_odom
+        else:
+            u_prior, q_prior = np.asarray(u_seed, dtype=float), q_seed
+        u_fuse, q_fuse = (u_odom, q_odom) if self.params.fuse == "odometry" else (u_prior, q_prior)
         if self.pose is None:
             self.start(points)
-            return MatchResult(
-                np.asarray(u_odom, float), np.full((3, 3), np.nan), False, "first", 0
-            )
+            return MatchResult(u_prior, np.full((3, 3), np.nan), False, "first", 0)
         p = self.params
-        u_odom = np.asarray(u_odom, dtype=float)
-        seed = compose(self.pose, u_odom if u_seed is None else np.asarray(u_seed, dtype=float))
         if len(points) < p.min_inliers or self._map.size() == 0:
-            return self._fallback(u_odom, "too few points", 0)
+            return self._fallback(u_prior, "too few points", 0)
         cloud = self._cloud(points)
-        result = self._lib.align(
-            self._map,
-            cloud,
-            _se2_matrix(seed),
-            max_correspondence_distance=p.max_correspondence_m,
-            max_iterations=p.max_iterations,
-        )
-        inliers = int(result.num_inliers)
+        seeds = [u_prior]
+        if p.seed == "both" and u_seed is not None:
+            seeds.append(u_odom)
+        best, odometry_agrees = self._best_alignment(cloud, seeds, u_odom, q_odom)
+        inliers, u_match, info = best.inliers, best.u_match, best.info
         if inliers < 2 * p.min_inliers:  # every point counts twice (two layers)
-            return self._fallback(u_odom, "too few inliers", inliers)
-        matched = _se2_of(np.asarray(result.T_target_source))
-        u_match = between(self.pose, matched)
-        dev = between(u_odom if u_seed is None else np.asarray(u_seed, dtype=float), u_match)
-        if float(np.hypot(dev[0], dev[1])) > p.max_deviation_m or abs(
-            float(wrap_angle(dev[2]))
-        ) > math.radians(p.max_deviation_deg):
-            return self._fallback(u_odom, "far from the seed", inliers)
-        # H is over small_gicp's right perturbation (rx, ry, rz, tx, ty, tz) of the new pose;
-        # a right perturbation of the new pose is one of the increment: same block.
-        h = np.asarray(result.H, dtype=float)[np.ix_([3, 4, 2], [3, 4, 2])]
-        info = self._information(h, u_match)  # over δ: u = u_match ⊕ δ
+            return self._fallback(u_prior, "too few inliers", inliers)
+        dev = between(best.u_start, u_match)
+        dev[2] = float(wrap_angle(dev[2]))
+        if float(np.hypot(dev[0], dev[1])) > p.max_deviation_m or abs(dev[2]) > math.radians(
+            p.max_deviation_deg
+        ):
+            return self._fallback(u_prior, "far from the seed", inliers)
         u, cov_delta = u_match, np.linalg.inv(info)
-        if p.fuse_odometry and q_odom is not None:
-            # Q is over (x, y, θ) of u; over δ it is J⁻¹ Q J⁻ᵀ, J = diag(R(θ), 1).
-            j_inv = _body_jacobian(u_match).T
-            q_inv = np.linalg.inv(j_inv @ np.asarray(q_odom, dtype=float) @ j_inv.T)
+        if p.max_seed_disagreement > 0.0 and q_prior is not None:
+            d, q_delta = self._seen_from(u_match, u_prior, q_prior)
+            if float(d @ np.linalg.solve(q_delta + cov_delta, d)) > p.max_seed_disagreement:
+                return self._fallback(u_prior, "disagrees with the seed", inliers)
+        if p.fuse == "odometry" and p.odometry_gate > 0.0 and not odometry_agrees:
+            q_fuse = None  # an odometry outlier (slip, a poor heading) is not fused
+        if p.fuse != "none" and q_fuse is not None:
+            d, q_delta = self._seen_from(u_match, u_fuse, q_fuse)
+            q_inv = np.linalg.inv(q_delta)
             cov_delta = np.linalg.inv(info + q_inv)
-            d = between(u_match, u_odom)  # the odometry increment seen from the match
-            d[2] = float(wrap_angle(d[2]))
             u = compose(u_match, cov_delta @ (q_inv @ d))
         j = _body_jacobian(u)
         cov = j @ cov_delta @ j.T
@@ -206,6 +237,60 @@ class ScanToMapMatcher:
         self.pose = compose(self.pose, u)
         self._map.insert(cloud, _se2_matrix(self.pose))
         return MatchResult(u, cov, True, "", inliers)
+
+    def _align(self, cloud: Any, u_start: FloatArray) -> _Candidate:
+        """VGICP from the increment ``u_start``: the matched increment and its information."""
+        assert self.pose is not None
+        result = self._lib.align(
+            self._map,
+            cloud,
+            _se2_matrix(compose(self.pose, u_start)),
+            max_correspondence_distance=self.params.max_correspondence_m,
+            max_iterations=self.params.max_iterations,
+        )
+        u_match = between(self.pose, _se2_of(np.asarray(result.T_target_source)))
+        # H is over small_gicp's right perturbation (rx, ry, rz, tx, ty, tz) of the new pose;
+        # a right perturbation of the new pose is one of the increment: same block.
+        h = np.asarray(result.H, dtype=float)[np.ix_([3, 4, 2], [3, 4, 2])]
+        info = self._information(h, u_match)  # over δ: u = u_match ⊕ δ
+        return _Candidate(u_start, u_match, info, int(result.num_inliers), float(result.error))
+
+    def _odometry_agrees(
+        self, c: _Candidate, u_odom: FloatArray, q_odom: FloatArray | None
+    ) -> bool:
+        """The odometry increment inside the gate of the match (over the sum of both
+        covariances): wheels slip and real odometry has heavy tails, so an odometry far
+        outside is not fused, and a match far from it is suspect."""
+        if q_odom is None:
+            return False
+        d, q_delta = self._seen_from(c.u_match, u_odom, q_odom)
+        cov = q_delta + np.linalg.inv(c.info)
+        return float(d @ np.linalg.solve(cov, d)) <= self.params.odometry_gate
+
+    def _best_alignment(
+        self, cloud: Any, seeds: list[FloatArray], u_odom: FloatArray, q_odom: FloatArray | None
+    ) -> tuple[_Candidate, bool]:
+        """VGICP from each seed; the match the odometry agrees with (the one matching more of
+        the scan among several, or among none), and whether the odometry agrees with it."""
+        ranked = []
+        for u in seeds:
+            c = self._align(cloud, u)
+            agrees = self._odometry_agrees(c, u_odom, q_odom)
+            first = agrees if self.params.prefer_odometry_agreement else True
+            ranked.append(((first, c.inliers, -c.error), c, agrees))
+        _, best, agrees = max(ranked, key=lambda item: item[0])
+        return best, agrees
+
+    @staticmethod
+    def _seen_from(
+        u_match: FloatArray, u_other: FloatArray, q_other: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Another increment seen from the match (δ with u_other = u_match ⊕ δ) and its
+        covariance over δ: Q is over (x, y, θ) of u, over δ it is J⁻¹ Q J⁻ᵀ, J = diag(R, 1)."""
+        j_inv = _body_jacobian(u_match).T
+        d = between(u_match, u_other)
+        d[2] = float(wrap_angle(d[2]))
+        return d, j_inv @ np.asarray(q_other, dtype=float) @ j_inv.T
 
     def _information(self, h: FloatArray, u: FloatArray) -> FloatArray:
         """Λ = (hessian_scale · H⁻¹ + floor)⁻¹, robust to a singular H (degenerate scans)."""
@@ -217,7 +302,7 @@ class ScanToMapMatcher:
         cov = p.hessian_scale * (v / w) @ v.T + floor
         return np.asarray(np.linalg.inv(cov))
 
-    def _fallback(self, u_odom: FloatArray, reason: str, inliers: int) -> MatchResult:
+    def _fallback(self, u_seed: FloatArray, reason: str, inliers: int) -> MatchResult:
         assert self.pose is not None
-        self.pose = compose(self.pose, u_odom)
-        return MatchResult(u_odom, np.full((3, 3), np.nan), False, reason, inliers)
+        self.pose = compose(self.pose, u_seed)
+        return MatchResult(u_seed, np.full((3, 3), np.nan), False, reason, inliers)

@@ -15,18 +15,20 @@ Three ways to get them, in order of preference of the configured motion model:
 from __future__ import annotations
 
 from collections import Counter, deque
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lineslam.features.base import FloatArray
-from lineslam.geometry import between, compose, compound
+from lineslam.geometry import between, compose, compound, wrap_angle
 from lineslam.records import MotionRecord, OdometryRecord, ScanRecord
 
 if TYPE_CHECKING:
     from lineslam.config import MotionConfig
     from lineslam.frontend.icp import ReferenceScan
     from lineslam.frontend.line_extraction import LineExtractionParams
+    from lineslam.frontend.local_map import LocalPointMap
     from lineslam.frontend.scan_to_map import ScanToMapMatcher
 
 
@@ -120,6 +122,17 @@ class MotionAccumulator:
         return u, q
 
 
+def _agrees(
+    u: FloatArray, cov: FloatArray, u_odom: FloatArray, q_odom: FloatArray, gate: float
+) -> bool:
+    """The match ``u`` within the χ² ``gate`` of the odometry increment (0: always)."""
+    if gate <= 0.0:
+        return True
+    d = np.asarray(u, dtype=float) - u_odom
+    d[2] = wrap_angle(float(d[2]))
+    return float(d @ np.linalg.solve(cov + q_odom, d)) <= gate
+
+
 class IcpMotion:
     """ICP between consecutive steps' scans; owns the reference scan (the previous step's)."""
 
@@ -130,22 +143,47 @@ class IcpMotion:
         self._reference: ReferenceScan | None = None
         #: Outcomes: "icp" for used matches, else the reason of the fallback.
         self.counts: Counter[str] = Counter()
+        #: With icp.local_map_m: the last scans at the matcher's own poses (its dead reckoning).
+        self._local_map: LocalPointMap | None = None
+        self._pose = np.zeros(3)
+        if motion.icp.local_map_m > 0.0:
+            from lineslam.frontend.local_map import LocalPointMap
 
-    def keep_reference(self, scan: ScanRecord | None, points: FloatArray | None = None) -> None:
+            p = motion.icp
+            self._local_map = LocalPointMap(p.local_map_m, p.local_map_scans, p.local_map_voxel_m)
+
+    def keep_reference(
+        self,
+        scan: ScanRecord | None,
+        points: FloatArray | None = None,
+        increment: FloatArray | None = None,
+    ) -> None:
         """Prepare this step's scan as the next ICP target (None when the step has no scan:
         the next step then uses odometry, since its scan cannot be matched to this instant).
-        ``points``: the scan's valid points when the caller already has them."""
+        ``points``: the scan's valid points when the caller already has them. With a local
+        map, the target is the map, which this scan joins ``increment`` after the last one."""
         if not self.enabled:
             return
         if scan is None:
             self._reference = None
+            if self._local_map is not None:
+                self._local_map.clear()
             return
         from lineslam.frontend.icp import prepare_reference
         from lineslam.frontend.line_extraction import scan_points
 
         if points is None:
             points, _ = scan_points(scan, self.extraction)
-        self._reference = prepare_reference(points, self.motion.icp)
+        if self._local_map is None:
+            self._reference = prepare_reference(points, self.motion.icp)
+            return
+        if increment is None or not len(self._local_map):
+            self._local_map.clear()
+            self._pose = np.zeros(3)
+        else:
+            self._pose = compose(self._pose, increment)
+        self._local_map.add(self._pose, points)
+        self._reference = prepare_reference(self._local_map.points_in(self._pose), self.motion.icp)
 
     def increment(
         self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
@@ -159,15 +197,25 @@ class IcpMotion:
         reference = self._reference
         # The scan's points serve twice: matched now, and the next step's reference.
         points = None if scan is None else scan_points(scan, self.extraction)[0]
-        self.keep_reference(scan, points)
         if scan is None or reference is None or points is None:
+            self.keep_reference(scan, points)
             self.counts["no scan"] += 1
             return u_odom, q_odom, "odometry"
         prior = q_odom if has_odometry and self.motion.icp_prior else None
         result = icp(reference, points, u_odom, self.motion.icp, prior)
+        if (
+            result.ok
+            and has_odometry
+            and not _agrees(
+                result.delta, result.covariance, u_odom, q_odom, self.motion.icp.odometry_gate
+            )
+        ):
+            result = replace(result, ok=False, reason="disagrees with the odometry")
         if not result.ok:
+            self.keep_reference(scan, points, u_odom)
             self.counts[result.reason] += 1
             return u_odom, q_odom, "odometry"
+        self.keep_reference(scan, points, result.delta)
         self.counts["icp"] += 1
         return result.delta, result.covariance, "icp"
 
@@ -183,7 +231,7 @@ class ScanToMapMotion:
         self._matcher: ScanToMapMatcher | None = None
         # Scan-to-scan ICP as the seed, for logs with large motions between scans.
         self._icp = IcpMotion(motion, extraction)
-        self._icp.enabled = self.enabled and motion.scan_to_map.seed == "icp"
+        self._icp.enabled = self.enabled and motion.scan_to_map.seed in ("icp", "both")
         #: Outcomes: "scan_to_map" for used matches, else the reason of the fallback.
         self.counts: Counter[str] = Counter()
 
@@ -201,7 +249,8 @@ class ScanToMapMotion:
     def increment(
         self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
     ) -> tuple[FloatArray, FloatArray, str]:
-        """(u, Q, "scan_to_map" or "odometry"): the odometry itself when the match is poor."""
+        """(u, Q, "scan_to_map", "icp" or "odometry"): when the match is poor, its seed (the
+        ICP increment when seeded by a successful ICP, else the odometry)."""
         from lineslam.frontend.line_extraction import scan_points
 
         if scan is None or self._matcher is None:
@@ -209,13 +258,17 @@ class ScanToMapMotion:
             self.counts["no scan"] += 1
             return u_odom, q_odom, "odometry"
         points, _ = scan_points(scan, self.extraction)
-        u_seed = None
+        u_seed, q_seed, seed_source = u_odom, q_odom, "odometry"
         if self._icp.enabled:
-            u_seed, _, _ = self._icp.increment(scan, u_odom, q_odom, has_odometry)
-        result = self._matcher.match(points, u_odom, q_odom if has_odometry else None, u_seed)
+            u_seed, q_seed, seed_source = self._icp.increment(scan, u_odom, q_odom, has_odometry)
+        if seed_source == "odometry":
+            result = self._matcher.match(points, u_odom, q_odom if has_odometry else None)
+        else:
+            q_fused = q_odom if has_odometry else None
+            result = self._matcher.match(points, u_odom, q_fused, u_seed, q_seed)
         if not result.ok:
             self.counts[result.reason] += 1
-            return u_odom, q_odom, "odometry"
+            return u_seed, q_seed, seed_source
         self.counts["scan_to_map"] += 1
         return result.delta, result.covariance, "scan_to_map"
 

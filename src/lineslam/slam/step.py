@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lineslam.config import Config
+from lineslam.config import AssociationConfig, Config
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import between, compose
 from lineslam.records import (
@@ -84,12 +84,38 @@ class _StepResult:
 
 
 def with_model_error(lines: LineObservations | None, config: Config) -> LineObservations | None:
-    """Lines with the wall model error (association.line_sigma_*) added to their covariance."""
+    """Lines with the wall model error (association.line_sigma_*) added to their covariance.
+
+    The error is the wall's, so it acts where the wall was seen: an offset across the wall
+    (σ ``line_sigma_rho_m``) and a turn about the observed segment's middle (σ
+    ``line_sigma_phi_deg``), not about the line's foot point. With t the middle's coordinate
+    along the line (from the foot point), ρ' = ρ + δs + t δφ: the added covariance is
+    J diag(σs², σφ²) Jᵀ, J = [[1, t], [0, 1]]. A turn about the foot point would move a
+    segment seen 30 m along its line by 30 m · σφ (26 cm at 0.5°), which outdoors, where
+    façades are seen far along their lines, drowns the walls (issue 11, Freiburg campus).
+    """
     cfg = config.association
     if lines is None or (cfg.line_sigma_rho_m == 0.0 and cfg.line_sigma_phi_deg == 0.0):
         return lines
-    extra = np.diag([cfg.line_sigma_rho_m**2, np.deg2rad(cfg.line_sigma_phi_deg) ** 2])
-    return replace(lines, covariances=lines.covariances + extra)
+    if cfg.line_model_error_about == "foot":
+        extra = np.diag([cfg.line_sigma_rho_m**2, np.deg2rad(cfg.line_sigma_phi_deg) ** 2])
+        return replace(lines, covariances=lines.covariances + extra)
+    return replace(lines, covariances=lines.covariances + segment_model_error(lines, cfg))
+
+
+def segment_model_error(lines: LineObservations, cfg: AssociationConfig) -> FloatArray:
+    """(k, 2, 2): the wall model error of each line as an offset and a turn about the middle
+    of its observed segment (see :func:`with_model_error`)."""
+    phi = lines.lines[:, 1]
+    middle = lines.endpoints.mean(axis=1)  # (k, 2)
+    t = -middle[:, 0] * np.sin(phi) + middle[:, 1] * np.cos(phi)
+    s2 = cfg.line_sigma_rho_m**2
+    p2 = np.deg2rad(cfg.line_sigma_phi_deg) ** 2
+    extra = np.empty((len(phi), 2, 2))
+    extra[:, 0, 0] = s2 + t * t * p2
+    extra[:, 0, 1] = extra[:, 1, 0] = t * p2
+    extra[:, 1, 1] = p2
+    return extra
 
 
 class Slam:
