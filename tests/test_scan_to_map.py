@@ -97,3 +97,44 @@ def test_a_scan_with_too_few_points_falls_back_to_the_odometry() -> None:
     assert not result.ok and result.reason == "too few points"
     np.testing.assert_allclose(result.delta, seed)
     np.testing.assert_allclose(matcher.pose, compose(np.zeros(3), seed))
+
+
+def test_a_poor_match_seeded_by_icp_falls_back_to_the_icp_increment() -> None:
+    """Seeded by scan-to-scan ICP, a scan the map cannot take falls back to ICP's increment
+    (a far better guess than the wheel odometry on real logs), not to the odometry's."""
+    rng = np.random.default_rng(4)
+    world = _walls_points(ROOM, 0.03)
+    matcher = ScanToMapMatcher(ScanToMapParams(seed="icp"))
+    matcher.start(_scan(world, np.array([2.0, 2.0, 0.0]), 8.0, rng))
+    u_odom, u_icp = np.array([0.3, 0.0, 0.2]), np.array([0.2, 0.01, 0.05])
+    q = np.diag([0.01**2, 0.01**2, 0.01**2])
+    result = matcher.match(np.array([[1.0, 0.0], [1.0, 0.1]]), u_odom, q, u_icp, q)
+    assert not result.ok and result.reason == "too few points"
+    np.testing.assert_allclose(result.delta, u_icp)
+    np.testing.assert_allclose(matcher.pose, u_icp)
+
+
+def test_with_both_seeds_a_turn_the_odometry_missed_is_still_found() -> None:
+    """The odometry misses 25° of a turn (a wheel slip): VGICP from it stays near it, since
+    its basin is a few voxels wide; from the ICP seed it finds the turn, and that match (the
+    one matching more of the scan) is kept."""
+    world = _walls_points(ROOM, 0.03)
+    start, pose = np.array([3.0, 2.5, 0.0]), np.array([3.3, 2.6, 0.5])
+    true = between(start, pose)
+    u_odom = true - np.array([0.0, 0.0, np.deg2rad(25.0)])
+    u_icp = true + np.array([0.01, -0.01, np.deg2rad(0.3)])
+    q_odom = np.diag([0.05**2, 0.05**2, np.deg2rad(3.0) ** 2])
+    q_icp = np.diag([0.01**2, 0.01**2, np.deg2rad(0.3) ** 2])
+    errors = {}
+    for seed in ("odometry", "both"):
+        rng = np.random.default_rng(5)
+        scans = [_scan(world, start, 8.0, rng), _scan(world, pose, 8.0, rng)]
+        matcher = ScanToMapMatcher(ScanToMapParams(seed=seed, fuse="none", max_deviation_deg=60))
+        matcher.start(scans[0])
+        icp_seed = (u_icp, q_icp) if seed == "both" else (None, None)
+        result = matcher.match(scans[1], u_odom, q_odom, *icp_seed)
+        assert result.ok, result.reason
+        err = between(true, result.delta)
+        errors[seed] = (abs(wrap_angle(err[2])), np.hypot(err[0], err[1]))
+    assert errors["odometry"][0] > np.deg2rad(10.0)  # stuck near the odometry
+    assert errors["both"][0] < np.deg2rad(0.5) and errors["both"][1] < 0.03

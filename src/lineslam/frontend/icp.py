@@ -91,6 +91,13 @@ class IcpParams(BaseModel):
         "distance² (over both covariances) is poor: a wrong match in a repetitive place "
         "(0: no check)",
     )
+    odometry_outlier_ratio: float = Field(
+        0.0,
+        ge=0.0,
+        description="a match whose heading differs from the odometry's by more than this many "
+        "times the median of the recent differences (each over the odometry's σθ) is poor: a "
+        "wrong match in a repetitive place, judged on the log's own odometry (0: no check)",
+    )
     local_map_m: float = Field(
         0.0,
         ge=0.0,

@@ -21,7 +21,8 @@ from lineslam.geometry import between
 
 
 class LocalPointMap:
-    """The points of the scans along the last ``path_m`` of travel (at most ``max_scans``)."""
+    """The points of the scans that span the last ``path_m`` of travel (the fewest that do, at
+    most ``max_scans``)."""
 
     def __init__(self, path_m: float, max_scans: int, voxel_m: float) -> None:
         self.path_m = path_m

@@ -146,6 +146,7 @@ class IcpMotion:
         #: With icp.local_map_m: the last scans at the matcher's own poses (its dead reckoning).
         self._local_map: LocalPointMap | None = None
         self._pose = np.zeros(3)
+        self._heading_z: deque[float] = deque(maxlen=100)
         if motion.icp.local_map_m > 0.0:
             from lineslam.frontend.local_map import LocalPointMap
 
@@ -185,6 +186,24 @@ class IcpMotion:
         self._local_map.add(self._pose, points)
         self._reference = prepare_reference(self._local_map.points_in(self._pose), self.motion.icp)
 
+    def _heading_outlier(self, u: FloatArray, u_odom: FloatArray, q_odom: FloatArray) -> bool:
+        """The match turns unlike the odometry by far more than the recent matches did.
+
+        How much to trust the odometry's heading differs between logs by an order of
+        magnitude (wheel odometry with slips, or drift-only odometry), so the scale is the
+        log's own: the median of the recent |Δθ| / σθ between matches and odometry."""
+        ratio = self.motion.icp.odometry_outlier_ratio
+        if ratio <= 0.0:
+            return False
+        z = abs(float(wrap_angle(float(u[2]) - float(u_odom[2])))) / max(
+            float(np.sqrt(q_odom[2, 2])), 1e-9
+        )
+        history = self._heading_z
+        outlier = len(history) >= 10 and z > ratio * float(np.median(history))
+        if not outlier:
+            history.append(z)
+        return outlier
+
     def increment(
         self, scan: ScanRecord | None, u_odom: FloatArray, q_odom: FloatArray, has_odometry: bool
     ) -> tuple[FloatArray, FloatArray, str]:
@@ -203,6 +222,8 @@ class IcpMotion:
             return u_odom, q_odom, "odometry"
         prior = q_odom if has_odometry and self.motion.icp_prior else None
         result = icp(reference, points, u_odom, self.motion.icp, prior)
+        if result.ok and has_odometry and self._heading_outlier(result.delta, u_odom, q_odom):
+            result = replace(result, ok=False, reason="turns unlike the odometry")
         if (
             result.ok
             and has_odometry
