@@ -2,6 +2,7 @@
 
     python benchmarks/buildings.py [--data DIR] [--buildings orebro,csail] [--max-scans N]
         [--jobs 2] [--out DIR] [--set motion.model=icp ...] [--json FILE]
+        [--reference-sigma XY_M,THETA_DEG]
 
 For each building: wheel odometry only (``motion.model odometry``, stage predict), the motion
 input alone (the default motion model, stage predict: its dead reckoning) and SLAM (default).
@@ -13,6 +14,14 @@ the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies
 closures (associations to a line last seen more than 30 s before); run time. Intel adds
 Kümmerle's relation error (m). The references are grid-SLAM results, not truth: on Intel
 GMapping's own relation error is 0.036 m.
+
+``--reference-sigma XY_M,THETA_DEG`` adds the reference's own error to the NEES (two more
+columns, ``+ref``; the plain ones are kept): each reference pose is taken to carry independent
+jitter of that σ, so the anchored reference's covariance is the pose's jitter plus the anchor's
+(its heading error swinging the path about the first pose: evaluate.anchored_reference_covariance).
+The development references' jitter measured by benchmarks/motion_calibration.py is about
+1.2 cm and 0.2–0.3° per pose (fitted jointly with the matcher's covariance over windows of
+1–64 steps; three-cornered hat with two matchers: 1–2.5 cm, 0.14–0.5° per increment).
 """
 
 from __future__ import annotations
@@ -93,7 +102,12 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | None]) -> dict:
+Task = tuple[
+    Building, str, Path, dict[str, Any], int | None, Path | None, tuple[float, float] | None
+]
+
+
+def run_one(task: Task) -> dict:
     """One building, one way: the metrics row (runs in a worker process)."""
     import numpy as np
 
@@ -115,7 +129,7 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
     from lineslam.sources.recommended import recommended_config
     from lineslam.sources.tum import read_relations, read_tum
 
-    building, way, data, extra, max_scans, out_dir = task
+    building, way, data, extra, max_scans, out_dir, reference_sigma = task
     try:
         os.nice(5)
     except OSError:
@@ -149,6 +163,7 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
         "ate_m": ate_rmse_aligned(poses, ref),
         **rpe_over_distance(poses, ref, 10.0),
         **nees_inside_fraction(result.poses, result.covariances, anchored, 0.99),
+        **_nees_with_reference(result, anchored, reference_sigma),
         "features": len(result.map),
         "duplicates": duplicate_fraction(result.map, duplicate_walls(result.map, 2.0)),
         "duplicates_floor": duplicate_fraction(
@@ -170,6 +185,25 @@ def run_one(task: tuple[Building, str, Path, dict[str, Any], int | None, Path | 
     return row
 
 
+def _nees_with_reference(
+    result: Any, anchored: Any, sigma: tuple[float, float] | None
+) -> dict[str, Any]:
+    """The NEES columns with the reference's own error counted in (empty without ``sigma``)."""
+    import numpy as np
+
+    from lineslam.evaluate import anchored_reference_covariance, nees_inside_fraction
+
+    if sigma is None:
+        return {}
+    ref_cov = anchored_reference_covariance(anchored, sigma[0], float(np.deg2rad(sigma[1])))
+    out = nees_inside_fraction(result.poses, result.covariances, anchored, 0.99, ref_cov)
+    return {
+        "inside_fraction_ref": out["inside_fraction"],
+        "mean_nees_ref": out["mean_nees"],
+        "reference_sigma": list(sigma),
+    }
+
+
 def _fmt(value: Any, digits: int = 3) -> str:
     if value is None:
         return "—"
@@ -180,9 +214,12 @@ def _fmt(value: Any, digits: int = 3) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """One markdown table: a row per building and way."""
+    with_ref = any("inside_fraction_ref" in r for r in rows)
+    ref_head = " NEES≤99% +ref | mean NEES +ref |" if with_ref else ""
     head = (
-        "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES | features | dup |"
-        " dup+ | loops | rel m | time s |"
+        "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES |"
+        + ref_head
+        + " features | dup | dup+ | loops | rel m | time s |"
     )
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
@@ -197,6 +234,11 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _fmt(r["rpe_rot_deg"]),
                     _fmt(r["inside_fraction"], 2),
                     _fmt(r["mean_nees"]),
+                    *(
+                        [_fmt(r.get("inside_fraction_ref"), 2), _fmt(r.get("mean_nees_ref"))]
+                        if with_ref
+                        else []
+                    ),
                     _fmt(r["features"]),
                     _fmt(r["duplicates"], 2),
                     _fmt(r["duplicates_floor"], 2),
@@ -221,11 +263,24 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="write each SLAM run's folder")
     parser.add_argument("--set", action="append", default=[], help="config key=value")
     parser.add_argument("--json", type=Path, default=None, help="write the rows as JSON")
+    parser.add_argument(
+        "--reference-sigma",
+        default=None,
+        help="XY_M,THETA_DEG: the reference's own per-pose error, added to the NEES (+ref columns)",
+    )
     args = parser.parse_args()
     chosen = [b for b in BUILDINGS if b.name in args.buildings.split(",")]
     ways = [w for w in WAYS if w in args.ways.split(",")]
     extra = _parse_set(args.set)
-    tasks = [(b, w, args.data, extra, args.max_scans, args.out) for b in chosen for w in ways]
+    reference_sigma = None
+    if args.reference_sigma is not None:
+        xy, theta = (float(v) for v in args.reference_sigma.split(","))
+        reference_sigma = (xy, theta)
+    tasks: list[Task] = [
+        (b, w, args.data, extra, args.max_scans, args.out, reference_sigma)
+        for b in chosen
+        for w in ways
+    ]
     if args.jobs > 1:
         from multiprocessing import get_context
 

@@ -494,15 +494,47 @@ def anchor_to_start(reference: FloatArray, start: FloatArray) -> FloatArray:
     return out
 
 
+def anchored_reference_covariance(
+    reference: FloatArray, sigma_xy_m: float, sigma_theta_rad: float
+) -> FloatArray:
+    """Covariance (n, 3, 3) of each pose of a reference anchored at its first valid pose
+    (:func:`anchor_to_start`), when every reference pose carries its own independent error
+    ("jitter", σ_xy isotropic, σ_θ): the pose's own jitter plus the anchor's, whose heading
+    error swings the whole trajectory about the first pose (a lever arm that grows with the
+    distance from it). Rows with a NaN reference are NaN."""
+    ref = np.asarray(reference, dtype=float)
+    out = np.full((len(ref), 3, 3), np.nan)
+    ok = np.flatnonzero(np.all(np.isfinite(ref), axis=1))
+    if ok.size == 0:
+        return out
+    offset = ref[ok] - ref[ok[0]]
+    # ∂(anchored pose)/∂(anchor's heading) = (−Δy, Δx, −1); its x, y error moves all poses.
+    lever = np.column_stack([-offset[:, 1], offset[:, 0], -np.ones(ok.size)])
+    own = np.diag([sigma_xy_m**2, sigma_xy_m**2, sigma_theta_rad**2])
+    anchor_xy = np.diag([sigma_xy_m**2, sigma_xy_m**2, 0.0])
+    cov = own + anchor_xy + sigma_theta_rad**2 * np.einsum("ni,nj->nij", lever, lever)
+    cov[0] = 0.0  # the anchor itself is where the run starts, by construction
+    out[ok] = cov
+    return out
+
+
 def nees_inside_fraction(
-    estimate: FloatArray, covariances: FloatArray, reference: FloatArray, confidence: float = 0.99
+    estimate: FloatArray,
+    covariances: FloatArray,
+    reference: FloatArray,
+    confidence: float = 0.99,
+    reference_covariances: FloatArray | None = None,
 ) -> dict[str, float | int]:
     """Fraction of steps whose pose NEES against the reference is inside the ``confidence``
     χ²(3) bound (unaligned: the reference must be in the run's frame), and the mean NEES.
-    Steps with a NaN reference or a singular covariance do not count."""
+    ``reference_covariances``: the reference's own error, added to the estimate's (e.g.
+    :func:`anchored_reference_covariance`). Steps with a NaN reference or a singular covariance
+    do not count."""
     est = np.asarray(estimate, dtype=float)
     cov = np.asarray(covariances, dtype=float)
     ref = np.asarray(reference, dtype=float)
+    if reference_covariances is not None:
+        cov = cov + np.nan_to_num(np.asarray(reference_covariances, dtype=float))
     ok = np.all(np.isfinite(ref), axis=1) & (np.linalg.det(cov) > 1e-300)
     if not ok.any():
         return {"inside_fraction": float("nan"), "mean_nees": float("nan"), "steps": 0}

@@ -98,6 +98,15 @@ class IcpParams(BaseModel):
     )
     min_sigma_xy_m: float = Field(0.005, ge=0.0, description="floor of the x, y σ (m)")
     min_sigma_theta_deg: float = Field(0.1, ge=0.0, description="floor of the θ σ")
+    xy_per_m: float = Field(
+        0.0, ge=0.0, description="the x, y σ floor grows by this per metre of the increment"
+    )
+    theta_per_rad_deg: float = Field(
+        0.0, ge=0.0, description="the θ σ floor grows by this (deg) per radian turned"
+    )
+    theta_per_m_deg: float = Field(
+        0.0, ge=0.0, description="the θ σ floor grows by this (deg) per metre of the increment"
+    )
 
 
 @dataclass(frozen=True)
@@ -163,6 +172,21 @@ def prepare_reference(points: FloatArray, params: IcpParams) -> ReferenceScan:
     if ref_pts.shape[0] == 0:
         return ReferenceScan(np.zeros((0, 2)), np.zeros((0, 2)), cKDTree(np.zeros((1, 2))))
     return ReferenceScan(ref_pts, normals[good], cKDTree(ref_pts))
+
+
+def floor_covariance(u: FloatArray, params: IcpParams) -> FloatArray:
+    """The floor added to the scaled Hessian covariance of increment ``u``: σ_xy = min_sigma_xy_m
+    + xy_per_m·d, σ_θ = min_sigma_theta_deg + theta_per_rad_deg·|Δθ| + theta_per_m_deg·d (d the
+    distance of the increment). The growth terms are the calibrated model's (lineslam.calibration):
+    matching errors grow with the step, which the Hessian of one match does not show."""
+    d = float(np.hypot(u[0], u[1]))
+    s_xy = params.min_sigma_xy_m + params.xy_per_m * d
+    s_th = math.radians(
+        params.min_sigma_theta_deg
+        + params.theta_per_rad_deg * abs(float(wrap_angle(u[2])))
+        + params.theta_per_m_deg * d
+    )
+    return np.diag([s_xy**2, s_xy**2, s_th**2])
 
 
 def _voxel_subsample(points: FloatArray, voxel: float) -> FloatArray:
@@ -265,12 +289,5 @@ def icp(
     ) > math.radians(params.max_deviation_deg):
         return _poor(u, "far from the seed", it, n, overlap, rms)
     cov = params.covariance_scale * np.linalg.inv(info if prior is None else info + prior)
-    floor = np.array(
-        [
-            params.min_sigma_xy_m**2,
-            params.min_sigma_xy_m**2,
-            math.radians(params.min_sigma_theta_deg) ** 2,
-        ]
-    )
-    cov = 0.5 * (cov + cov.T) + np.diag(floor)
+    cov = 0.5 * (cov + cov.T) + floor_covariance(u, params)
     return IcpResult(u, cov, True, "", it, n, overlap, rms)
