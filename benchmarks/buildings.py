@@ -131,7 +131,9 @@ def run_one(task: Task) -> dict:
 
     building, way, data, extra, max_scans, out_dir, reference_sigma = task
     try:
-        os.nice(5)
+        # Once per process: os.nice adds up, and a worker runs several tasks.
+        if os.nice(0) < 5:
+            os.nice(5 - os.nice(0))
     except OSError:
         pass
     path = data / building.log

@@ -35,6 +35,7 @@ from lineslam.calibration import (
     Windows,
     _nll,
     consistency,
+    correspondence_factor,
     fit_model,
     increments,
     make_windows,
@@ -73,11 +74,14 @@ ICP_DEFAULT = CovarianceModel(scale=4.0, sigma_xy_m=0.005, sigma_theta_rad=float
 class Building:
     """One building's cached motion input: increments, raw covariances, reference."""
 
-    def __init__(self, name: str, file: Path) -> None:
+    def __init__(self, name: str, file: Path, exponent: float = 0.0) -> None:
+        """``exponent``: β of (n / 200)^β on the raw covariance (ICP correspondences n)."""
         d = np.load(file)
         self.name = name
         self.u = d["u"]
-        self.raw = d["cov"]
+        factor = correspondence_factor(d["correspondences"], exponent) if exponent else 1.0
+        self.raw = d["cov"] * np.reshape(factor, (-1, 1, 1))
+        self.u_odom = d["u_odom"]
         self.q_odom = d["q_odom"]
         self.matched = d["matched"]
         self.reference = d["reference"]
@@ -90,6 +94,16 @@ class Building:
         cal = model.apply(np.nan_to_num(self.raw), self.u)
         return np.where(self.matched[:, None, None], cal, self.q_odom)
 
+    def inflation(self, cov: np.ndarray, confidence: float) -> np.ndarray:
+        """frontend.icp.disagreement_inflation of each matched step (1 elsewhere)."""
+        from lineslam.frontend.icp import disagreement_inflation
+
+        diff = pose_difference(self.u, self.u_odom)
+        out = np.ones(len(self.u))
+        for k in np.flatnonzero(self.matched):
+            out[k] = disagreement_inflation(diff[k], cov[k], self.q_odom[k], confidence)
+        return out
+
     def windows(self, ks: tuple[int, ...]) -> list[Windows]:
         out = []
         for k in ks:
@@ -99,43 +113,43 @@ class Building:
 
 
 def dead_reckoning_nees(b: Building, cov: np.ndarray, ref_xy: float, ref_th: float) -> np.ndarray:
-    """NEES of the whole dead reckoning from the first pose (the reference anchored there)."""
-    from lineslam.calibration import _compose_rows, _compound_jacobians
+    """NEES of the whole dead reckoning from the first pose (the reference anchored there, with
+    its own jitter as in benchmarks/buildings.py --reference-sigma)."""
+    from lineslam.calibration import _compose_rows, _compound_jacobians, relative_poses
+    from lineslam.evaluate import anchored_reference_covariance
 
     n = len(b.u)
+    refs = relative_poses(b.reference, np.zeros(n, dtype=np.int64), np.arange(1, n + 1))
+    ref_cov = anchored_reference_covariance(np.vstack([np.zeros(3), refs]), ref_xy, ref_th)[1:]
     pose = np.zeros((1, 3))
     p = np.zeros((3, 3))
     out = np.full(n, np.nan)
-    from lineslam.calibration import relative_poses
-
-    refs = relative_poses(b.reference, np.zeros(n, dtype=int), np.arange(1, n + 1))
-    jitter = np.diag([2 * ref_xy**2, 2 * ref_xy**2, 2 * ref_th**2])
     for k in range(n):
         j1, j2 = _compound_jacobians(pose, b.u[k : k + 1])
         p = j1[0] @ p @ j1[0].T + j2[0] @ cov[k] @ j2[0].T
         pose = _compose_rows(pose, b.u[k : k + 1])
         e = pose_difference(pose[0], refs[k])
-        out[k] = float(e @ np.linalg.solve(p + jitter, e))
+        out[k] = float(e @ np.linalg.solve(p + np.nan_to_num(ref_cov[k]), e))
     return out
 
 
-def evaluate(b: Building, model: CovarianceModel, ref_xy: float, ref_th: float) -> dict[str, Any]:
-    """Consistency of the building's motion input under ``model``."""
+def evaluate(
+    b: Building, model: CovarianceModel, ref_xy: float, ref_th: float, confidence: float = 0.0
+) -> dict[str, Any]:
+    """Consistency of the building's motion input under ``model`` (and, with ``confidence``,
+    the covariance inflated where match and odometry disagree: frontend.icp)."""
     cov = b.covariances(model)
-    row: dict[str, Any] = {"building": b.name}
-    row["k1"] = consistency(nees_values(b.errors, cov))
-    jitter_cov = cov.copy()
-    lever = np.column_stack([b.ref_u[:, 1], -b.ref_u[:, 0], -np.ones(len(b.u))])
-    jitter_cov[:, :2, :2] += 2 * ref_xy**2 * np.eye(2)
-    jitter_cov += ref_th**2 * (np.einsum("ki,kj->kij", lever, lever) + np.diag([0, 0, 1.0]))
-    row["k1_ref"] = consistency(nees_values(b.errors, jitter_cov))
-    for k in REPORT_WINDOWS:
-        w = make_windows(b.u, np.where(b.matched[:, None, None], b.raw, np.nan), b.reference, k)
+    factors = b.inflation(cov, confidence) if confidence else np.ones(len(cov))
+    cov = cov * factors[:, None, None]
+    row: dict[str, Any] = {"building": b.name, "inflated_steps": int(np.sum(factors > 1.0))}
+    unit = CovarianceModel(scale=1.0)  # windows compound the step covariances as they are
+    for k in (1, *REPORT_WINDOWS):
+        w = make_windows(b.u, cov, b.reference, k)
         if w.errors.shape[0] < 3:
             row[f"k{k}"] = row[f"k{k}_ref"] = consistency(np.zeros(0))
             continue
-        row[f"k{k}"] = consistency(nees_values(w.errors, w.covariance(model, 0.0, 0.0)))
-        row[f"k{k}_ref"] = consistency(nees_values(w.errors, w.covariance(model, ref_xy, ref_th)))
+        row[f"k{k}"] = consistency(nees_values(w.errors, w.covariance(unit, 0.0, 0.0)))
+        row[f"k{k}_ref"] = consistency(nees_values(w.errors, w.covariance(unit, ref_xy, ref_th)))
     row["dr"] = consistency(dead_reckoning_nees(b, cov, 0.0, 0.0))
     row["dr_ref"] = consistency(dead_reckoning_nees(b, cov, ref_xy, ref_th))
     return row
@@ -181,7 +195,7 @@ def _f(x: float, digits: int = 3) -> str:
 def nees_table(rows: list[dict[str, Any]], title: str) -> str:
     head = (
         "| building | k=1 mean | k=1 in99 | k=1+ref mean | k=1+ref in99 | k=10 mean | k=10 in99 |"
-        " k=10+ref in99 | k=50 mean | k=50 in99 | DR mean | DR in99 | DR+ref in99 |"
+        " k=10+ref in99 | k=50 mean | k=50 in99 | DR mean | DR in99 | DR+ref in99 | inflated |"
     )
     lines = [f"**{title}**", "", head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -202,6 +216,7 @@ def nees_table(rows: list[dict[str, Any]], title: str) -> str:
                     _f(r["dr"]["mean"]),
                     _f(r["dr"]["inside"], 2),
                     _f(r["dr_ref"]["inside"], 2),
+                    str(r["inflated_steps"]),
                 ]
             )
             + " |"
@@ -244,6 +259,18 @@ def main() -> None:
     parser.add_argument("--buildings", default=",".join(BUILDINGS))
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
+        "--correspondence-exponent",
+        type=float,
+        default=0.0,
+        help="β: the calibrated model's Hessian covariance × (n / 200)^β (motion.icp.*)",
+    )
+    parser.add_argument(
+        "--disagreement-confidence",
+        type=float,
+        default=0.0,
+        help="AFTER: also inflate where match and odometry disagree (motion.icp.*, 0: off)",
+    )
+    parser.add_argument(
         "--variant",
         choices=tuple(VARIANTS),
         default="full",
@@ -256,7 +283,9 @@ def main() -> None:
     )
     args = parser.parse_args()
     names = [n for n in BUILDINGS if n in args.buildings.split(",")]
-    data = {n: Building(n, args.cache / f"{n}-{args.model}.npz") for n in names}
+    files = {n: args.cache / f"{n}-{args.model}.npz" for n in names}
+    plain = {n: Building(n, files[n]) for n in names}
+    data = {n: Building(n, files[n], args.correspondence_exponent) for n in names}
     fixed = {"reference_xy_m": 0.0, "reference_theta_rad": 0.0} if args.no_reference_jitter else {}
     fixed |= VARIANTS[args.variant]
     before_model = ICP_DEFAULT if args.model == "icp" else CovarianceModel()
@@ -272,11 +301,11 @@ def main() -> None:
     # use the one fitted jointly with the model on all buildings.
     overall = fit_model(all_windows, fixed=fixed)
     before = [
-        evaluate(data[n], before_model, overall.reference_xy_m, overall.reference_theta_rad)
+        evaluate(plain[n], before_model, overall.reference_xy_m, overall.reference_theta_rad)
         for n in names
     ]
     report.append(nees_table(before, f"BEFORE ({args.model}, today's covariance)"))
-    profile = [r for n in names for r in error_profile(data[n], before_model)]
+    profile = [r for n in names for r in error_profile(plain[n], before_model)]
 
     fits: dict[str, Fit] = {}
     held_nll: dict[str, float] = {}
@@ -289,10 +318,26 @@ def main() -> None:
             windows[held],
             np.array([*fit.model.vector(), fit.reference_xy_m, fit.reference_theta_rad]),
         )
-        after.append(evaluate(data[held], fit.model, fit.reference_xy_m, fit.reference_theta_rad))
+        after.append(
+            evaluate(
+                data[held],
+                fit.model,
+                fit.reference_xy_m,
+                fit.reference_theta_rad,
+                args.disagreement_confidence,
+            )
+        )
         print(f"fitted without {held}: {fit}", flush=True)
     fits["(none: all seven)"] = overall
-    report.append(nees_table(after, f"AFTER ({args.model}, calibrated, each building held out)"))
+    beta = args.correspondence_exponent
+    inflated = (f", × (n/200)^{beta:g}" if beta else "") + (
+        f", inflated where match and odometry disagree beyond χ²(3) {args.disagreement_confidence}"
+        if args.disagreement_confidence
+        else ""
+    )
+    report.append(
+        nees_table(after, f"AFTER ({args.model}, calibrated, each building held out{inflated})")
+    )
     report.append("**Fits** (leave-one-building-out; last row on all)\n\n" + fit_table(fits))
     report.append(
         "held-out NLL per building (lower is better; compare variants): "
@@ -303,8 +348,10 @@ def main() -> None:
     print(text)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        suffix = ("-truthref" if args.no_reference_jitter else "") + (
-            "" if args.variant == "full" else f"-{args.variant}"
+        suffix = (
+            ("-truthref" if args.no_reference_jitter else "")
+            + ("" if args.variant == "full" else f"-{args.variant}")
+            + (f"-inflate{args.disagreement_confidence:g}" if args.disagreement_confidence else "")
         )
         (args.out / f"{args.model}-calibration{suffix}.md").write_text(text + "\n")
         (args.out / f"{args.model}-calibration{suffix}.json").write_text(

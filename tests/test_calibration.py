@@ -14,7 +14,7 @@ from lineslam.calibration import (
     nees_values,
     pose_difference,
 )
-from lineslam.frontend.icp import IcpParams, floor_covariance
+from lineslam.frontend.icp import IcpParams, floor_covariance, icp, prepare_reference
 from lineslam.geometry import compose, compound
 
 
@@ -188,3 +188,45 @@ def test_anchored_reference_covariance_grows_with_the_lever_arm() -> None:
     counted = nees_inside_fraction(est, tight, ref, reference_covariances=wide)
     assert counted["mean_nees"] < plain["mean_nees"]
     assert counted["inside_fraction"] >= plain["inside_fraction"]
+
+
+def test_a_gross_mismatch_gets_a_covariance_that_covers_it() -> None:
+    from lineslam.frontend.icp import disagreement_inflation
+
+    c = np.diag([0.01**2, 0.01**2, np.deg2rad(0.3) ** 2])
+    q = np.diag([0.03**2, 0.03**2, np.deg2rad(1.0) ** 2])
+    agree = np.array([0.02, -0.01, np.deg2rad(0.5)])
+    assert disagreement_inflation(agree, c, q, 0.9999) == 1.0
+    gross = np.array([0.05, -0.1, np.deg2rad(20.0)])  # a wrong local minimum, 20° off
+    factor = disagreement_inflation(gross, c, q, 0.9999)
+    assert factor > 10.0
+    # After inflation the disagreement is an ordinary one (D² = 3, the χ²(3) mean).
+    assert float(gross @ np.linalg.solve(factor * c + q, gross)) == pytest.approx(3.0)
+    # The gate only decides whether to inflate, not by how much.
+    assert disagreement_inflation(gross, c, q, 0.5) == pytest.approx(factor)
+
+
+def test_correspondence_exponent_stops_the_covariance_shrinking_with_more_points() -> None:
+    """Twice the points of the same scan (each beam twice, so its error is the same): the
+    Hessian covariance halves, though the match is no better; with exponent 1 it does not."""
+    from lineslam.frontend.line_extraction import LineExtractionParams, scan_points
+    from lineslam.sim import SimConfig, default_world
+    from lineslam.sim.robot import NoiseStreams, Sensors
+
+    world = default_world()
+    cfg = SimConfig(range_sigma_m=0.01, seed=3)
+    sensors = Sensors(world, cfg, NoiseStreams.from_seed(3))
+    a, u_true = np.array([1.0, 0.5, 0.2]), np.array([0.3, -0.05, 0.1])
+    scan_a = scan_points(sensors.scan(sensors.cast(a), 0.0), LineExtractionParams())[0]
+    scan_b = scan_points(
+        sensors.scan(sensors.cast(compose(a, u_true)), 0.0), LineExtractionParams()
+    )[0]
+    twice = np.vstack([scan_b, scan_b])
+    for exponent, ratio in ((0.0, 0.5), (1.0, 1.0)):
+        params = IcpParams(
+            correspondence_exponent=exponent, min_sigma_xy_m=0.0, min_sigma_theta_deg=0.0
+        )
+        ref = prepare_reference(scan_a, params)
+        once, double = icp(ref, scan_b, u_true, params), icp(ref, twice, u_true, params)
+        assert once.ok and double.ok
+        assert np.allclose(double.covariance, ratio * once.covariance, rtol=0.02)

@@ -4,11 +4,14 @@ A matcher reports an increment u_k (pose k in pose k−1's frame) with a covaria
 Hessian, Σ_H,k, which is known to be optimistic (Censi 2007: correlated beam errors and the
 estimated correspondences are not in it). The calibrated model is
 
-    C_k = s · Σ_H,k + diag(σ_xy², σ_xy², σ_θ²),
+    C_k = s · (n_k / 200)^β · Σ_H,k + diag(σ_xy², σ_xy², σ_θ²),
     σ_xy = a₀ + a₁ d,   σ_θ = b₀ + b₁ |Δθ| + b₂ d          (d = |u_xy|, Δθ = u_θ)
 
 — the Hessian's shape scaled, plus a floor that grows with what the step travelled (the same
-form as the odometry's noise, config.MotionConfig).
+form as the odometry's noise, config.MotionConfig). n_k is the match's number of
+correspondences: Σ_H shrinks like 1/n, but neighbouring beams' errors are correlated, so the
+real error does not (β = 1 undoes it; β is chosen on a grid, the rest fitted, since Σ_w below
+is linear in s for a given β).
 
 The reference is not truth. A grid-SLAM result is globally consistent but each pose carries
 its own small error ("jitter", independent from pose to pose, Σ_ref = diag(r_xy², r_xy², r_θ²));
@@ -192,6 +195,14 @@ class Windows:
             + ref_xy**2 * self.reference_xy
             + ref_theta**2 * self.reference_theta
         )
+
+
+def correspondence_factor(correspondences: FloatArray, exponent: float) -> FloatArray:
+    """(n / 200)^β per step (frontend.icp.REFERENCE_CORRESPONDENCES); 1 where n is unknown."""
+    n = np.asarray(correspondences, dtype=float)
+    if exponent == 0.0:
+        return np.ones_like(n)
+    return np.where(np.isfinite(n) & (n > 0), (np.maximum(n, 1.0) / 200.0) ** exponent, 1.0)
 
 
 def make_windows(

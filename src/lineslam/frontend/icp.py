@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -41,6 +42,9 @@ from scipy.spatial import cKDTree
 
 from lineslam.arrays import FloatArray
 from lineslam.geometry import wrap_angle
+
+#: The correspondence count at which ``correspondence_exponent`` leaves the covariance as is.
+REFERENCE_CORRESPONDENCES = 200.0
 
 
 class IcpParams(BaseModel):
@@ -96,6 +100,14 @@ class IcpParams(BaseModel):
     covariance_scale: float = Field(
         4.0, gt=0.0, description="multiplies the reported covariance (σ² H⁻¹ is optimistic)"
     )
+    correspondence_exponent: float = Field(
+        0.0,
+        ge=0.0,
+        le=2.0,
+        description="the covariance is also multiplied by (n / 200)^this, n the correspondences: "
+        "1 undoes the 1/n of H⁻¹ (neighbouring beams' errors are correlated, so more points "
+        "do not make a match proportionally better; 0: off)",
+    )
     min_sigma_xy_m: float = Field(0.005, ge=0.0, description="floor of the x, y σ (m)")
     min_sigma_theta_deg: float = Field(0.1, ge=0.0, description="floor of the θ σ")
     xy_per_m: float = Field(
@@ -106,6 +118,14 @@ class IcpParams(BaseModel):
     )
     theta_per_m_deg: float = Field(
         0.0, ge=0.0, description="the θ σ floor grows by this (deg) per metre of the increment"
+    )
+    disagreement_confidence: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="with a seed covariance Q: when the match and the seed disagree beyond this "
+        "χ²(3) quantile (D² = dᵀ(C + Q)⁻¹d), C is scaled by D²/3 so it covers the disagreement "
+        "(0: off)",
     )
 
 
@@ -288,6 +308,52 @@ def icp(
         float(wrap_angle(dev[2]))
     ) > math.radians(params.max_deviation_deg):
         return _poor(u, "far from the seed", it, n, overlap, rms)
-    cov = params.covariance_scale * np.linalg.inv(info if prior is None else info + prior)
+    scale = params.covariance_scale
+    if params.correspondence_exponent > 0.0:
+        scale *= (n / REFERENCE_CORRESPONDENCES) ** params.correspondence_exponent
+    cov = scale * np.linalg.inv(info if prior is None else info + prior)
     cov = 0.5 * (cov + cov.T) + floor_covariance(u, params)
+    if seed_covariance is not None and params.disagreement_confidence > 0.0:
+        cov = cov * disagreement_inflation(
+            dev, cov, np.asarray(seed_covariance, dtype=float), params.disagreement_confidence
+        )
     return IcpResult(u, cov, True, "", it, n, overlap, rms)
+
+
+@lru_cache(maxsize=8)
+def _chi2_3(confidence: float) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(confidence, 3))
+
+
+def disagreement_inflation(
+    difference: FloatArray, covariance: FloatArray, seed_covariance: FloatArray, confidence: float
+) -> float:
+    """The factor f ≥ 1 on a match's covariance C when it disagrees with its seed (odometry,
+    covariance Q) by D² = dᵀ(C + Q)⁻¹d beyond the χ²(3) ``confidence`` quantile: the f with
+    dᵀ(f C + Q)⁻¹d = 3, so the disagreement becomes an ordinary one. A gross mismatch (a wrong
+    local minimum, 10–20° off on CSAIL) then comes with a covariance that lets the map correct
+    it, instead of a few tenths of a degree; where it is the odometry that is off, the match
+    keeps its estimate and only loses some weight. 1 when they agree."""
+    from scipy.linalg import eigh
+    from scipy.optimize import brentq
+
+    d = np.asarray(difference, dtype=float).copy()
+    d[2] = float(wrap_angle(d[2]))
+    c = np.asarray(covariance, dtype=float)
+    q = np.asarray(seed_covariance, dtype=float)
+    if float(d @ np.linalg.solve(c + q, d)) <= _chi2_3(confidence):
+        return 1.0
+    # Generalized eigenbasis: Vᵀ Q V = I, Vᵀ C V = Λ, so dᵀ(fC + Q)⁻¹d = Σ z²/(fλ + 1).
+    lam, v = eigh(c, q)
+    z2 = (v.T @ d) ** 2
+    lam = np.maximum(lam, 1e-300)
+
+    def excess(f: float) -> float:
+        return float(np.sum(z2 / (f * lam + 1.0))) - 3.0
+
+    high = max(1.0, float(np.sum(z2 / lam)) / 3.0)  # excess(high) ≤ 0
+    if excess(high) > 0.0 or excess(1.0) <= 0.0:
+        return high
+    return float(brentq(excess, 1.0, high, xtol=1e-9, rtol=1e-9))
