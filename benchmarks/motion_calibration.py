@@ -188,6 +188,23 @@ def error_profile(b: Building, model: CovarianceModel) -> list[dict[str, Any]]:
     return rows
 
 
+def profile_table(rows: list[dict[str, Any]]) -> str:
+    """The increment error (robust σ per axis) against step size, turn and the matcher's own σ."""
+    head = (
+        "| building | by | tercile | steps | error σ xy mm | own σ xy mm | error σ θ ° |"
+        " own σ θ ° |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        lo, hi = (1e3 * r["lo"], 1e3 * r["hi"]) if r["by"] == "own σxy m" else (r["lo"], r["hi"])
+        lines.append(
+            f"| {r['building']} | {r['by'].replace('own σxy m', 'own σxy mm')} |"
+            f" {_f(lo)}–{_f(hi)} | {r['n']} | {_f(1e3 * r['err_xy_m'])} |"
+            f" {_f(1e3 * r['own_xy_m'])} | {_f(r['err_th_deg'])} | {_f(r['own_th_deg'])} |"
+        )
+    return "\n".join(lines)
+
+
 def _f(x: float, digits: int = 3) -> str:
     return "nan" if x != x else f"{x:.{digits}g}"
 
@@ -344,6 +361,11 @@ def main() -> None:
         + ", ".join(f"{k} {v:.3f}" for k, v in held_nll.items())
         + f"; sum {sum(held_nll.values()):.3f}"
     )
+    report.append(
+        "**Increment error against step size, turn and the matcher's own σ** (today's covariance;"
+        " robust σ = median |e| / 0.6745; the reference's own jitter is in the error)\n\n"
+        + profile_table(profile)
+    )
     text = "\n\n".join(report)
     print(text)
     if args.out is not None:
@@ -352,6 +374,7 @@ def main() -> None:
             ("-truthref" if args.no_reference_jitter else "")
             + ("" if args.variant == "full" else f"-{args.variant}")
             + (f"-inflate{args.disagreement_confidence:g}" if args.disagreement_confidence else "")
+            + (f"-beta{args.correspondence_exponent:g}" if args.correspondence_exponent else "")
         )
         (args.out / f"{args.model}-calibration{suffix}.md").write_text(text + "\n")
         (args.out / f"{args.model}-calibration{suffix}.json").write_text(

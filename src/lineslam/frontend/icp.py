@@ -18,7 +18,16 @@ residuals of variance σ², cov(u) ≈ σ² H⁻¹, σ² = Σ w_i e_i² / (n −
 Λ_icp = H / σ² is the information the scans give).
 This is known to be optimistic — neighbouring beams' errors are correlated and the
 correspondences are themselves estimated (Censi 2007) — hence ``covariance_scale`` and the
-per-axis floors.
+per-axis floors (which may grow with the step: ``xy_per_m``, ``theta_per_*``).
+
+Calibrated against the development buildings' references (lineslam.calibration,
+benchmarks/motion_calibration.py, leave-one-building-out over dead-reckoning windows of 1–64
+steps, the reference's own pose jitter fitted alongside): the error does not shrink like 1/n
+with the n correspondences (correlated beams), so ``correspondence_exponent = 1`` with
+``covariance_scale`` ≈ 39 and no floor fits best (held-out log-likelihood; the LOO scales are
+31–42). Gross mismatches (a wrong local minimum, 10–20° off, ≈ 1% of steps) are not Gaussian;
+``disagreement_confidence`` inflates the covariance of a match that disagrees with the odometry
+beyond a χ² quantile.
 
 Odometry prior. Given the odometry's covariance Q, the seed also enters the cost as a weak
 prior N(seed, k·Q): along a featureless corridor the increment then follows the odometry
