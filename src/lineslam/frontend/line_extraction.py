@@ -44,7 +44,6 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from lineslam.arrays import FloatArray, IntArray
-from lineslam.geometry import wrap_angle
 from lineslam.records import LineObservations, ScanRecord
 
 #: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
@@ -120,22 +119,57 @@ class LineExtractionParams(BaseModel):
 
 @dataclass(frozen=True, slots=True)
 class _Points:
-    """The valid beams of a scan, in scan order, with their end points in the base frame."""
+    """The valid beams of a scan, in scan order, with their end points in the base frame.
+
+    The per-beam values are the rows of one (5, m) array, so that reordering them is one
+    operation and the (x, y) rows are one (2, m) view.
+    """
 
     beams: IntArray  # (m,) beam index into scan.ranges
-    ranges: FloatArray  # (m,)
-    directions: FloatArray  # (m,) beam direction in the base frame (bearing + laser θ)
-    x: FloatArray  # (m,)
-    y: FloatArray  # (m,)
+    rows: FloatArray  # (5, m): x, y, range, and the beam direction's (cos, sin) in the base frame
 
-    def take(self, order: IntArray) -> _Points:
+    @property
+    def x(self) -> FloatArray:
+        return self.rows[0]
+
+    @property
+    def y(self) -> FloatArray:
+        return self.rows[1]
+
+    @property
+    def xy(self) -> FloatArray:
+        return self.rows[0:2]
+
+    @property
+    def ranges(self) -> FloatArray:
+        return self.rows[2]
+
+    @property
+    def directions(self) -> FloatArray:
+        """(2, m): unit vectors along the beams."""
+        return self.rows[3:5]
+
+    def rotate(self, shift: int) -> _Points:
+        """The points from index ``shift`` on, then those before it."""
         return _Points(
-            self.beams[order],
-            self.ranges[order],
-            self.directions[order],
-            self.x[order],
-            self.y[order],
+            np.concatenate((self.beams[shift:], self.beams[:shift])),
+            np.concatenate((self.rows[:, shift:], self.rows[:, :shift]), axis=1),
         )
+
+
+@lru_cache(maxsize=16)
+def _beam_directions(n: int, angle_min: float, increment: float, laser_theta: float) -> FloatArray:
+    """Every beam's direction in the base frame as (cos, sin), shape (2, n).
+
+    They depend on the scan geometry only, which a log keeps from scan to scan: computed once,
+    a scan's are a gather instead of two transcendental passes (and the incidence angles of
+    the weights are products with them instead of a third).
+    """
+    angles = np.multiply(np.arange(n), increment, dtype=np.float64)
+    angles += angle_min + laser_theta
+    table = np.stack((np.cos(angles), np.sin(angles)))
+    table.flags.writeable = False
+    return table
 
 
 def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
@@ -150,17 +184,15 @@ def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     if not math.isfinite(cap):
         valid &= np.isfinite(ranges)
     beams = valid.nonzero()[0]
-    r = ranges[beams]
     lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
-    directions = np.multiply(beams, scan.angle_increment, dtype=np.float64)
-    directions += scan.angle_min + lt
-    x = np.cos(directions)
-    x *= r
-    x += lx
-    y = np.sin(directions)
-    y *= r
-    y += ly
-    return _Points(beams, r, directions, x, y)
+    table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
+    rows = np.empty((5, beams.shape[0]))
+    np.take(table, beams, axis=1, out=rows[3:5])
+    np.take(ranges, beams, out=rows[2])
+    np.multiply(rows[3:5], rows[2], out=rows[0:2])
+    rows[0] += lx
+    rows[1] += ly
+    return _Points(beams, rows)
 
 
 def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatArray, IntArray]:
@@ -170,7 +202,7 @@ def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatAr
     ``params.max_valid_range_m``. Points keep scan order.
     """
     pts = _valid_points(scan, params)
-    return np.column_stack((pts.x, pts.y)), pts.beams
+    return np.ascontiguousarray(pts.xy.T), pts.beams
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,10 +258,10 @@ def _clusters(
     jump = params.cluster_jump_m
     max_step = params.max_gap_beams + 1
 
-    x, y, r, beams = pts.x, pts.y, pts.ranges, pts.beams
+    r, beams = pts.ranges, pts.beams
     gaps = beams[1:] - beams[:-1]
-    dx = x[1:] - x[:-1]
-    dy = y[1:] - y[:-1]
+    step_xy = np.diff(pts.xy, axis=1)
+    step_xy *= step_xy
     allowed = np.minimum(r[:-1], r[1:])
     table = _jump_table(step, grazing, max_step)
     if int(gaps.max()) > 1:  # missing beams widen the angle between neighbours
@@ -238,7 +270,8 @@ def _clusters(
         allowed *= float(table[1])
     allowed += noise
     np.maximum(allowed, jump, out=allowed)
-    cut = (gaps > max_step) | (dx * dx + dy * dy > allowed * allowed)
+    allowed *= allowed
+    cut = (gaps > max_step) | (step_xy.sum(axis=0) > allowed)
     starts = [0, *(cut.nonzero()[0] + 1).tolist()]
 
     joined = False
@@ -263,14 +296,12 @@ def _clusters(
         # cut at the start falls on a corner, never across a wall.
         d2_all = (pts.x - pts.x[0]) ** 2 + (pts.y - pts.y[0]) ** 2
         shift = int(np.argmax(d2_all))
-        order = (np.arange(m) + shift) % m
-        return pts.take(order), [_Cluster(0, m, True)]
+        return pts.rotate(shift), [_Cluster(0, m, True)]
     # Rotate so the last cluster runs straight on into the first one.
     shift = starts[-1]
-    order = (np.arange(m) + shift) % m
     new_starts = [0, *(s + m - shift for s in starts[1:-1])]
     ends = [*new_starts[1:], m]
-    return pts.take(order), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
+    return pts.rotate(shift), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,34 +309,38 @@ def _clusters(
 # ---------------------------------------------------------------------------------------------
 
 
-def _prefix_sums(x: FloatArray, y: FloatArray) -> FloatArray:
-    """Running sums of (x, y, x², xy, y²) with a leading zero row, shape (m + 1, 5).
+def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
+    """Running sums of z = x + iy, z² = (x² − y²) + 2ixy and |z|² with a leading zero, shape
+    (3, m + 1), complex (numpy adds a complex row as fast as a real one).
 
-    The sums over any index range [s, e) are one row difference away, so the split loop gets
-    each segment's total-least-squares line in O(1).
+    The sums over any index range [s, e) are one column difference away, so the split loop
+    gets each segment's total-least-squares line, and its sum of squared distances, in O(1).
     """
-    m = x.shape[0]
-    f = np.empty((m + 1, 5))
-    f[0] = 0.0
-    f[1:, 0] = x
-    f[1:, 1] = y
-    np.multiply(x, x, out=f[1:, 2])
-    np.multiply(x, y, out=f[1:, 3])
-    np.multiply(y, y, out=f[1:, 4])
-    return np.cumsum(f, axis=0, out=f)
+    f = np.empty((3, x.shape[0] + 1), dtype=np.complex128)
+    f[:, 0] = 0.0
+    z = f[0, 1:]
+    z.real = x
+    z.imag = y
+    np.multiply(z, z, out=f[1, 1:])
+    np.multiply(z, z.conj(), out=f[2, 1:])  # x² + y², imaginary part exactly 0
+    return np.cumsum(f, axis=1, out=f)
 
 
-def _tls(prefix: FloatArray, s: int, e: int) -> tuple[float, float]:
-    """Unweighted total-least-squares line (ρ, φ) of points [s, e), ρ possibly negative."""
-    sx, sy, sxx, sxy, syy = (prefix[e] - prefix[s]).tolist()
-    n = e - s
-    mx, my = sx / n, sy / n
-    phi = 0.5 * math.atan2(2.0 * (sx * my - sxy), (syy - sy * my) - (sxx - sx * mx))
-    return mx * math.cos(phi) + my * math.sin(phi), phi
+def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
+    """Unweighted total-least-squares line (ρ, φ) of points [s, e), ρ possibly negative.
+
+    With the centred second moment C = Σz² − (Σz)²/n = (S_xx − S_yy) + 2i S_xy, the normal is
+    φ = ½ arg(−C): the direction of least spread.
+    """
+    z1, z2, _ = (prefix[:, e] - prefix[:, s]).tolist()
+    mean = z1 / (e - s)
+    c = z1 * mean - z2
+    phi = 0.5 * math.atan2(c.imag, c.real)
+    return mean.real * math.cos(phi) + mean.imag * math.sin(phi), phi
 
 
 def _split(
-    x: FloatArray, y: FloatArray, clusters: list[_Cluster], params: LineExtractionParams
+    xy: FloatArray, clusters: list[_Cluster], params: LineExtractionParams
 ) -> tuple[list[int], list[int], list[int], list[float]]:
     """Cut clusters into segments whose points all lie within ``split_distance_m`` of a line.
 
@@ -323,7 +358,13 @@ def _split(
     threshold = params.split_distance_m
     min_points = params.min_points
     budget = params.max_segments
+    x, y = xy[0], xy[1]
     prefix = _prefix_sums(x, y)
+    # Rounding of the running sums, far above their error (≈ 1e-16 of the total) and far
+    # below the threshold's square.
+    guard = 1e-12 * prefix[2, -1].real
+    threshold2 = threshold * threshold
+    within = threshold2 - guard
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
     stack = [
         (c.start, c.end, i, c.ring)
@@ -347,13 +388,29 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            rho, phi = _tls(prefix, s, e)
-            d = x[s:e] * math.cos(phi)
-            d += y[s:e] * math.sin(phi)
-            if max(d[d.argmax()] - rho, rho - d[d.argmin()]) > threshold:
+            z1, z2, z3 = (prefix[:, e] - prefix[:, s]).tolist()  # _tls, inlined: visits are many
+            mean = z1 / (e - s)
+            c = z1 * mean - z2
+            phi = 0.5 * math.atan2(c.imag, c.real)
+            # The sum of squared distances to the line (the scatter's smaller eigenvalue)
+            # bounds the largest one both ways: most visits need no pass over their points.
+            residual = 0.5 * (z3.real - (z1 * mean.conjugate()).real - abs(c))
+            if residual <= within:
+                cut = False
+            elif residual > (e - s) * threshold2 + guard:
+                cut = True
+            else:
+                cos, sin = math.cos(phi), math.sin(phi)
+                rho = mean.real * cos + mean.imag * sin
+                d = np.array((cos, sin)) @ xy[:, s:e]
+                cut = d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold
+            if cut:
                 x0, y0 = float(x[s]), float(y[s])
                 vx, vy = float(x[e - 1]) - x0, float(y[e - 1]) - y0
-                cross = x[s:e] * vy  # |chord| × signed distance to the chord, + c0
+                # |chord| × signed distance to the chord, + c0. Element-wise, not one product:
+                # readings in mirror image tie exactly here, and a product's rounding (FMA)
+                # would break the tie the other way (seen on the Infinite Corridor).
+                cross = x[s:e] * vy
                 cross -= y[s:e] * vx
                 c0 = x0 * vy - y0 * vx
                 kmax, kmin = int(cross.argmax()), int(cross.argmin())
@@ -391,27 +448,21 @@ class _Segments:
     form ``np.repeat`` spreads one value per segment over its points with.
     """
 
-    starts: IntArray
-    ends: IntArray
-    bounds: IntArray
-    runs: IntArray
+    starts: list[int]
+    ends: list[int]
+    bounds: list[int]
+    runs: list[int]
 
     @staticmethod
     def of(starts: list[int], ends: list[int], m: int) -> _Segments:
-        s = np.array(starts, dtype=np.int64)
-        e = np.array(ends, dtype=np.int64)
-        bounds = np.empty(2 * s.shape[0], dtype=np.int64)
-        bounds[0::2] = s
-        bounds[1::2] = e
-        runs = np.empty(2 * s.shape[0] + 1, dtype=np.int64)
-        runs[0] = s[0]
-        runs[1:-1] = bounds[1:] - bounds[:-1]
-        runs[-1] = m - e[-1]
-        return _Segments(s, e, bounds, runs)
+        # Plain lists: a scan has a handful of segments, and numpy takes lists as indices.
+        bounds = [i for pair in zip(starts, ends, strict=True) for i in pair]
+        runs = [b - a for a, b in zip([0, *bounds], [*bounds, m], strict=True)]
+        return _Segments(starts, ends, bounds, runs)
 
     def spread(self, values: FloatArray | IntArray, fill: float = 0.0) -> FloatArray:
         """One value per segment repeated over its points; points between segments get fill."""
-        out = np.full(2 * self.starts.shape[0] + 1, fill)
+        out = np.full(len(self.runs), fill)
         out[1::2] = values
         return out.repeat(self.runs)
 
@@ -431,7 +482,13 @@ def _moments(
     """
     x, y = pts.x, pts.y
     m = x.shape[0]
-    c2 = np.cos(pts.directions - segments.spread(phi))
+    # cos α_i = (cos θ_i, sin θ_i) · (cos φ, sin φ), θ_i the beam direction.
+    normals = np.zeros((2, len(segments.runs)))
+    normals[0, 1::2] = np.cos(phi)
+    normals[1, 1::2] = np.sin(phi)
+    spread = normals.repeat(segments.runs, axis=1)
+    spread *= pts.directions
+    c2 = spread.sum(axis=0)
     c2 *= c2
     f = np.zeros((6, m + 1))
     w = f[0, :m]
@@ -451,72 +508,50 @@ def _moments(
     return np.add.reduceat(f, segments.bounds, axis=1)[:, ::2]
 
 
-class _Fit(NamedTuple):
-    """Lines fitted from moment sums, one entry per segment (row layout: cheap to slice)."""
+class _Line(NamedTuple):
+    """A line fitted from moment sums (see :func:`fit_line`)."""
 
-    rho: FloatArray
-    phi: FloatArray
-    var_rho: FloatArray
-    cov_rho_phi: FloatArray
-    var_phi: FloatArray
-    ok: NDArray[np.bool_]  # False for a degenerate segment (all points coincide)
-    cos: FloatArray  # cos φ, sin φ: reused for the end points
-    sin: FloatArray
-
-    def lines(self) -> FloatArray:
-        out = np.empty((self.rho.shape[0], 2))
-        out[:, 0] = self.rho
-        out[:, 1] = self.phi
-        return out
-
-    def covariances(self) -> FloatArray:
-        out = np.empty((self.rho.shape[0], 2, 2))
-        out[:, 0, 0] = self.var_rho
-        out[:, 0, 1] = self.cov_rho_phi
-        out[:, 1, 0] = self.cov_rho_phi
-        out[:, 1, 1] = self.var_phi
-        return out
+    rho: float
+    phi: float
+    var_rho: float
+    cov_rho_phi: float
+    var_phi: float
+    ok: bool  # False for a degenerate segment (all points coincide)
+    cos: float  # cos φ, sin φ: reused for the end points
+    sin: float
 
 
-def _fit_moments(mom: FloatArray) -> _Fit:
-    """Weighted LSQ lines and their covariances from moment sums (6, k); see :func:`fit_line`.
+def _fit_sums(sums: list[float]) -> _Line:
+    """Weighted LSQ line and its covariance from one segment's moment sums (Σw, Σwx, Σwy, Σwx²,
+    Σwxy, Σwy²); see :func:`fit_line`. A scan has a handful of segments, so plain floats beat
+    numpy's per-call cost here.
 
     S_aa = Σ w (a − ā)² is the larger eigenvalue of the weighted scatter matrix.
     """
-    w, sx, sy = mom[0], mom[1], mom[2]
-    mx = sx / w
-    my = sy / w
-    sxx = mom[3] - sx * mx
-    sxy = mom[4] - sx * my
-    syy = mom[5] - sy * my
+    w, sx, sy, sxx_0, sxy_0, syy_0 = sums
+    mx, my = sx / w, sy / w
+    sxx = sxx_0 - sx * mx
+    syy = syy_0 - sy * my
     dyx = syy - sxx
-    sxy *= -2.0
-    phi = np.arctan2(sxy, dyx)
-    phi *= 0.5
-    c, s = np.cos(phi), np.sin(phi)
-    rho = mx * c
-    rho += my * s
-    flip = rho < 0.0
-    if flip.any():
-        np.abs(rho, out=rho)
-        phi = wrap_angle(phi + np.pi * flip)
-        sign = 1.0 - 2.0 * flip
-        c *= sign
-        s *= sign
-    a_bar = my * c
-    a_bar -= mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
-    saa = np.hypot(dyx, sxy)
-    saa += sxx
-    saa += syy
-    saa *= 0.5
+    sxy2 = -2.0 * (sxy_0 - sx * my)
+    phi = 0.5 * math.atan2(sxy2, dyx)
+    c, s = math.cos(phi), math.sin(phi)
+    rho = mx * c + my * s
+    if rho < 0.0:
+        rho, phi, c, s = -rho, _wrap(phi + math.pi), -c, -s
+    a_bar = my * c - mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
+    saa = 0.5 * (math.hypot(dyx, sxy2) + sxx + syy)
     # A spread along the line below 1e-9 of the points' mean square distance from the origin
     # is rounding noise of the moment sums: the points coincide and there is no line.
-    ok = saa > 1e-9 * (mom[3] + mom[5])
-    var_phi = 1.0 / np.maximum(saa, 1e-300)
+    ok = saa > 1e-9 * (sxx_0 + syy_0)
+    var_phi = 1.0 / max(saa, 1e-300)
     cross = a_bar * var_phi
-    a_bar *= cross
-    a_bar += 1.0 / w
-    return _Fit(rho, phi, a_bar, cross, var_phi, ok, c, s)
+    return _Line(rho, phi, a_bar * cross + 1.0 / w, cross, var_phi, ok, c, s)
+
+
+def _wrap(angle: float) -> float:
+    """:func:`lineslam.geometry.wrap_angle` of one float."""
+    return math.pi - (math.pi - angle) % _FULL_TURN
 
 
 def fit_line(
@@ -567,15 +602,16 @@ def fit_line(
     if not (math.isfinite(bearing_sigma) and bearing_sigma >= 0.0):
         raise ValueError("bearing_sigma must be finite and non-negative")
     m = r.shape[0]
-    pts = _Points(np.arange(m), r, b, r * np.cos(b), r * np.sin(b))
+    cos, sin = np.cos(b), np.sin(b)
+    pts = _Points(np.arange(m), np.stack((r * cos, r * sin, r, cos, sin)))
     phi = _tls(_prefix_sums(pts.x, pts.y), 0, m)[1]
     bearing_term = (bearing_sigma * bearing_sigma) * r * r if bearing_sigma > 0.0 else None
     mom = _moments(pts, _Segments.of([0], [m], m), np.array([phi]), sigma * sigma, bearing_term)
-    fit = _fit_moments(mom)
-    cov = fit.covariances()[0]
-    if not (fit.ok[0] and np.all(np.isfinite(cov))):
+    fit = _fit_sums(mom[:, 0].tolist())
+    cov = np.array([[fit.var_rho, fit.cov_rho_phi], [fit.cov_rho_phi, fit.var_phi]])
+    if not (fit.ok and np.all(np.isfinite(cov))):
         raise ValueError("the readings do not span a line (all points coincide)")
-    return fit.lines()[0], cov
+    return np.array([fit.rho, fit.phi]), cov
 
 
 # ---------------------------------------------------------------------------------------------
@@ -608,20 +644,27 @@ def _pair_chi2(
     return (d * e_rho * e_rho - 2.0 * b * e_rho * e_phi + a * e_phi * e_phi) / (a * d - b * b)
 
 
+def _sum_rows(rows: list[list[float]]) -> list[float]:
+    """Element-wise sum of moment rows, left to right (as ``np.add.reduceat`` adds them)."""
+    total = list(rows[0])
+    for row in rows[1:]:
+        total = [a + b for a, b in zip(total, row, strict=True)]
+    return total
+
+
 def _merge(
-    moments: FloatArray, owner: list[int], params: LineExtractionParams
-) -> tuple[list[int], FloatArray, _Fit]:
+    moments: list[list[float]], owner: list[int], params: LineExtractionParams
+) -> tuple[list[int], list[_Line]]:
     """Merge runs of adjacent segments of one cluster that pass the χ²(2) collinearity test.
 
-    ``moments`` (6, k) are the segments' moment sums; the moments of a merged group are their
-    sums. Each round merges every passing pair whose χ² is a local minimum among its
-    neighbours (so no segment takes part in two merges at once and the most collinear pairs
-    go first), refits, and tests again: at most k − 1 rounds. The few pairs of a scan are
-    tested in plain Python, which beats numpy's per-call cost at this size.
+    ``moments`` are the segments' moment sums (one row of six per segment); the moments of a
+    merged group are their sums. Each round merges every passing pair whose χ² is a local
+    minimum among its neighbours (so no segment takes part in two merges at once and the most
+    collinear pairs go first), refits, and tests again: at most k − 1 rounds.
 
-    Returns the index of each group's first segment, the groups' moment sums and their fit.
+    Returns the index of each group's first segment and the groups' fits.
     """
-    fit = _fit_moments(moments)
+    fits = [_fit_sums(row) for row in moments]
     first = list(range(len(owner)))
     groups = list(owner)
     threshold = params.merge_chi2
@@ -630,15 +673,14 @@ def _merge(
         candidates = [i for i in range(n - 1) if groups[i] == groups[i + 1]]
         if not candidates:
             break
-        rho, phi = fit.rho.tolist(), fit.phi.tolist()
-        var_rho, cov, var_phi = fit.var_rho.tolist(), fit.cov_rho_phi.tolist(), fit.var_phi.tolist()
         chi2 = [math.inf] * (n + 1)  # chi2[i + 1] tests groups i and i + 1; padded both ends
         for i in candidates:
+            a, b = fits[i], fits[i + 1]
             chi2[i + 1] = _pair_chi2(
-                (rho[i], phi[i]),
-                (var_rho[i], cov[i], var_phi[i]),
-                (rho[i + 1], phi[i + 1]),
-                (var_rho[i + 1], cov[i + 1], var_phi[i + 1]),
+                (a.rho, a.phi),
+                (a.var_rho, a.cov_rho_phi, a.var_phi),
+                (b.rho, b.phi),
+                (b.var_rho, b.cov_rho_phi, b.var_phi),
             )
         chosen = {
             i + 1
@@ -648,11 +690,12 @@ def _merge(
         if not chosen:
             break
         heads = [i for i in range(n) if i not in chosen]
-        moments = np.add.reduceat(moments, heads, axis=1)
+        bounds = [*heads[1:], n]
+        moments = [_sum_rows(moments[h:t]) for h, t in zip(heads, bounds, strict=True)]
         first = [first[i] for i in heads]
         groups = [groups[i] for i in heads]
-        fit = _fit_moments(moments)
-    return first, moments, fit
+        fits = [_fit_sums(row) for row in moments]
+    return first, fits
 
 
 # ---------------------------------------------------------------------------------------------
@@ -700,7 +743,7 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
         return _empty(scan.stamp, labelled)
     pts, clusters = _clusters(pts, scan, params)
     m = pts.x.shape[0]
-    seg_start, seg_end, seg_owner, seg_normal = _split(pts.x, pts.y, clusters, params)
+    seg_start, seg_end, seg_owner, seg_normal = _split(pts.xy, clusters, params)
     if not seg_start:
         return _empty(scan.stamp, labelled)
     segments = _Segments.of(seg_start, seg_end, m)
@@ -710,45 +753,67 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
     bearing_term = bearing_var * pts.ranges * pts.ranges if bearing_var > 0.0 else None
 
     # Fit every segment with weights at its total-least-squares normal (as fit_line does) and
-    # merge. A merged group's parts were weighted at their own normals, so merged groups are
-    # refitted with weights at the group's normal.
+    # merge. A merged group's parts were weighted at their own normals, so when any merge
+    # happened every group is refitted with weights at its fitted normal.
     moments = _moments(pts, segments, np.array(seg_normal), range_var, bearing_term)
-    first_list, moments, fit = _merge(moments, seg_owner, params)
-    n_groups = len(first_list)
-    first = np.array(first_list, dtype=np.int64)
-    sizes = np.empty(n_groups, dtype=np.int64)
-    sizes[:-1] = first[1:] - first[:-1]
-    sizes[-1] = k - first_list[-1]
+    first, fits = _merge(moments.T.tolist(), seg_owner, params)
+    n_groups = len(first)
+    last = [*(f - 1 for f in first[1:]), k - 1]  # each group's last segment
     if n_groups < k:
-        group_of_segment = np.arange(n_groups).repeat(sizes)
-        moments = _moments(pts, segments, fit.phi[group_of_segment], range_var, bearing_term)
-        fit = _fit_moments(np.add.reduceat(moments, first, axis=1))
+        phi = np.array([fit.phi for fit in fits]).repeat(np.subtract(last, first) + 1)
+        rows = _moments(pts, segments, phi, range_var, bearing_term).T.tolist()
+        fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
+    return _observations(scan, pts, segments, first, last, fits, params)
 
-    # End points: projections of the first point of a group's first segment and of the last
-    # point of its last segment, both computed at once as a (2, k) batch.
-    idx = np.empty((2, n_groups), dtype=np.int64)
-    idx[0] = segments.starts[first]
-    idx[1] = segments.ends[first + sizes - 1] - 1
-    px, py = pts.x[idx], pts.y[idx]
-    off = px * fit.cos
-    off += py * fit.sin
-    off -= fit.rho
-    px -= off * fit.cos
-    py -= off * fit.sin
-    endpoints = np.empty((n_groups, 2, 2))
-    endpoints[:, :, 0] = px.T
-    endpoints[:, :, 1] = py.T
-    # Every segment holds at least min_points points (_split drops smaller pieces), so only
-    # the length and degenerate fits remain to filter.
-    keep = (np.hypot(px[1] - px[0], py[1] - py[0]) >= params.min_length_m) & fit.ok
 
+def _observations(
+    scan: ScanRecord,
+    pts: _Points,
+    segments: _Segments,
+    first: list[int],
+    last: list[int],
+    fits: list[_Line],
+    params: LineExtractionParams,
+) -> LineObservations:
+    """The groups' lines, covariances and end points (the projections of the first point of a
+    group's first segment and the last point of its last segment onto its line), without the
+    groups shorter than ``min_length_m`` or degenerate; their majority labels when labelled.
+    """
+    n_groups = len(first)
+    ends = [*(segments.starts[f] for f in first), *(segments.ends[t] - 1 for t in last)]
+    ex, ey = pts.x[ends].tolist(), pts.y[ends].tolist()
+    # Flat rows, reshaped once: numpy builds arrays from nested sequences slowly.
+    lines: list[float] = []
+    covs: list[float] = []
+    endpoints: list[float] = []
+    keep: list[int] = []
+    for g, fit in enumerate(fits):
+        c, s, rho = fit.cos, fit.sin, fit.rho
+        x0, y0, x1, y1 = ex[g], ey[g], ex[g + n_groups], ey[g + n_groups]
+        off0 = x0 * c + y0 * s - rho
+        off1 = x1 * c + y1 * s - rho
+        x0, y0, x1, y1 = x0 - off0 * c, y0 - off0 * s, x1 - off1 * c, y1 - off1 * s
+        # Every segment holds at least min_points points (_split drops smaller pieces), so
+        # only the length and degenerate fits remain to filter.
+        if not (fit.ok and math.hypot(x1 - x0, y1 - y0) >= params.min_length_m):
+            continue
+        keep.append(g)
+        lines += (rho, fit.phi)
+        covs += (fit.var_rho, fit.cov_rho_phi, fit.cov_rho_phi, fit.var_phi)
+        endpoints += (x0, y0, x1, y1)
+    if not keep:
+        return _empty(scan.stamp, scan.beam_labels is not None)
     truth_ids: IntArray | None = None
     if scan.beam_labels is not None:
         labels = np.asarray(scan.beam_labels, dtype=np.int64).reshape(-1)[pts.beams]
-        group_of_segment = np.arange(n_groups).repeat(sizes)
-        group_of_point = segments.spread(group_of_segment, fill=n_groups).astype(np.int64)
-        truth_ids = _majority_labels(labels, group_of_point, n_groups)[keep]
-    lines, covs = fit.lines(), fit.covariances()
-    if keep.all():
-        return LineObservations(scan.stamp, lines, covs, endpoints, truth_ids)
-    return LineObservations(scan.stamp, lines[keep], covs[keep], endpoints[keep], truth_ids)
+        sizes = np.subtract(last, first) + 1
+        group_of_point = segments.spread(np.arange(n_groups).repeat(sizes), fill=n_groups)
+        truth_ids = _majority_labels(labels, group_of_point.astype(np.int64), n_groups)[keep]
+    k = len(keep)
+    return LineObservations(
+        scan.stamp,
+        np.array(lines).reshape(k, 2),
+        np.array(covs).reshape(k, 2, 2),
+        np.array(endpoints).reshape(k, 2, 2),
+        truth_ids,
+    )
