@@ -40,18 +40,21 @@ def test_slam_removes_the_drift_of_its_motion_input(data_dir: Path, building: st
     reference = dataset(data_dir, f"radish/{building}-reference.tum")
     wheel, _, _ = _ate(log, reference, {"stage": "predict", "motion.model": "odometry"})
     motion, _, _ = _ate(log, reference, {"stage": "predict"})
-    icp, _, _ = _ate(log, reference, {"stage": "predict", "motion.model": "icp"})
+    # Today's motion input in the issue: scan-to-scan ICP (no local map).
+    icp, _, _ = _ate(
+        log, reference, {"stage": "predict", "motion.model": "icp", "motion.icp.local_map_m": "0"}
+    )
     slam, result, ref = _ate(log, reference, {})
     assert slam <= 0.5 * icp
     assert slam <= motion
     assert slam <= 0.3 * wheel
-    # The issue asks 0.3 m; Örebro measures 0.40 m with the default (Belgioioso 0.12 m).
-    assert slam <= 0.5
+    # The issue's 0.3 m (Örebro measures 0.19 m with the default, Belgioioso 0.12 m).
+    assert slam <= 0.3
     assert duplicate_fraction(result.map, duplicate_walls(result.map, 2.0)) <= 0.05
     inside = nees_inside_fraction(
         result.poses, result.covariances, anchor_to_start(ref, result.poses[0]), 0.99
     )
     # Every step but the first (whose covariance is zero) is judged, with a finite NEES. The
-    # issue's ≥ 90% inside the 99% bound is not reached (Örebro 9%, Belgioioso 21%).
+    # issue's ≥ 90% inside the 99% bound is not reached (Örebro 56%, Belgioioso 61%).
     assert inside["steps"] == result.steps - 1
     assert np.isfinite(inside["mean_nees"])

@@ -3,8 +3,9 @@
 The filter's default odometry noise (0.025 m, 2° per step) is the simulated world's. Real logs
 step at the scan rate with very different distances per step, so their noise grows with the
 distance and rotation travelled instead (issue: "noise scaled by distance and rotation").
-Laser logs (CARMEN, bags) use ICP odometry between consecutive scans as the motion input, a
-wall model error on every line and the revisit search; the measurements that chose them over the
+Laser logs (CARMEN, bags) use ICP against a local map of the last scans as the motion input
+(with its covariance calibrated against the references), a wall model error on every line and
+the revisit search; the measurements that chose them over the
 development buildings are next to each value (benchmarks/buildings.py prints the whole table).
 The ROS node's ``rosbag`` profile is this same entry.
 
@@ -37,13 +38,41 @@ _REAL_ODOMETRY: dict[str, Any] = {
         "theta_per_m_deg": 1.0,
         # Scan matching seeded (and weakly regularized) by that odometry: on Intel it takes the
         # motion input's relation error from 3.3 m / 17° to 0.18 m / 0.6° (lineslam.frontend.icp).
-        # Scan-to-map matching (model "scan_to_map", frontend/scan_to_map.py) is a far better
-        # dead reckoning where scans are dense (ATE m, ICP → scan-to-map: Belgioioso 1.47 →
-        # 0.60, CSAIL 0.87 → 0.25, Örebro 1.24 → 0.54, Infinite Corridor 32.5 → 20.5 (5.8
-        # unfused), Freiburg campus 24.3 → 6.3; its SLAM: Infinite Corridor 2.76 m) but fails
-        # on Intel's sparse scans (2.9 s apart: relation error 1.65 m, 0.67 m seeded by ICP),
-        # so it is not the default for every laser log.
         "model": "icp",
+        "icp": {
+            # ICP against a local map of the scans along the last 5 m of path (frontend/
+            # local_map.py), not the previous scan alone: the motion input's dead-reckoning
+            # ATE (m), scan-to-scan → local map (this whole default): Belgioioso 1.47 → 0.35,
+            # CSAIL 0.87 → 0.55, Örebro 1.24 → 0.23, Infinite Corridor 32.5 → 3.49, Freiburg
+            # campus 24.3 → 6.33, Intel relation error 0.182 → 0.159 m. On Intel (180 beams,
+            # 22° a step) the window length matters: 4 / 5 / 6 / 8 m give a dead-reckoning
+            # relation error of 0.30 / 0.16 / 0.33 / 0.42 m and SLAM 0.039 / 0.032 / 0.083 /
+            # 0.41 m, and SLAM's aligned ATE against GMapping is 0.60 m (0.18 m scan-to-scan).
+            # Scan-to-map VGICP (model "scan_to_map")
+            # is as good on the dense Radish scans (0.39, 0.35, 0.27 m on the first three) but
+            # fails on Intel (relation error 1.65 m): seeded by Intel's wheel odometry (median
+            # 2.6°, up to 10° off per step) it stays in the seed's basin (about a voxel), and
+            # even seeded by ICP its steps on 180-beam scans are worse than ICP's (median
+            # 0.029 m / 0.38° against 0.023 m / 0.33°). 10 m windows were worse (CSAIL 2.6 m).
+            "local_map_m": 5.0,
+            # A match that turns more than 20× the median recent |Δθ|/σθ away from the
+            # odometry is a wrong match (CSAIL has three, 10–20° off, against drift odometry
+            # always within 0.8σ); the scale is the log's own, since Intel's wheel odometry is
+            # off by up to 14σ where ICP is right (a fixed χ² gate at 16.3 took Intel's
+            # relation error to 3.4 m; a ratio of 10 to 1.3 m). CSAIL SLAM 0.76 → 0.43 m.
+            "odometry_outlier_ratio": 20.0,
+            # The covariance calibrated against the references (branch calib, benchmarks/
+            # motion_calibration.py): 39 · (n/200) · H⁻¹, no floor. With the local map, SLAM
+            # ATE (m) against the Hessian covariance × 4 (× 10): Belgioioso 0.127 (0.121) →
+            # 0.118, CSAIL 0.425 (0.325) → 0.278, Örebro 0.257 (0.178) → 0.188, Intel
+            # relation error 0.0335 (0.0337) → 0.0317, Freiburg campus 1.40 (1.22) → 1.60,
+            # Infinite Corridor 6.91 (5.39) → 6.35; the share of steps inside the 99% bound
+            # rises everywhere (Belgioioso 0.09 → 0.61, CSAIL 0.09 → 0.80, Örebro 0.02 → 0.56).
+            "covariance_scale": 39.0,
+            "correspondence_exponent": 1.0,
+            "min_sigma_xy_m": 0.0,
+            "min_sigma_theta_deg": 0.0,
+        },
     },
     # Real scans hold clutter (people, chairs, glass): a line must be seen three times before it
     # enters the map, and lines predicted in view but missed three times in a row are deleted.
@@ -57,11 +86,14 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # Wall model error 2 cm / 0.5° on every observed line, and the revisit search (slam/
     # revisit.py): chosen on six development buildings (issue 11, benchmarks/buildings.py),
     # SLAM ATE in m, before → after: Belgioioso 0.106 → 0.121, CSAIL 0.78 → 0.45, Örebro
-    # 1.26 → 0.40, Infinite Corridor 19.4 → 16.8, Freiburg campus 1.03 → 3.06 (worse:
-    # outdoors, few long walls), Intel relation error 0.057 → 0.046 m. A 5 cm / 2° floor is
-    # better on Intel (0.041) and Örebro (0.33) but worse on CSAIL (0.68), Infinite Corridor
-    # (24.3) and Freiburg campus (4.2); the revisit search alone changes little (16.7 m on the
-    # Infinite Corridor, the rest within ±5%).
+    # 1.26 → 0.40, Infinite Corridor 19.4 → 16.8, Freiburg campus 1.03 → 3.06, Intel relation
+    # error 0.057 → 0.046 m. The Freiburg campus regression was the model error's turn being
+    # about the line's foot point: a façade seen 30 m along its line then moves by 26 cm.
+    # Turning it about the observed segment's middle (association.line_model_error_about,
+    # the default) gives Freiburg campus 3.06 → 1.74 m with scan-to-scan ICP (Belgioioso 0.115,
+    # Örebro 0.41, Intel 0.0467, but CSAIL 0.89); with the local-map ICP above 1.74 → 1.40 m
+    # (Belgioioso 0.133 → 0.127, CSAIL 0.83 → 0.76, Örebro 0.269 → 0.257, Intel relation error
+    # 0.0402 → 0.0335 m). The revisit search changes nothing on the Infinite Corridor now.
     "association": {
         "confidence": 0.95,
         "line_sigma_rho_m": 0.02,
