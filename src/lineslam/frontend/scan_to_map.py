@@ -24,7 +24,15 @@ their references (sources/recommended.py lists the measurements).
 
 The matcher keeps its own pose (its dead reckoning, in its own frame); the filter only uses its
 increments. Poor matches (few inliers, far from the seed) are reported ``ok = False`` and the
-caller falls back to the odometry for that step; such scans are not added to the map.
+caller falls back to the seed for that step (ICP's increment when seeded by ICP, else the
+odometry's); such scans are not added to the map.
+
+Seeds. VGICP's basin is about a voxel wide: from a wheel odometry that is 5–10° off per step
+(Intel) it stays near the seed. ``seed = "icp"`` starts from scan-to-scan ICP instead, and
+``"both"`` from both, keeping the match that covers more of the scan (or, with
+``odometry_gate``, first the one the odometry agrees with). On Intel's 180-beam scans even a
+well-seeded VGICP step is worse than ICP's (issue 11), so the laser default is ICP against a
+local point map (lineslam.frontend.local_map) and this matcher an option.
 """
 
 from __future__ import annotations
