@@ -48,6 +48,9 @@ _REAL_ODOMETRY: dict[str, Any] = {
             # 22° a step) the window length matters: 4 / 5 / 6 / 8 m give a dead-reckoning
             # relation error of 0.30 / 0.16 / 0.33 / 0.42 m and SLAM 0.039 / 0.032 / 0.083 /
             # 0.41 m, and SLAM's aligned ATE against GMapping is 0.60 m (0.18 m scan-to-scan).
+            # Over all six buildings only 5 m beats the old default everywhere: SLAM at 4 m
+            # loses CSAIL (0.65), at 6 m Örebro (0.43) and Intel (0.083); Freiburg campus
+            # (1.5–1.75) and the Infinite Corridor (4.4–7.9) gain at every window.
             # Scan-to-map VGICP (model "scan_to_map")
             # is as good on the dense Radish scans (0.39, 0.35, 0.27 m on the first three) but
             # fails on Intel (relation error 1.65 m): seeded by Intel's wheel odometry (median
