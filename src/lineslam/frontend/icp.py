@@ -19,7 +19,16 @@ residuals of variance σ², cov(u) ≈ σ² H⁻¹, σ² = Σ w_i e_i² / (n −
 Λ_icp = H / σ² is the information the scans give).
 This is known to be optimistic — neighbouring beams' errors are correlated and the
 correspondences are themselves estimated (Censi 2007) — hence ``covariance_scale`` and the
-per-axis floors.
+per-axis floors (which may grow with the step: ``xy_per_m``, ``theta_per_*``).
+
+Calibrated against the development buildings' references (lineslam.calibration,
+benchmarks/motion_calibration.py, leave-one-building-out over dead-reckoning windows of 1–64
+steps, the reference's own pose jitter fitted alongside): the error does not shrink like 1/n
+with the n correspondences (correlated beams), so ``correspondence_exponent = 1`` with
+``covariance_scale`` ≈ 39 and no floor fits best (held-out log-likelihood; the LOO scales are
+31–42). Gross mismatches (a wrong local minimum, 10–20° off, ≈ 1% of steps) are not Gaussian;
+``disagreement_confidence`` inflates the covariance of a match that disagrees with the odometry
+beyond a χ² quantile.
 
 Odometry prior. Given the odometry's covariance Q, the seed also enters the cost as a weak
 prior N(seed, k·Q): along a featureless corridor the increment then follows the odometry
@@ -35,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
@@ -45,6 +54,9 @@ from scipy.spatial import cKDTree
 
 from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import wrap_angle
+
+#: The correspondence count at which ``correspondence_exponent`` leaves the covariance as is.
+REFERENCE_CORRESPONDENCES = 200.0
 
 
 class IcpParams(BaseModel):
@@ -88,6 +100,30 @@ class IcpParams(BaseModel):
     max_deviation_m: float = Field(
         1.0, gt=0.0, description="farther from the seed than this: a poor match (m)"
     )
+    odometry_gate: float = Field(
+        0.0,
+        ge=0.0,
+        description="a match farther from the odometry increment than this Mahalanobis "
+        "distance² (over both covariances) is poor: a wrong match in a repetitive place "
+        "(0: no check)",
+    )
+    odometry_outlier_ratio: float = Field(
+        0.0,
+        ge=0.0,
+        description="a match whose heading differs from the odometry's by more than this many "
+        "times the median of the recent differences (each over the odometry's σθ) is poor: a "
+        "wrong match in a repetitive place, judged on the log's own odometry (0: no check)",
+    )
+    local_map_m: float = Field(
+        0.0,
+        ge=0.0,
+        description="match against the scans along this much of the last path, placed at "
+        "their matched poses (lineslam.frontend.local_map); 0: the previous scan only",
+    )
+    local_map_scans: int = Field(20, ge=1, description="at most this many scans in the map")
+    local_map_voxel_m: float = Field(
+        0.05, ge=0.0, description="the local map keeps one point per voxel of this size (m)"
+    )
     max_deviation_deg: float = Field(
         25.0, gt=0.0, description="farther from the seed's heading than this: a poor match"
     )
@@ -100,8 +136,33 @@ class IcpParams(BaseModel):
     covariance_scale: float = Field(
         4.0, gt=0.0, description="multiplies the reported covariance (σ² H⁻¹ is optimistic)"
     )
+    correspondence_exponent: float = Field(
+        0.0,
+        ge=0.0,
+        le=2.0,
+        description="the covariance is also multiplied by (n / 200)^this, n the correspondences: "
+        "1 undoes the 1/n of H⁻¹ (neighbouring beams' errors are correlated, so more points "
+        "do not make a match proportionally better; 0: off)",
+    )
     min_sigma_xy_m: float = Field(0.005, ge=0.0, description="floor of the x, y σ (m)")
     min_sigma_theta_deg: float = Field(0.1, ge=0.0, description="floor of the θ σ")
+    xy_per_m: float = Field(
+        0.0, ge=0.0, description="the x, y σ floor grows by this per metre of the increment"
+    )
+    theta_per_rad_deg: float = Field(
+        0.0, ge=0.0, description="the θ σ floor grows by this (deg) per radian turned"
+    )
+    theta_per_m_deg: float = Field(
+        0.0, ge=0.0, description="the θ σ floor grows by this (deg) per metre of the increment"
+    )
+    disagreement_confidence: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="with a seed covariance Q: when the match and the seed disagree beyond this "
+        "χ²(3) quantile (D² = dᵀ(C + Q)⁻¹d), C is scaled by D²/3 so it covers the disagreement "
+        "(0: off)",
+    )
 
 
 @cache
@@ -248,6 +309,21 @@ def _wrap(angle: float) -> float:
     return math.pi - (math.pi - angle) % _TWO_PI
 
 
+def floor_covariance(u: FloatArray, params: IcpParams) -> FloatArray:
+    """The floor added to the scaled Hessian covariance of increment ``u``: σ_xy = min_sigma_xy_m
+    + xy_per_m·d, σ_θ = min_sigma_theta_deg + theta_per_rad_deg·|Δθ| + theta_per_m_deg·d (d the
+    distance of the increment). The growth terms are the calibrated model's (lineslam.calibration):
+    matching errors grow with the step, which the Hessian of one match does not show."""
+    d = float(np.hypot(u[0], u[1]))
+    s_xy = params.min_sigma_xy_m + params.xy_per_m * d
+    s_th = math.radians(
+        params.min_sigma_theta_deg
+        + params.theta_per_rad_deg * abs(float(wrap_angle(u[2])))
+        + params.theta_per_m_deg * d
+    )
+    return np.diag([s_xy**2, s_xy**2, s_th**2])
+
+
 def _voxel_subsample(points: FloatArray, voxel: float) -> FloatArray:
     if voxel <= 0.0 or points.shape[0] == 0:
         return points
@@ -327,7 +403,9 @@ def icp(
         gate = (
             params.max_distance_m if small else max(params.max_distance_m, gate * params.gate_decay)
         )
-    return _judge(np.array([x, y, theta]), u0, e_all[match], n_src, info, prior, it, params)
+    return _judge(
+        np.array([x, y, theta]), u0, e_all[match], n_src, info, prior, it, params, seed_covariance
+    )
 
 
 def _normal_moments(
@@ -376,6 +454,7 @@ def _judge(
     prior: NDArray[np.floating[Any]] | None,
     it: int,
     params: IcpParams,
+    seed_covariance: FloatArray | None = None,
 ) -> IcpResult:
     """The converged match's quality checks and covariance (``e``: the matched residuals)."""
     n = int(e.shape[0])
@@ -394,13 +473,52 @@ def _judge(
         float(wrap_angle(dev[2]))
     ) > math.radians(params.max_deviation_deg):
         return _poor(u, "far from the seed", it, n, overlap, rms)
-    cov = params.covariance_scale * np.linalg.inv(info if prior is None else info + prior)
-    floor = np.array(
-        [
-            params.min_sigma_xy_m**2,
-            params.min_sigma_xy_m**2,
-            math.radians(params.min_sigma_theta_deg) ** 2,
-        ]
-    )
-    cov = 0.5 * (cov + cov.T) + np.diag(floor)
+    scale = params.covariance_scale
+    if params.correspondence_exponent > 0.0:
+        scale *= (n / REFERENCE_CORRESPONDENCES) ** params.correspondence_exponent
+    cov = scale * np.linalg.inv(info if prior is None else info + prior)
+    cov = 0.5 * (cov + cov.T) + floor_covariance(u, params)
+    if seed_covariance is not None and params.disagreement_confidence > 0.0:
+        cov = cov * disagreement_inflation(
+            dev, cov, np.asarray(seed_covariance, dtype=float), params.disagreement_confidence
+        )
     return IcpResult(u, cov, True, "", it, n, overlap, rms)
+
+
+@lru_cache(maxsize=8)
+def _chi2_3(confidence: float) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(confidence, 3))
+
+
+def disagreement_inflation(
+    difference: FloatArray, covariance: FloatArray, seed_covariance: FloatArray, confidence: float
+) -> float:
+    """The factor f ≥ 1 on a match's covariance C when it disagrees with its seed (odometry,
+    covariance Q) by D² = dᵀ(C + Q)⁻¹d beyond the χ²(3) ``confidence`` quantile: the f with
+    dᵀ(f C + Q)⁻¹d = 3, so the disagreement becomes an ordinary one. A gross mismatch (a wrong
+    local minimum, 10–20° off on CSAIL) then comes with a covariance that lets the map correct
+    it, instead of a few tenths of a degree; where it is the odometry that is off, the match
+    keeps its estimate and only loses some weight. 1 when they agree."""
+    from scipy.linalg import eigh
+    from scipy.optimize import brentq
+
+    d = np.asarray(difference, dtype=float).copy()
+    d[2] = float(wrap_angle(d[2]))
+    c = np.asarray(covariance, dtype=float)
+    q = np.asarray(seed_covariance, dtype=float)
+    if float(d @ np.linalg.solve(c + q, d)) <= _chi2_3(confidence):
+        return 1.0
+    # Generalized eigenbasis: Vᵀ Q V = I, Vᵀ C V = Λ, so dᵀ(fC + Q)⁻¹d = Σ z²/(fλ + 1).
+    lam, v = eigh(c, q)
+    z2 = (v.T @ d) ** 2
+    lam = np.maximum(lam, 1e-300)
+
+    def excess(f: float) -> float:
+        return float(np.sum(z2 / (f * lam + 1.0))) - 3.0
+
+    high = max(1.0, float(np.sum(z2 / lam)) / 3.0)  # excess(high) ≤ 0
+    if excess(high) > 0.0 or excess(1.0) <= 0.0:
+        return high
+    return float(brentq(excess, 1.0, high, xtol=1e-9, rtol=1e-9))
