@@ -214,7 +214,7 @@ def report(
 
     lines = [
         "Pairs: unambiguous line pairs between keyframes (by default every 0.5 m / 15°; "
-        "see the command line) at their reference poses; gate {gate.rho_m} m / "
+        f"see the command line) at their reference poses; gate {gate.rho_m} m / "
         f"{math.degrees(gate.phi_rad):.0f}°, overlap ≥ {gate.overlap_m} m, no second candidate "
         f"inside {gate.ambiguity}× the gate. Reference jitter per pose (r_xy, r_θ) from "
         "reference-error.json. Cells: median NIS / χ²(2) median (ideal 1) / share inside the "
