@@ -10,7 +10,7 @@ from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LineModel
 from lineslam.records import LineObservations
 from lineslam.slam.associate import chi2_threshold, compatibility
-from lineslam.slam.revisit import revisit_search
+from lineslam.slam.revisit import old_lines_near, revisit_search
 from lineslam.slam.state import JointState
 
 TRUE_POSE = np.zeros(3)
@@ -69,3 +69,47 @@ def test_parallel_walls_alone_do_not_close_a_loop() -> None:
     world = np.array([[2.0, 0.0], [1.5, np.pi], [4.0, 0.0]])  # all along y: x is fixed only
     state, obs = _mapped_state(world), _observed(world)
     assert revisit_search(state, obs, [0, 1, 2], step=100, config=_config()).pairs == []
+
+
+def test_old_lines_near_keeps_old_lines_whose_extent_comes_within_the_radius() -> None:
+    rng = np.random.default_rng(3)
+    world = np.column_stack([rng.uniform(0.5, 8.0, 40), rng.uniform(-np.pi, np.pi, 40)])
+    state = _mapped_state(world)
+    for j, info in enumerate(state.features):
+        info.last_seen_step = int(rng.integers(0, 100))
+        if j % 7 == 0:
+            info.extent = None
+    radius = 4.0
+    near = old_lines_near(state, step=100, after_steps=50, radius_m=radius).tolist()
+    xy = state.pose[:2]
+    expected = []
+    for j, info in enumerate(state.features):
+        if info.extent is None or 100 - info.last_seen_step < 50:
+            continue
+        a, b = info.extent
+        # Distance from the robot to the segment, by dense sampling (a brute-force reference).
+        samples = a + np.linspace(0.0, 1.0, 20001)[:, None] * (b - a)
+        if np.hypot(*(samples - xy).T).min() <= radius:
+            expected.append(j)
+    assert near == expected
+    assert near  # the draw has some of each
+    assert len(near) < len(state.features)
+
+
+def test_the_inflated_search_leaves_the_state_exactly_as_it_was() -> None:
+    world = np.array([[2.0, 0.0], [3.0, np.pi / 2], [1.5, np.pi]])
+    state, obs = _mapped_state(world), _observed(world)
+    p0, x0 = state.P.copy(), state.x.copy()
+    extra = np.array([0.3**2, 0.3**2, np.deg2rad(5.0) ** 2])
+    with state.pose_variance_added(extra):
+        inside = compatibility(state, FeatureKind.LINE, obs.lines, obs.covariances)
+    probe = state.copy()
+    probe.P[:3, :3] += np.diag(extra)
+    reference = compatibility(probe, FeatureKind.LINE, obs.lines, obs.covariances)
+    np.testing.assert_array_equal(inside.d2, reference.d2)
+    plain = compatibility(state, FeatureKind.LINE, obs.lines, obs.covariances)
+    assert np.all(inside.d2 < plain.d2)  # the inflation took effect inside the block
+    np.testing.assert_array_equal(state.P, p0)
+    np.testing.assert_array_equal(state.x, x0)
+    revisit_search(state, obs, [0, 1, 2], step=100, config=_config())
+    np.testing.assert_array_equal(state.P, p0)

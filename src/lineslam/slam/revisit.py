@@ -48,19 +48,23 @@ def _spread_deg(phis: np.ndarray) -> float:
 def old_lines_near(state: JointState, step: int, after_steps: int, radius_m: float) -> np.ndarray:
     """Confirmed lines last seen ``after_steps`` or more steps ago whose observed extent comes
     within ``radius_m`` of the robot."""
-    idx = state.indices_of_kind(FeatureKind.LINE, confirmed=True)
-    keep = []
+    old = [
+        (int(j), info.extent)
+        for j in state.indices_of_kind(FeatureKind.LINE, confirmed=True).tolist()
+        if step - (info := state.features[j]).last_seen_step >= after_steps
+        and info.extent is not None
+    ]
+    if not old:
+        return np.zeros(0, dtype=int)
+    idx = np.array([j for j, _ in old], dtype=int)
+    ext = np.array([e for _, e in old], dtype=float)  # (k, 2, 2)
     xy = state.pose[:2]
-    for j in idx:
-        info = state.features[int(j)]
-        if step - info.last_seen_step < after_steps or info.extent is None:
-            continue
-        a, b = np.asarray(info.extent, dtype=float)
-        ab = b - a
-        t = float(np.clip(np.dot(xy - a, ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0))
-        if float(np.hypot(*(a + t * ab - xy))) <= radius_m:
-            keep.append(int(j))
-    return np.asarray(keep, dtype=int)
+    a, ab = ext[:, 0], ext[:, 1] - ext[:, 0]
+    to_robot = xy - a
+    along = to_robot[:, 0] * ab[:, 0] + to_robot[:, 1] * ab[:, 1]
+    t = np.clip(along / np.maximum(ab[:, 0] ** 2 + ab[:, 1] ** 2, 1e-12), 0.0, 1.0)
+    gap = a + t[:, None] * ab - xy
+    return idx[np.hypot(gap[:, 0], gap[:, 1]) <= radius_m]
 
 
 def revisit_search(
@@ -74,19 +78,19 @@ def revisit_search(
     old = old_lines_near(state, step, cfg.revisit_after_steps, config.map.view_range_m)
     if old.size < cfg.revisit_min_pairs:
         return Revisit([])
-    probe = state.copy()
     s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
-    probe.P[:3, :3] += np.diag([s_xy**2, s_xy**2, s_th**2])
     rows = np.asarray(unmatched, dtype=int)
-    compat = compatibility(
-        probe, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], feature_indices=old
-    )
-    if cfg.max_segment_gap_m is not None:
-        # The extents are placed with the pose error too: allow the inflated σ on top.
-        compat = gate_by_extent(
-            compat, probe, lines.endpoints[rows], cfg.max_segment_gap_m + 2.0 * s_xy
+    # The search sees the inflated pose covariance; the state is as before once it is done.
+    with state.pose_variance_added([s_xy**2, s_xy**2, s_th**2]):
+        compat = compatibility(
+            state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], feature_indices=old
         )
-    search = jcbb_search(compat, probe, cfg.confidence, cfg.jcbb_max_nodes)
+        if cfg.max_segment_gap_m is not None:
+            # The extents are placed with the pose error too: allow the inflated σ on top.
+            compat = gate_by_extent(
+                compat, state, lines.endpoints[rows], cfg.max_segment_gap_m + 2.0 * s_xy
+            )
+        search = jcbb_search(compat, state, cfg.confidence, cfg.jcbb_max_nodes)
     if search.exhausted or len(search.pairs) < cfg.revisit_min_pairs:
         return Revisit([])
     cols = np.array([c for _, c in search.pairs], dtype=int)

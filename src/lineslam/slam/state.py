@@ -19,7 +19,8 @@ Every reader inside this class takes what it needs from the lower triangle.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,6 +123,18 @@ class JointState:
         out._kinds = self._kinds.copy()
         out._index_of_id = dict(self._index_of_id)
         return out
+
+    @contextmanager
+    def pose_variance_added(self, extra: Sequence[float]) -> Iterator[None]:
+        """Within the block, the robot's variances (P's diagonal x, y, θ) raised by ``extra``
+        (what-if gating without a copy of the state); restored exactly on leaving it."""
+        diag = np.arange(POSE_DIM)
+        kept = self._P[diag, diag].copy()
+        self._P[diag, diag] = kept + np.asarray(extra, dtype=float)
+        try:
+            yield
+        finally:
+            self._P[diag, diag] = kept
 
     # -- views ------------------------------------------------------------------------------
 
