@@ -196,11 +196,14 @@ def segment_gaps(segments: FloatArray, lines: FloatArray, extents: FloatArray) -
     is projected onto the line's direction; the gap is 0 when the two intervals overlap.
     Returns (m, n). Across the line, the χ² gate on (ρ, φ) judges the pair.
     """
-    direction = np.column_stack([-np.sin(lines[:, 1]), np.cos(lines[:, 1])])  # (n, 2)
-    t_obs = np.einsum("mkd,nd->mnk", segments, direction)  # (m, n, 2)
-    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
-    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
-    known = np.isfinite(t_f).all(axis=1)
-    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
-    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
+    dx, dy = -np.sin(lines[:, 1]), np.cos(lines[:, 1])  # (n,) each: the lines' directions
+    # Positions along each line of both ends: of the segments (m, n), of the extents (n,).
+    t_obs0 = segments[:, 0, 0, None] * dx + segments[:, 0, 1, None] * dy
+    t_obs1 = segments[:, 1, 0, None] * dx + segments[:, 1, 1, None] * dy
+    lo_obs, hi_obs = np.minimum(t_obs0, t_obs1), np.maximum(t_obs0, t_obs1)
+    t_f0 = extents[:, 0, 0] * dx + extents[:, 0, 1] * dy
+    t_f1 = extents[:, 1, 0] * dx + extents[:, 1, 1] * dy
+    known = np.isfinite(t_f0) & np.isfinite(t_f1)
+    lo_f = np.where(known, np.minimum(t_f0, t_f1), -np.inf)
+    hi_f = np.where(known, np.maximum(t_f0, t_f1), np.inf)
     return np.asarray(np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs)))

@@ -472,6 +472,10 @@ def joint_compatibility_branch_and_bound(
     return result
 
 
+#: The extent of a line not yet given one (its gap to any segment is 0).
+_NO_EXTENT = np.full((2, 2), np.nan)
+
+
 def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatArray) -> FloatArray:
     """Distance along each line between observed segments and each feature's observed extent.
 
@@ -487,9 +491,9 @@ def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatA
     x, y, theta = state.pose
     c, s = np.cos(theta), np.sin(theta)
     world = endpoints @ np.array([[c, s], [-s, c]]) + np.array([x, y])  # (m, 2, 2)
-    none = np.full((2, 2), np.nan)
+    features = state.features
     extents = np.array(
-        [none if (e := state.features[int(j)].extent) is None else e for j in idx]
+        [_NO_EXTENT if (e := features[j].extent) is None else e for j in idx.tolist()]
     )  # (n, 2, 2)
     return line_segment_gaps(world, state.feature_values(idx), extents)
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import line_direction, transform_points
+from lineslam.geometry import transform_points
 from lineslam.records import LineObservations, PointObservations, ScanRecord
 from lineslam.slam.associate import (
     Association,
@@ -52,14 +52,14 @@ class ObserverLimits:
 def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None:
     """Extend a line feature's observed extent by a newly observed segment (world frame)."""
     info = state.features[index]
-    rho, phi = state.feature_values([index])[0]
-    d = line_direction([rho, phi])
-    n = np.array([np.cos(phi), np.sin(phi)])
-    pts = world_points
-    if info.extent is not None:
-        pts = np.vstack([pts, info.extent])
+    first = state.offset(index)
+    rho, phi = state.x[first : first + 2].tolist()
+    c, s = np.cos(phi), np.sin(phi)
+    d = np.array([-s, c])
+    pts = world_points if info.extent is None else np.concatenate([world_points, info.extent])
     t = pts @ d
-    info.extent = np.array([rho * n + t.min() * d, rho * n + t.max() * d])
+    foot = np.array([rho * c, rho * s])
+    info.extent = np.array([foot + t.min() * d, foot + t.max() * d])
 
 
 def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:

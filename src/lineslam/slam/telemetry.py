@@ -148,30 +148,44 @@ class Result:
 # -- the map as the outside sees it ---------------------------------------------------------
 
 
+#: The extent of a feature that has none (a point, a line not yet given one).
+_NO_EXTENT = np.full((2, 2), np.nan)
+
+
 def snapshot(state: JointState) -> MapSnapshot:
     """The confirmed map of ``state`` now (tentative lines only as their values)."""
-    keep = [i for i, f in enumerate(state.features) if f.confirmed]
-    tentative = [i for i, f in enumerate(state.features) if not f.confirmed]
-    features = [state.features[i] for i in keep]
+    everything = state.features
+    keep = [i for i, f in enumerate(everything) if f.confirmed]
+    tentative = (
+        [i for i, f in enumerate(everything) if not f.confirmed]
+        if len(keep) < len(everything)
+        else []
+    )
+    features = [everything[i] for i in keep]
     n = len(keep)
     values = state.feature_values(keep).reshape(n, 2)
     extents = np.array(
-        [np.full((2, 2), np.nan) if f.extent is None else f.extent for f in features]
+        [_NO_EXTENT if (e := f.extent) is None else e for f in features], dtype=float
     ).reshape(n, 2, 2)
+    # One table of the per-feature integers: id, kind, times observed, truth id.
+    table = np.array(
+        [(f.id, int(f.kind), f.observed, f.truth_id) for f in features], dtype=int
+    ).reshape(n, 4)
+    kinds = table[:, 1].copy()
     # The line estimate moves after the extent was last grown: keep it on the line.
-    normals = np.column_stack([np.cos(values[:, 1]), np.sin(values[:, 1])])
-    offset = np.einsum("nkd,nd->nk", extents, normals) - values[:, :1]  # (n, 2)
-    kinds = np.array([int(f.kind) for f in features], dtype=int)
-    is_line = (kinds == FeatureKind.LINE)[:, None]
-    extents = extents - np.where(is_line, offset, 0.0)[:, :, None] * normals[:, None, :]
+    cos, sin = np.cos(values[:, 1]), np.sin(values[:, 1])
+    offset = extents[:, :, 0] * cos[:, None] + extents[:, :, 1] * sin[:, None] - values[:, :1]
+    shift = np.where((kinds == FeatureKind.LINE)[:, None], offset, 0.0)  # (n, 2)
+    extents[:, :, 0] -= shift * cos[:, None]
+    extents[:, :, 1] -= shift * sin[:, None]
     return MapSnapshot(
-        ids=np.array([f.id for f in features], dtype=int),
+        ids=table[:, 0].copy(),
         kinds=kinds,
         values=values,
         covariances=state.feature_covariances(keep).reshape(n, 2, 2),
         extents=extents,
-        observed=np.array([f.observed for f in features], dtype=int),
-        truth_ids=np.array([f.truth_id for f in features], dtype=int),
+        observed=table[:, 2].copy(),
+        truth_ids=table[:, 3].copy(),
         tentative=state.feature_values(tentative).reshape(-1, 2),
     )
 
