@@ -114,16 +114,22 @@ def lines_in_view(
     ab = b - a
     d = a[seg] + t[:, None] * ab[seg] - laser[:2]
     dist = np.hypot(d[:, 0], d[:, 1])
-    beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
-    inside &= (dist < max_range) & (dist > scan.range_min)
+    # Bearings, beams and incidence only for the samples within range (the others are not
+    # visible whatever they are; their beam is never read).
+    near = np.flatnonzero((dist < max_range) & (dist > scan.range_min))
+    d, near_dist, near_seg = d[near], dist[near], seg[near]
+    near_beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
     direction = ab / length[:, None]
-    normal = np.column_stack([-direction[:, 1], direction[:, 0]])[seg]
-    incidence = np.abs(d[:, 0] * normal[:, 0] + d[:, 1] * normal[:, 1])
-    inside &= incidence / np.maximum(dist, 1e-9) > cos_grazing
-    reading = np.full(seg.size, np.nan)
-    reading[inside] = ranges[beam[inside]]
-    no_return = np.isinf(reading) | (reading >= cap)
-    unoccluded = inside & (no_return | (reading >= dist - config.occlusion_margin_m))
+    incidence = np.abs(d[:, 1] * direction[near_seg, 0] - d[:, 0] * direction[near_seg, 1])
+    inside &= incidence / np.maximum(near_dist, 1e-9) > cos_grazing
+    reading = ranges[near_beam[inside]]
+    seen = (np.isinf(reading) | (reading >= cap)) | (
+        reading >= near_dist[inside] - config.occlusion_margin_m
+    )
+    unoccluded = np.zeros(seg.size, dtype=bool)
+    unoccluded[near[inside]] = seen
+    beam = np.zeros(seg.size, dtype=int)
+    beam[near] = near_beam
     start, stop = _longest_runs(unoccluded, first, k)
     s0, s1 = first + start, first + np.maximum(stop, 1) - 1
     span = np.where(stop - start >= 2, (t[s1] - t[s0]) * length, 0.0)
@@ -134,11 +140,13 @@ def lines_in_view(
 
 def _segment_array(extents: Sequence[FloatArray | None]) -> FloatArray:
     """Extents as one (n, 2, 2) array, NaN for features without one."""
-    segs = np.full((len(extents), 2, 2), np.nan)
-    for j, e in enumerate(extents):
-        if e is not None:
-            segs[j] = e
-    return segs
+    return np.array([_NO_EXTENT if e is None else e for e in extents], dtype=float).reshape(
+        len(extents), 2, 2
+    )
+
+
+#: The extent of a feature that has none.
+_NO_EXTENT = np.full((2, 2), np.nan)
 
 
 def _longest_runs(
@@ -188,10 +196,14 @@ def _segments_within(origin: FloatArray, segs: FloatArray, max_range: float) -> 
     (a cheap pre-filter: most of a large map is out of range)."""
     a, b = segs[:, 0], segs[:, 1]
     ab = b - a
-    length2 = np.einsum("nd,nd->n", ab, ab)
-    t = np.einsum("nd,nd->n", origin - a, ab) / np.where(length2 > 0, length2, 1.0)
+    to_origin = origin - a
+    length2 = ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1]
+    t = (to_origin[:, 0] * ab[:, 0] + to_origin[:, 1] * ab[:, 1]) / np.where(
+        length2 > 0, length2, 1.0
+    )
     closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    dist = np.hypot(*(closest - origin).T)
+    gap = closest - origin
+    dist = np.hypot(gap[:, 0], gap[:, 1])
     return np.asarray(dist < max_range)
 
 

@@ -323,12 +323,11 @@ class MapKeeper:
             near = np.zeros(compat.shape[1], dtype=bool)
             if compat.shape[0]:
                 near = np.asarray((compat.d2 < wide).any(axis=0), dtype=bool)
+            features, near_list = state.features, near.tolist()
             candidates = [
-                int(j)
-                for c, j in enumerate(compat.feature_indices)
-                if int(j) not in paired
-                and not near[c]
-                and state.features[int(j)].created_step < step
+                j
+                for c, j in enumerate(compat.feature_indices.tolist())
+                if j not in paired and not near_list[c] and features[j].created_step < step
             ]
             if not candidates:
                 continue

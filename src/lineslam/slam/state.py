@@ -213,7 +213,8 @@ class JointState:
         idx = np.flatnonzero(self._kinds == int(kind))
         if confirmed is None:
             return idx
-        return idx[[self.features[int(i)].confirmed == confirmed for i in idx]].astype(np.intp)
+        features = self.features
+        return idx[[features[i].confirmed == confirmed for i in idx.tolist()]].astype(np.intp)
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
