@@ -135,6 +135,22 @@ def test_runs_are_deterministic() -> None:
     assert not np.array_equal(a.poses, c.poses)
 
 
+def test_a_run_without_a_step_callback_gives_the_same_result() -> None:
+    """Without on_step no one sees the steps' maps, so the runner skips them: the Result (map
+    counts included) is the one of a run that built them all."""
+    maps: list[int] = []
+    watched, _ = simulate(
+        {"sim": {"laps": 0.5, "seed": 3}}, on_step=lambda o: maps.append(len(o.map))
+    )
+    plain, _ = simulate({"sim": {"laps": 0.5, "seed": 3}})
+    np.testing.assert_array_equal(watched.poses, plain.poses)
+    np.testing.assert_array_equal(watched.covariances, plain.covariances)
+    np.testing.assert_array_equal(watched.n_features, plain.n_features)
+    np.testing.assert_array_equal(watched.n_features, maps)
+    np.testing.assert_array_equal(watched.map.values, plain.map.values)
+    assert max(maps) > 0
+
+
 def test_tentative_lines_keep_the_map_anchored() -> None:
     """min_observations > 1 must not cost accuracy on clean data: tentative lines enter x and P
     at their first sighting (keeping its correlation with the robot) but stay out of the map."""

@@ -108,6 +108,7 @@ def run(
         truth_map=truth_map if truth_map is not None else getattr(source, "truth_map", None),
         on_step=on_step,
     )
+    slam.step_maps = on_step is not None  # no one else sees the steps' maps
     interrupted = False
     try:
         for record in source:

@@ -117,7 +117,8 @@ class Slam:
         self.truth_map = truth_map
         self.frontend = frontend
         self.on_step = on_step
-        self.history = history
+        #: False: steps report an empty map (a run read only through ``result()``; see runner).
+        self.history, self.step_maps = history, True
         self.state: JointState | None = None
         self.motion = MotionInput(config.motion, config.extraction)
         self.counts = AssociationCounts()
@@ -348,7 +349,7 @@ class Slam:
             pose_covariance=cov,
             odometry_pose=self._dead_reckoning.copy(),
             truth_pose=None if truth is None else truth.copy(),
-            map=self.snapshot(),
+            map=self.snapshot() if self.step_maps else empty_map(),
             observations=event.lines,
             point_observations=event.points,
             associations=np.array(step.pairs, dtype=int).reshape(-1, 2),
@@ -362,7 +363,8 @@ class Slam:
             motion_source=motion_source,
         )
         if self.history:
-            self._history.append(out, sum(1 for f in state.features if f.confirmed))
+            confirmed = len(out.map) if self.step_maps else sum(f.confirmed for f in state.features)
+            self._history.append(out, confirmed)
         self._step += 1
         self.latest = out
         if self.on_step is not None:
