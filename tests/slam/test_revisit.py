@@ -11,7 +11,7 @@ from lineslam.features.lines import LineModel
 from lineslam.records import LineObservations
 from lineslam.slam.associate import chi2_threshold, compatibility
 from lineslam.slam.revisit import old_lines_near, revisit_search
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, pose_variance_added
 
 TRUE_POSE = np.zeros(3)
 ERROR = np.array([0.4, -0.3, np.deg2rad(3.0)])  # the estimate's error, ≫ its covariance
@@ -101,7 +101,7 @@ def test_the_inflated_search_leaves_the_state_exactly_as_it_was() -> None:
     state, obs = _mapped_state(world), _observed(world)
     p0, x0 = state.P.copy(), state.x.copy()
     extra = np.array([0.3**2, 0.3**2, np.deg2rad(5.0) ** 2])
-    with state.pose_variance_added(extra):
+    with pose_variance_added(state, extra):
         inside = compatibility(state, FeatureKind.LINE, obs.lines, obs.covariances)
     probe = state.copy()
     probe.P[:3, :3] += np.diag(extra)

@@ -26,7 +26,7 @@ from lineslam.features.base import FeatureKind
 from lineslam.records import LineObservations
 from lineslam.slam.associate import Association, compatibility, gate_by_extent, jcbb_search
 from lineslam.slam.map import grow_extents
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, pose_variance_added
 from lineslam.slam.update import update_seen
 
 
@@ -81,7 +81,7 @@ def revisit_search(
     s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
     rows = np.asarray(unmatched, dtype=int)
     # The search sees the inflated pose covariance; the state is as before once it is done.
-    with state.pose_variance_added([s_xy**2, s_xy**2, s_th**2]):
+    with pose_variance_added(state, [s_xy**2, s_xy**2, s_th**2]):
         compat = compatibility(
             state, FeatureKind.LINE, lines.lines[rows], lines.covariances[rows], feature_indices=old
         )

@@ -124,18 +124,6 @@ class JointState:
         out._index_of_id = dict(self._index_of_id)
         return out
 
-    @contextmanager
-    def pose_variance_added(self, extra: Sequence[float]) -> Iterator[None]:
-        """Within the block, the robot's variances (P's diagonal x, y, θ) raised by ``extra``
-        (what-if gating without a copy of the state); restored exactly on leaving it."""
-        diag = np.arange(POSE_DIM)
-        kept = self._P[diag, diag].copy()
-        self._P[diag, diag] = kept + np.asarray(extra, dtype=float)
-        try:
-            yield
-        finally:
-            self._P[diag, diag] = kept
-
     # -- views ------------------------------------------------------------------------------
 
     @property
@@ -213,8 +201,7 @@ class JointState:
         idx = np.flatnonzero(self._kinds == int(kind))
         if confirmed is None:
             return idx
-        features = self.features
-        return idx[[features[i].confirmed == confirmed for i in idx.tolist()]].astype(np.intp)
+        return idx[[self.features[i].confirmed == confirmed for i in idx.tolist()]].astype(np.intp)
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
@@ -397,6 +384,19 @@ class JointState:
         self._kinds = self._kinds[keep_features]
         self._kind_indices = None
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
+
+
+@contextmanager
+def pose_variance_added(state: JointState, extra: Sequence[float]) -> Iterator[None]:
+    """Within the block, the robot's variances (P's diagonal x, y, θ) raised by ``extra``
+    (what-if gating without a copy of the state); restored exactly on leaving it."""
+    diag = np.arange(POSE_DIM)
+    kept = state._P[diag, diag].copy()
+    state._P[diag, diag] = kept + np.asarray(extra, dtype=float)
+    try:
+        yield
+    finally:
+        state._P[diag, diag] = kept
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
