@@ -8,6 +8,8 @@ When a transform makes ρ negative (the frame origin crossed the line) the line 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -19,6 +21,15 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     a = np.asarray(angle, dtype=float)
     wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
     return wrapped
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_scalar(angle: float) -> float:
+    """:func:`wrap_angle` of one angle, in plain floats (bit for bit the same value: Python's
+    float ``%`` and ``np.mod`` both take fmod and then move the result to the divisor's sign)."""
+    return math.pi - (math.pi - angle) % _TWO_PI
 
 
 def rotation(theta: float) -> FloatArray:
@@ -34,10 +45,10 @@ def rotation(theta: float) -> FloatArray:
 
 def compound(a: ArrayLike, b: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
     """a ⊕ b with J1⊕ = ∂(a⊕b)/∂a and J2⊕ = ∂(a⊕b)/∂b (both 3×3)."""
-    xa, ya, ta = np.asarray(a, dtype=float)
-    xb, yb, tb = np.asarray(b, dtype=float)
-    c, s = np.cos(ta), np.sin(ta)
-    result = np.array([xa + c * xb - s * yb, ya + s * xb + c * yb, float(wrap_angle(ta + tb))])
+    xa, ya, ta = np.asarray(a, dtype=float).tolist()
+    xb, yb, tb = np.asarray(b, dtype=float).tolist()
+    c, s = float(np.cos(ta)), float(np.sin(ta))
+    result = np.array([xa + c * xb - s * yb, ya + s * xb + c * yb, wrap_scalar(ta + tb)])
     j1 = np.array([[1.0, 0.0, -s * xb - c * yb], [0.0, 1.0, c * xb - s * yb], [0.0, 0.0, 1.0]])
     j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return result, j1, j2
@@ -50,9 +61,9 @@ def compose(a: ArrayLike, b: ArrayLike) -> FloatArray:
 
 def inverse(a: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """⊖a with J⊖ = ∂(⊖a)/∂a (3×3)."""
-    x, y, t = np.asarray(a, dtype=float)
-    c, s = np.cos(t), np.sin(t)
-    result = np.array([-c * x - s * y, s * x - c * y, float(wrap_angle(-t))])
+    x, y, t = np.asarray(a, dtype=float).tolist()
+    c, s = float(np.cos(t)), float(np.sin(t))
+    result = np.array([-c * x - s * y, s * x - c * y, wrap_scalar(-t)])
     jac = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])
     return result, jac
 

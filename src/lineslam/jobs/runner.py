@@ -404,7 +404,9 @@ def run_and_write(
     if bar is not None:
         bar.start()
     try:
-        result, tracks = run_source_tracked(source_path, kind, config, on_step=on_each)
+        result, tracks = run_source_tracked(
+            source_path, kind, config, on_step=on_each if callbacks else None
+        )
     finally:
         if bar is not None:
             bar.stop()
