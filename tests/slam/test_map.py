@@ -7,8 +7,9 @@ import numpy as np
 
 from lineslam.config import load_config
 from lineslam.features.base import FeatureKind
+from lineslam.geometry import transform_points
 from lineslam.records import LineObservations, PointObservations
-from lineslam.slam.map import MapKeeper, ObserverLimits
+from lineslam.slam.map import MapKeeper, ObserverLimits, grow_extent, grow_extents
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import AssociationCounts
 
@@ -93,3 +94,30 @@ def test_min_observations_one_confirms_at_once_and_points_never_wait() -> None:
     points = PointObservations(0.0, np.array([[2.0, 0.1]]), R[None].copy())
     mapper.add_points(state, points, [0], step=0)
     assert state.features[0].kind == FeatureKind.POINT and state.features[0].confirmed
+
+
+def test_extents_grown_in_one_batch_are_those_grown_one_by_one() -> None:
+    rng = np.random.default_rng(11)
+    n = 12
+    lines = np.column_stack([rng.uniform(0.5, 6.0, n), rng.uniform(-np.pi, np.pi, n)])
+    state = JointState(rng.normal(0.0, 1.0, 3), np.eye(3) * 1e-3)
+    state.augment(lines, np.tile(np.eye(2) * 1e-4, (n, 1, 1)), FeatureKind.LINE)
+    for j in range(0, n, 2):  # half of them already have an extent
+        state.features[j].extent = rng.normal(0.0, 3.0, (2, 2))
+    obs = LineObservations(
+        stamp=0.0,
+        lines=lines[:8],
+        covariances=np.tile(np.eye(2) * 1e-4, (8, 1, 1)),
+        endpoints=rng.normal(0.0, 3.0, (8, 2, 2)),
+    )
+    # Distinct features, then one feature grown twice.
+    for pairs in ([(i, (3 * i + 1) % n) for i in range(8)], [(0, 4), (1, 4), (2, 5)]):
+        batched, single = state.copy(), state.copy()
+        grow_extents(batched, obs, pairs)
+        for i, j in pairs:
+            grow_extent(single, j, transform_points(single.pose, obs.endpoints[i]))
+        for j, (a, b) in enumerate(zip(batched.features, single.features, strict=True)):
+            if j not in {j for _, j in pairs}:
+                assert a.extent is state.features[j].extent  # untouched
+            np.testing.assert_array_equal(a.extent, b.extent)
+            assert b.extent is not None or j not in {j for _, j in pairs}

@@ -63,9 +63,33 @@ def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None
 
 
 def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:
-    """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``."""
-    for i, j in pairs:
-        grow_extent(state, j, transform_points(state.pose, lines.endpoints[i]))
+    """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``: what
+    :func:`grow_extent` does pair by pair, in one batch (the same products, bit for bit)."""
+    if not pairs:
+        return
+    rows = [i for i, _ in pairs]
+    cols = [j for _, j in pairs]
+    world = transform_points(state.pose, lines.endpoints[rows].reshape(-1, 2)).reshape(-1, 2, 2)
+    if len(set(cols)) < len(cols):  # a feature grown twice: in order, one at a time
+        for k, j in enumerate(cols):
+            grow_extent(state, j, world[k])
+        return
+    rho, phi = state.feature_values(cols).T
+    c, s = np.cos(phi), np.sin(phi)
+    d = np.stack([-s, c], axis=1)  # (k, 2) directions
+    t = np.matmul(world, d[:, :, None])[:, :, 0]  # (k, 2) positions of the segments' ends
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    features = [state.features[j] for j in cols]
+    has = [k for k, f in enumerate(features) if f.extent is not None]
+    if has:
+        extents = np.array([features[k].extent for k in has])  # (h, 2, 2)
+        t_old = np.matmul(extents, d[has][:, :, None])[:, :, 0]
+        lo[has] = np.minimum(lo[has], t_old.min(axis=1))
+        hi[has] = np.maximum(hi[has], t_old.max(axis=1))
+    foot = np.stack([rho * c, rho * s], axis=1)
+    grown = np.stack([foot + lo[:, None] * d, foot + hi[:, None] * d], axis=1)  # (k, 2, 2)
+    for f, extent in zip(features, grown, strict=True):
+        f.extent = extent
 
 
 class MapKeeper:
