@@ -116,20 +116,25 @@ def lines_in_view(
     dist = np.hypot(d[:, 0], d[:, 1])
     # Bearings, beams and incidence only for the samples within range (the others are not
     # visible whatever they are; their beam is never read).
+    # Bearings only for the samples within range, the rest of the tests only for those also
+    # inside the scan's field of view: the others are not visible whatever they are (and
+    # their beam is never read).
     near = np.flatnonzero((dist < max_range) & (dist > scan.range_min))
-    d, near_dist, near_seg = d[near], dist[near], seg[near]
+    d = d[near]
     near_beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
+    near, d, beam_in = near[inside], d[inside], near_beam[inside]
+    dist_in, seg_in = dist[near], seg[near]
     direction = ab / length[:, None]
-    incidence = np.abs(d[:, 1] * direction[near_seg, 0] - d[:, 0] * direction[near_seg, 1])
-    inside &= incidence / np.maximum(near_dist, 1e-9) > cos_grazing
-    reading = ranges[near_beam[inside]]
+    incidence = np.abs(d[:, 1] * direction[seg_in, 0] - d[:, 0] * direction[seg_in, 1])
+    facing = incidence / np.maximum(dist_in, 1e-9) > cos_grazing
+    reading = ranges[beam_in[facing]]
     seen = (np.isinf(reading) | (reading >= cap)) | (
-        reading >= near_dist[inside] - config.occlusion_margin_m
+        reading >= dist_in[facing] - config.occlusion_margin_m
     )
     unoccluded = np.zeros(seg.size, dtype=bool)
-    unoccluded[near[inside]] = seen
+    unoccluded[near[facing]] = seen
     beam = np.zeros(seg.size, dtype=int)
-    beam[near] = near_beam
+    beam[near] = beam_in
     start, stop = _longest_runs(unoccluded, first, k)
     s0, s1 = first + start, first + np.maximum(stop, 1) - 1
     span = np.where(stop - start >= 2, (t[s1] - t[s0]) * length, 0.0)

@@ -62,6 +62,10 @@ def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None
     info.extent = np.array([foot + t.min() * d, foot + t.max() * d])
 
 
+#: From this many pairs on, extents are grown in one batch (measured break-even: about 4).
+_BATCH_FROM = 4
+
+
 def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:
     """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``: what
     :func:`grow_extent` does pair by pair, in one batch (the same products, bit for bit)."""
@@ -70,7 +74,8 @@ def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[i
     rows = [i for i, _ in pairs]
     cols = [j for _, j in pairs]
     world = transform_points(state.pose, lines.endpoints[rows].reshape(-1, 2)).reshape(-1, 2, 2)
-    if len(set(cols)) < len(cols):  # a feature grown twice: in order, one at a time
+    if len(cols) < _BATCH_FROM or len(set(cols)) < len(cols):
+        # Few pairs (a batch costs more), or a feature grown twice: in order, one at a time.
         for k, j in enumerate(cols):
             grow_extent(state, j, world[k])
         return
