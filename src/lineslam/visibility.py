@@ -112,20 +112,20 @@ def lines_in_view(
     t = i * (1.0 / (k - 1))[seg]  # as np.linspace(0, 1, k) computes it, ends exact
     t[first + k - 1] = 1.0
     ab = b - a
-    d = a[seg] + t[:, None] * ab[seg] - laser[:2]
-    dist = np.hypot(d[:, 0], d[:, 1])
-    # Bearings, beams and incidence only for the samples within range (the others are not
-    # visible whatever they are; their beam is never read).
+    # x and y apart: gathers from 1-D arrays (the same arithmetic as on (n, 2) rows).
+    dx = a[:, 0][seg] + t * ab[:, 0][seg] - laser[0]
+    dy = a[:, 1][seg] + t * ab[:, 1][seg] - laser[1]
+    dist = np.hypot(dx, dy)
     # Bearings only for the samples within range, the rest of the tests only for those also
     # inside the scan's field of view: the others are not visible whatever they are (and
     # their beam is never read).
     near = np.flatnonzero((dist < max_range) & (dist > scan.range_min))
-    d = d[near]
-    near_beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
-    near, d, beam_in = near[inside], d[inside], near_beam[inside]
+    dx, dy = dx[near], dy[near]
+    near_beam, inside = _beams(scan, wrap_angle(np.arctan2(dy, dx) - laser[2]))
+    near, dx, dy, beam_in = near[inside], dx[inside], dy[inside], near_beam[inside]
     dist_in, seg_in = dist[near], seg[near]
     direction = ab / length[:, None]
-    incidence = np.abs(d[:, 1] * direction[seg_in, 0] - d[:, 0] * direction[seg_in, 1])
+    incidence = np.abs(dy * direction[:, 0][seg_in] - dx * direction[:, 1][seg_in])
     facing = incidence / np.maximum(dist_in, 1e-9) > cos_grazing
     reading = ranges[beam_in[facing]]
     seen = (np.isinf(reading) | (reading >= cap)) | (
@@ -161,22 +161,23 @@ def _longest_runs(
     longest run of True relative to the group (the earliest of equal runs; (0, 0) when none),
     as :func:`longest_run` gives for each group alone."""
     groups = first.size
-    # One False between consecutive groups and at both ends keeps runs inside their group.
-    padded = np.zeros(mask.size + groups + 1, dtype=np.int8)
-    padded[np.arange(mask.size) + np.repeat(np.arange(groups), k) + 1] = mask
-    edges = np.flatnonzero(np.diff(padded))
-    starts, stops = edges[0::2], edges[1::2]
     start_out, stop_out = np.zeros(groups, dtype=int), np.zeros(groups, dtype=int)
+    # A run begins at a True after a False or at its group's first sample, and ends likewise.
+    begins, ends = mask.copy(), mask.copy()
+    begins[1:] &= ~mask[:-1]
+    ends[:-1] &= ~mask[1:]
+    last = first + k - 1
+    begins[first] = mask[first]
+    ends[last] = mask[last]
+    starts, stops = np.flatnonzero(begins), np.flatnonzero(ends) + 1
     if starts.size == 0:
         return start_out, stop_out
-    # An edge at p (padded[p + 1] differs from padded[p]) is sample p − g of group g.
-    padded_first = first + np.arange(groups)
-    group = np.searchsorted(padded_first, starts, side="right") - 1
+    group = np.searchsorted(first, starts, side="right") - 1
     order = np.lexsort((starts, -(stops - starts), group))  # longest first, then earliest
     best = order[np.flatnonzero(np.diff(np.concatenate([[-1], group[order]])))]
     g = group[best]
-    start_out[g] = starts[best] - padded_first[g]
-    stop_out[g] = stops[best] - padded_first[g]
+    start_out[g] = starts[best] - first[g]
+    stop_out[g] = stops[best] - first[g]
     return start_out, stop_out
 
 
