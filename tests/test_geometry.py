@@ -173,3 +173,30 @@ def test_segment_line_contains_both_endpoints(x1: float, y1: float, x2: float, y
 def test_line_distance_of_a_parallel_segment() -> None:
     assert g.line_distance([[2.0, -1.0], [2.0, 1.0]], [1.5, 0.0]) == pytest.approx(0.5)
     assert g.line_distance([[1.0, 0.0], [2.0, 0.0]], [0.0, np.pi / 2]) == pytest.approx(0.0)
+
+
+@given(st.floats(-1e6, 1e6))
+def test_wrap_scalar_is_wrap_angle_bit_for_bit(a: float) -> None:
+    assert np.float64(g.wrap_scalar(a)).tobytes() == g.wrap_angle(a).tobytes()
+
+
+def test_compound_and_inverse_in_floats_match_the_array_formulas() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a, b = random_pose(rng), random_pose(rng)
+        c, s = np.cos(a[2]), np.sin(a[2])
+        value = np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
+        value[2] = g.wrap_angle(value[2])
+        np.testing.assert_array_equal(g.compose(a, b), value)
+        back = np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], float(g.wrap_angle(-a[2]))])
+        np.testing.assert_array_equal(g.inverse(a)[0], back)
+
+
+def test_stacked_segments_puts_nan_where_a_segment_is_missing() -> None:
+    segments = [np.arange(4.0).reshape(2, 2), None, [[1.0, 2.0], [3.0, 4.0]]]
+    out = g.stacked_segments(segments)
+    assert out.shape == (3, 2, 2) and out.dtype == np.float64
+    np.testing.assert_array_equal(out[0], segments[0])
+    assert np.isnan(out[1]).all()
+    np.testing.assert_array_equal(out[2], [[1.0, 2.0], [3.0, 4.0]])
+    assert g.stacked_segments([]).shape == (0, 2, 2)

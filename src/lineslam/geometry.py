@@ -9,6 +9,7 @@ When a transform makes ρ negative (the frame origin crossed the line) the line 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -196,6 +197,18 @@ def line_direction(line: ArrayLike) -> FloatArray:
     """Unit direction vector along the line (the normal rotated by +90°)."""
     phi = float(np.asarray(line, dtype=float)[1])
     return np.array([-np.sin(phi), np.cos(phi)])
+
+
+_NO_SEGMENT = np.full((2, 2), np.nan)
+
+
+def stacked_segments(segments: Sequence[ArrayLike | None]) -> FloatArray:
+    """Segments (each 2 × 2 end points, or None) as one (n, 2, 2) array, NaN for None (one
+    concatenation: cheaper than ``np.array`` of a list of small arrays)."""
+    if len(segments) == 0:
+        return np.zeros((0, 2, 2))
+    parts = [_NO_SEGMENT if e is None else e for e in segments]
+    return np.concatenate(parts, dtype=float).reshape(len(parts), 2, 2)
 
 
 def segment_gaps(segments: FloatArray, lines: FloatArray, extents: FloatArray) -> FloatArray:

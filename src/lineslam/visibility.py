@@ -14,7 +14,7 @@ import numpy as np
 
 from lineslam.config import MapConfig
 from lineslam.features.base import FloatArray
-from lineslam.geometry import compose, wrap_angle
+from lineslam.geometry import compose, stacked_segments, wrap_angle
 from lineslam.records import ScanRecord
 
 #: A line counts as in view only with this many times the observer's minimum length and
@@ -145,13 +145,7 @@ def lines_in_view(
 
 def _segment_array(extents: Sequence[FloatArray | None]) -> FloatArray:
     """Extents as one (n, 2, 2) array, NaN for features without one."""
-    return np.array([_NO_EXTENT if e is None else e for e in extents], dtype=float).reshape(
-        len(extents), 2, 2
-    )
-
-
-#: The extent of a feature that has none.
-_NO_EXTENT = np.full((2, 2), np.nan)
+    return stacked_segments(extents)
 
 
 def _longest_runs(

@@ -20,7 +20,7 @@ from scipy.stats import chi2
 from lineslam.arrays import FloatArray
 from lineslam.features import FeatureKind, model_for
 from lineslam.geometry import segment_gaps as line_segment_gaps
-from lineslam.geometry import wrap_angle
+from lineslam.geometry import stacked_segments, wrap_angle
 from lineslam.records import LineObservations, PointObservations
 from lineslam.slam.state import JointState
 
@@ -472,10 +472,6 @@ def joint_compatibility_branch_and_bound(
     return result
 
 
-#: The extent of a line not yet given one (its gap to any segment is 0).
-_NO_EXTENT = np.full((2, 2), np.nan)
-
-
 def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatArray) -> FloatArray:
     """Distance along each line between observed segments and each feature's observed extent.
 
@@ -492,9 +488,7 @@ def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatA
     c, s = np.cos(theta), np.sin(theta)
     world = endpoints @ np.array([[c, s], [-s, c]]) + np.array([x, y])  # (m, 2, 2)
     features = state.features
-    extents = np.array(
-        [_NO_EXTENT if (e := features[j].extent) is None else e for j in idx.tolist()]
-    )  # (n, 2, 2)
+    extents = stacked_segments([features[j].extent for j in idx.tolist()])  # (n, 2, 2)
     return line_segment_gaps(world, state.feature_values(idx), extents)
 
 

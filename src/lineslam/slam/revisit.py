@@ -23,6 +23,7 @@ import numpy as np
 
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind
+from lineslam.geometry import stacked_segments
 from lineslam.records import LineObservations
 from lineslam.slam.associate import Association, compatibility, gate_by_extent, jcbb_search
 from lineslam.slam.map import grow_extents
@@ -57,7 +58,7 @@ def old_lines_near(state: JointState, step: int, after_steps: int, radius_m: flo
     if not old:
         return np.zeros(0, dtype=int)
     idx = np.array([j for j, _ in old], dtype=int)
-    ext = np.array([e for _, e in old], dtype=float)  # (k, 2, 2)
+    ext = stacked_segments([e for _, e in old])  # (k, 2, 2)
     xy = state.pose[:2]
     a, ab = ext[:, 0], ext[:, 1] - ext[:, 0]
     to_robot = xy - a

@@ -15,7 +15,7 @@ import numpy as np
 
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import wrap_angle
+from lineslam.geometry import stacked_segments, wrap_angle
 from lineslam.records import LineObservations, PointObservations, ScanRecord, TruthMap
 from lineslam.slam.state import JointState
 
@@ -148,10 +148,6 @@ class Result:
 # -- the map as the outside sees it ---------------------------------------------------------
 
 
-#: The extent of a feature that has none (a point, a line not yet given one).
-_NO_EXTENT = np.full((2, 2), np.nan)
-
-
 def snapshot(state: JointState) -> MapSnapshot:
     """The confirmed map of ``state`` now (tentative lines only as their values)."""
     everything = state.features
@@ -164,9 +160,7 @@ def snapshot(state: JointState) -> MapSnapshot:
     features = [everything[i] for i in keep]
     n = len(keep)
     values = state.feature_values(keep).reshape(n, 2)
-    extents = np.array(
-        [_NO_EXTENT if (e := f.extent) is None else e for f in features], dtype=float
-    ).reshape(n, 2, 2)
+    extents = stacked_segments([f.extent for f in features])
     # One table of the per-feature integers: id, kind, times observed, truth id.
     table = np.array(
         [(f.id, int(f.kind), f.observed, f.truth_id) for f in features], dtype=int
