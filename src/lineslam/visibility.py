@@ -194,16 +194,13 @@ def _distinct_in_runs(values: np.ndarray, begin: np.ndarray, count: np.ndarray) 
 def _segments_within(origin: FloatArray, segs: FloatArray, max_range: float) -> np.ndarray:
     """Whether any point of each segment (n, 2, 2) lies within ``max_range`` of ``origin``
     (a cheap pre-filter: most of a large map is out of range)."""
-    a, b = segs[:, 0], segs[:, 1]
-    ab = b - a
-    to_origin = origin - a
-    length2 = ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1]
-    t = (to_origin[:, 0] * ab[:, 0] + to_origin[:, 1] * ab[:, 1]) / np.where(
-        length2 > 0, length2, 1.0
-    )
-    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    gap = closest - origin
-    dist = np.hypot(gap[:, 0], gap[:, 1])
+    ax, ay = segs[:, 0, 0], segs[:, 0, 1]
+    abx, aby = segs[:, 1, 0] - ax, segs[:, 1, 1] - ay
+    ox, oy = float(origin[0]), float(origin[1])
+    length2 = abx * abx + aby * aby
+    t = ((ox - ax) * abx + (oy - ay) * aby) / np.where(length2 > 0, length2, 1.0)
+    t = np.clip(t, 0.0, 1.0)
+    dist = np.hypot(ax + t * abx - ox, ay + t * aby - oy)
     return np.asarray(dist < max_range)
 
 

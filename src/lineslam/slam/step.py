@@ -363,7 +363,7 @@ class Slam:
             motion_source=motion_source,
         )
         if self.history:
-            confirmed = len(out.map) if self.step_maps else sum(f.confirmed for f in state.features)
+            confirmed = len(out.map) if self.step_maps else _confirmed_count(state)
             self._history.append(out, confirmed)
         self._step += 1
         self.latest = out
@@ -429,6 +429,10 @@ def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> F
     if odom is not None:
         return odom.copy()
     return np.zeros(3)
+
+
+def _confirmed_count(state: JointState) -> int:
+    return [f.confirmed for f in state.features].count(True)
 
 
 def _same_instant(scan: ScanRecord | None, stamp: float) -> ScanRecord | None:
