@@ -27,15 +27,23 @@ def update_with_pairs(
     feat: list[int] = []
     v, h_r, h_f, r = [], [], [], []
     for compat, pairs in groups:
-        for i, col in pairs:
-            feat.append(int(compat.feature_indices[col]))
-            v.append(compat.innovations[i, col])
-            h_r.append(compat.h_r[col])
-            h_f.append(compat.h_f[col])
-            r.append(compat.observation_covariances[i, col])
+        if not pairs:
+            continue
+        rows = np.fromiter((i for i, _ in pairs), dtype=np.intp, count=len(pairs))
+        cols = np.fromiter((c for _, c in pairs), dtype=np.intp, count=len(pairs))
+        feat += compat.feature_indices[cols].tolist()
+        v.append(compat.innovations[rows, cols])
+        h_r.append(compat.h_r[cols])
+        h_f.append(compat.h_f[cols])
+        r.append(compat.observation_covariances[rows, cols])
     if not feat:
         return feat, None
-    report = state.update(feat, np.array(v), np.array(h_r), np.array(h_f), np.array(r))
+    if len(v) == 1:
+        report = state.update(feat, v[0], h_r[0], h_f[0], r[0])
+    else:
+        report = state.update(
+            feat, np.concatenate(v), np.concatenate(h_r), np.concatenate(h_f), np.concatenate(r)
+        )
     return feat, report
 
 
