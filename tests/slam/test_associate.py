@@ -104,3 +104,28 @@ def test_segment_gaps_and_extent_gate() -> None:
     a = nearest_neighbour(c, chi2_threshold(0.95), chi2_threshold(0.9999))
     assert a.pairs == [(0, 0)]
     assert a.new == [1]  # a distinct collinear wall becomes its own feature
+
+
+def test_extent_gate_judging_only_features_under_a_bound_decides_the_same() -> None:
+    rng = np.random.default_rng(4)
+    n = 30
+    world = np.column_stack([rng.uniform(0.5, 6.0, n), rng.uniform(-np.pi, np.pi, n)])
+    state = JointState(np.zeros(3), np.diag([1e-3, 1e-3, 1e-4]))
+    state.augment(world, np.tile(np.diag([1e-4, 1e-5]), (n, 1, 1)), FeatureKind.LINE)
+    for f in state.features:
+        f.extent = rng.uniform(-6.0, 6.0, (2, 2))
+    z = world[:8] + rng.normal(0.0, 0.01, (8, 2))
+    r = np.tile(np.diag([1e-4, 1e-5]), (8, 1, 1))
+    endpoints = rng.uniform(-6.0, 6.0, (8, 2, 2))
+    compat = compatibility(state, FeatureKind.LINE, z, r)
+    bound = chi2_threshold(0.9999)
+    full = gate_by_extent(compat, state, endpoints, 0.5)
+    judged = gate_by_extent(compat, state, endpoints, 0.5, judged_below=bound)
+    under = compat.d2 < bound
+    assert under.any() and (~under).any()
+    np.testing.assert_array_equal(judged.d2[under], full.d2[under])
+    np.testing.assert_array_equal(judged.d2 < bound, full.d2 < bound)  # every gate ≤ bound agrees
+    unjudged = ~under.any(axis=0)  # features with no D² under the bound: left as they were
+    assert unjudged.any()
+    np.testing.assert_array_equal(judged.d2[:, unjudged], compat.d2[:, unjudged])
+    assert np.isinf(full.d2[under]).any()  # the gate did reject some pairs under the bound

@@ -493,13 +493,26 @@ def segment_gaps(state: JointState, feature_indices: IntArray, endpoints: FloatA
 
 
 def gate_by_extent(
-    compat: Compatibility, state: JointState, endpoints: FloatArray, max_gap: float
+    compat: Compatibility,
+    state: JointState,
+    endpoints: FloatArray,
+    max_gap: float,
+    judged_below: float | None = None,
 ) -> Compatibility:
     """Make pairs whose segment lies farther than ``max_gap`` from the feature's extent
-    incompatible (D² = ∞), so they neither associate nor block a new feature."""
+    incompatible (D² = ∞), so they neither associate nor block a new feature.
+
+    ``judged_below``: only features with some D² under it are measured (the others are left
+    as they are: a caller whose every gate is at most this cannot tell them from ∞)."""
     if compat.d2.size == 0:
         return compat
-    far = segment_gaps(state, compat.feature_indices, endpoints) > max_gap
+    if judged_below is None:
+        far = segment_gaps(state, compat.feature_indices, endpoints) > max_gap
+    else:
+        cols = np.flatnonzero((compat.d2 < judged_below).any(axis=0))
+        far = np.zeros(compat.d2.shape, dtype=bool)
+        if cols.size:
+            far[:, cols] = segment_gaps(state, compat.feature_indices[cols], endpoints) > max_gap
     if not far.any():
         return compat
     return replace(compat, d2=np.where(far, np.inf, compat.d2))
@@ -599,7 +612,13 @@ def associate_observations(
     )
     max_gap = config.association.max_segment_gap_m
     if isinstance(obs, LineObservations) and max_gap is not None:
-        compat = gate_by_extent(compat, state, obs.endpoints, max_gap)
+        # Every later gate on these D² (association, new features, deletion's "near") is one
+        # of these two: only features under one of them need their gap measured.
+        widest = max(
+            chi2_threshold(config.association.confidence, 2),
+            chi2_threshold(config.association.new_feature_confidence, 2),
+        )
+        compat = gate_by_extent(compat, state, obs.endpoints, max_gap, judged_below=widest)
     if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
         assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)
         return assoc, compat
