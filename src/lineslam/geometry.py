@@ -8,6 +8,9 @@ When a transform makes ρ negative (the frame origin crossed the line) the line 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -19,6 +22,15 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     a = np.asarray(angle, dtype=float)
     wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
     return wrapped
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_scalar(angle: float) -> float:
+    """:func:`wrap_angle` of one angle, in plain floats (bit for bit the same value: Python's
+    float ``%`` and ``np.mod`` both take fmod and then move the result to the divisor's sign)."""
+    return math.pi - (math.pi - angle) % _TWO_PI
 
 
 def rotation(theta: float) -> FloatArray:
@@ -34,10 +46,10 @@ def rotation(theta: float) -> FloatArray:
 
 def compound(a: ArrayLike, b: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
     """a ⊕ b with J1⊕ = ∂(a⊕b)/∂a and J2⊕ = ∂(a⊕b)/∂b (both 3×3)."""
-    xa, ya, ta = np.asarray(a, dtype=float)
-    xb, yb, tb = np.asarray(b, dtype=float)
-    c, s = np.cos(ta), np.sin(ta)
-    result = np.array([xa + c * xb - s * yb, ya + s * xb + c * yb, float(wrap_angle(ta + tb))])
+    xa, ya, ta = np.asarray(a, dtype=float).tolist()
+    xb, yb, tb = np.asarray(b, dtype=float).tolist()
+    c, s = float(np.cos(ta)), float(np.sin(ta))
+    result = np.array([xa + c * xb - s * yb, ya + s * xb + c * yb, wrap_scalar(ta + tb)])
     j1 = np.array([[1.0, 0.0, -s * xb - c * yb], [0.0, 1.0, c * xb - s * yb], [0.0, 0.0, 1.0]])
     j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return result, j1, j2
@@ -50,9 +62,9 @@ def compose(a: ArrayLike, b: ArrayLike) -> FloatArray:
 
 def inverse(a: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """⊖a with J⊖ = ∂(⊖a)/∂a (3×3)."""
-    x, y, t = np.asarray(a, dtype=float)
-    c, s = np.cos(t), np.sin(t)
-    result = np.array([-c * x - s * y, s * x - c * y, float(wrap_angle(-t))])
+    x, y, t = np.asarray(a, dtype=float).tolist()
+    c, s = float(np.cos(t)), float(np.sin(t))
+    result = np.array([-c * x - s * y, s * x - c * y, wrap_scalar(-t)])
     jac = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])
     return result, jac
 
@@ -187,6 +199,18 @@ def line_direction(line: ArrayLike) -> FloatArray:
     return np.array([-np.sin(phi), np.cos(phi)])
 
 
+_NO_SEGMENT = np.full((2, 2), np.nan)
+
+
+def stacked_segments(segments: Sequence[ArrayLike | None]) -> FloatArray:
+    """Segments (each 2 × 2 end points, or None) as one (n, 2, 2) array, NaN for None (one
+    concatenation: cheaper than ``np.array`` of a list of small arrays)."""
+    if len(segments) == 0:
+        return np.zeros((0, 2, 2))
+    parts = [_NO_SEGMENT if e is None else e for e in segments]
+    return np.concatenate(parts, dtype=float).reshape(len(parts), 2, 2)
+
+
 def segment_gaps(segments: FloatArray, lines: FloatArray, extents: FloatArray) -> FloatArray:
     """The lab's lineDist, as the extent gate uses it: the gap *along* each line between
     observed segments and each line's observed extent.
@@ -196,11 +220,14 @@ def segment_gaps(segments: FloatArray, lines: FloatArray, extents: FloatArray) -
     is projected onto the line's direction; the gap is 0 when the two intervals overlap.
     Returns (m, n). Across the line, the χ² gate on (ρ, φ) judges the pair.
     """
-    direction = np.column_stack([-np.sin(lines[:, 1]), np.cos(lines[:, 1])])  # (n, 2)
-    t_obs = np.einsum("mkd,nd->mnk", segments, direction)  # (m, n, 2)
-    lo_obs, hi_obs = t_obs.min(axis=2), t_obs.max(axis=2)
-    t_f = np.einsum("nkd,nd->nk", extents, direction)  # (n, 2)
-    known = np.isfinite(t_f).all(axis=1)
-    lo_f = np.where(known, np.nanmin(np.where(known[:, None], t_f, 0.0), axis=1), -np.inf)
-    hi_f = np.where(known, np.nanmax(np.where(known[:, None], t_f, 0.0), axis=1), np.inf)
+    dx, dy = -np.sin(lines[:, 1]), np.cos(lines[:, 1])  # (n,) each: the lines' directions
+    # Positions along each line of both ends: of the segments (m, n), of the extents (n,).
+    t_obs0 = segments[:, 0, 0, None] * dx + segments[:, 0, 1, None] * dy
+    t_obs1 = segments[:, 1, 0, None] * dx + segments[:, 1, 1, None] * dy
+    lo_obs, hi_obs = np.minimum(t_obs0, t_obs1), np.maximum(t_obs0, t_obs1)
+    t_f0 = extents[:, 0, 0] * dx + extents[:, 0, 1] * dy
+    t_f1 = extents[:, 1, 0] * dx + extents[:, 1, 1] * dy
+    known = np.isfinite(t_f0) & np.isfinite(t_f1)
+    lo_f = np.where(known, np.minimum(t_f0, t_f1), -np.inf)
+    hi_f = np.where(known, np.maximum(t_f0, t_f1), np.inf)
     return np.asarray(np.maximum(0.0, np.maximum(lo_obs - hi_f[None], lo_f[None] - hi_obs)))

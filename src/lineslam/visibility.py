@@ -14,7 +14,7 @@ import numpy as np
 
 from lineslam.config import MapConfig
 from lineslam.features.base import FloatArray
-from lineslam.geometry import compose, wrap_angle
+from lineslam.geometry import compose, stacked_segments, wrap_angle
 from lineslam.records import ScanRecord
 
 #: A line counts as in view only with this many times the observer's minimum length and
@@ -112,18 +112,29 @@ def lines_in_view(
     t = i * (1.0 / (k - 1))[seg]  # as np.linspace(0, 1, k) computes it, ends exact
     t[first + k - 1] = 1.0
     ab = b - a
-    d = a[seg] + t[:, None] * ab[seg] - laser[:2]
-    dist = np.hypot(d[:, 0], d[:, 1])
-    beam, inside = _beams(scan, wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - laser[2]))
-    inside &= (dist < max_range) & (dist > scan.range_min)
+    # x and y apart: gathers from 1-D arrays (the same arithmetic as on (n, 2) rows).
+    dx = a[:, 0][seg] + t * ab[:, 0][seg] - laser[0]
+    dy = a[:, 1][seg] + t * ab[:, 1][seg] - laser[1]
+    dist = np.hypot(dx, dy)
+    # Bearings only for the samples within range, the rest of the tests only for those also
+    # inside the scan's field of view: the others are not visible whatever they are (and
+    # their beam is never read).
+    near = np.flatnonzero((dist < max_range) & (dist > scan.range_min))
+    dx, dy = dx[near], dy[near]
+    near_beam, inside = _beams(scan, wrap_angle(np.arctan2(dy, dx) - laser[2]))
+    near, dx, dy, beam_in = near[inside], dx[inside], dy[inside], near_beam[inside]
+    dist_in, seg_in = dist[near], seg[near]
     direction = ab / length[:, None]
-    normal = np.column_stack([-direction[:, 1], direction[:, 0]])[seg]
-    incidence = np.abs(d[:, 0] * normal[:, 0] + d[:, 1] * normal[:, 1])
-    inside &= incidence / np.maximum(dist, 1e-9) > cos_grazing
-    reading = np.full(seg.size, np.nan)
-    reading[inside] = ranges[beam[inside]]
-    no_return = np.isinf(reading) | (reading >= cap)
-    unoccluded = inside & (no_return | (reading >= dist - config.occlusion_margin_m))
+    incidence = np.abs(dy * direction[:, 0][seg_in] - dx * direction[:, 1][seg_in])
+    facing = incidence / np.maximum(dist_in, 1e-9) > cos_grazing
+    reading = ranges[beam_in[facing]]
+    seen = (np.isinf(reading) | (reading >= cap)) | (
+        reading >= dist_in[facing] - config.occlusion_margin_m
+    )
+    unoccluded = np.zeros(seg.size, dtype=bool)
+    unoccluded[near[facing]] = seen
+    beam = np.zeros(seg.size, dtype=int)
+    beam[near] = beam_in
     start, stop = _longest_runs(unoccluded, first, k)
     s0, s1 = first + start, first + np.maximum(stop, 1) - 1
     span = np.where(stop - start >= 2, (t[s1] - t[s0]) * length, 0.0)
@@ -134,11 +145,7 @@ def lines_in_view(
 
 def _segment_array(extents: Sequence[FloatArray | None]) -> FloatArray:
     """Extents as one (n, 2, 2) array, NaN for features without one."""
-    segs = np.full((len(extents), 2, 2), np.nan)
-    for j, e in enumerate(extents):
-        if e is not None:
-            segs[j] = e
-    return segs
+    return stacked_segments(extents)
 
 
 def _longest_runs(
@@ -148,22 +155,23 @@ def _longest_runs(
     longest run of True relative to the group (the earliest of equal runs; (0, 0) when none),
     as :func:`longest_run` gives for each group alone."""
     groups = first.size
-    # One False between consecutive groups and at both ends keeps runs inside their group.
-    padded = np.zeros(mask.size + groups + 1, dtype=np.int8)
-    padded[np.arange(mask.size) + np.repeat(np.arange(groups), k) + 1] = mask
-    edges = np.flatnonzero(np.diff(padded))
-    starts, stops = edges[0::2], edges[1::2]
     start_out, stop_out = np.zeros(groups, dtype=int), np.zeros(groups, dtype=int)
+    # A run begins at a True after a False or at its group's first sample, and ends likewise.
+    begins, ends = mask.copy(), mask.copy()
+    begins[1:] &= ~mask[:-1]
+    ends[:-1] &= ~mask[1:]
+    last = first + k - 1
+    begins[first] = mask[first]
+    ends[last] = mask[last]
+    starts, stops = np.flatnonzero(begins), np.flatnonzero(ends) + 1
     if starts.size == 0:
         return start_out, stop_out
-    # An edge at p (padded[p + 1] differs from padded[p]) is sample p − g of group g.
-    padded_first = first + np.arange(groups)
-    group = np.searchsorted(padded_first, starts, side="right") - 1
+    group = np.searchsorted(first, starts, side="right") - 1
     order = np.lexsort((starts, -(stops - starts), group))  # longest first, then earliest
     best = order[np.flatnonzero(np.diff(np.concatenate([[-1], group[order]])))]
     g = group[best]
-    start_out[g] = starts[best] - padded_first[g]
-    stop_out[g] = stops[best] - padded_first[g]
+    start_out[g] = starts[best] - first[g]
+    stop_out[g] = stops[best] - first[g]
     return start_out, stop_out
 
 
@@ -186,12 +194,13 @@ def _distinct_in_runs(values: np.ndarray, begin: np.ndarray, count: np.ndarray) 
 def _segments_within(origin: FloatArray, segs: FloatArray, max_range: float) -> np.ndarray:
     """Whether any point of each segment (n, 2, 2) lies within ``max_range`` of ``origin``
     (a cheap pre-filter: most of a large map is out of range)."""
-    a, b = segs[:, 0], segs[:, 1]
-    ab = b - a
-    length2 = np.einsum("nd,nd->n", ab, ab)
-    t = np.einsum("nd,nd->n", origin - a, ab) / np.where(length2 > 0, length2, 1.0)
-    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    dist = np.hypot(*(closest - origin).T)
+    ax, ay = segs[:, 0, 0], segs[:, 0, 1]
+    abx, aby = segs[:, 1, 0] - ax, segs[:, 1, 1] - ay
+    ox, oy = float(origin[0]), float(origin[1])
+    length2 = abx * abx + aby * aby
+    t = ((ox - ax) * abx + (oy - ay) * aby) / np.where(length2 > 0, length2, 1.0)
+    t = np.clip(t, 0.0, 1.0)
+    dist = np.hypot(ax + t * abx - ox, ay + t * aby - oy)
     return np.asarray(dist < max_range)
 
 

@@ -108,6 +108,7 @@ def run(
         truth_map=truth_map if truth_map is not None else getattr(source, "truth_map", None),
         on_step=on_step,
     )
+    slam.step_maps = on_step is not None  # no one else sees the steps' maps
     interrupted = False
     try:
         for record in source:
@@ -403,7 +404,9 @@ def run_and_write(
     if bar is not None:
         bar.start()
     try:
-        result, tracks = run_source_tracked(source_path, kind, config, on_step=on_each)
+        result, tracks = run_source_tracked(
+            source_path, kind, config, on_step=on_each if callbacks else None
+        )
     finally:
         if bar is not None:
             bar.stop()

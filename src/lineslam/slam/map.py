@@ -21,7 +21,7 @@ import numpy as np
 
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import line_direction, transform_points
+from lineslam.geometry import transform_points
 from lineslam.records import LineObservations, PointObservations, ScanRecord
 from lineslam.slam.associate import (
     Association,
@@ -56,20 +56,49 @@ class ObserverLimits:
 def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None:
     """Extend a line feature's observed extent by a newly observed segment (world frame)."""
     info = state.features[index]
-    rho, phi = state.feature_values([index])[0]
-    d = line_direction([rho, phi])
-    n = np.array([np.cos(phi), np.sin(phi)])
-    pts = world_points
-    if info.extent is not None:
-        pts = np.vstack([pts, info.extent])
+    first = state.offset(index)
+    rho, phi = state.x[first : first + 2].tolist()
+    c, s = np.cos(phi), np.sin(phi)
+    d = np.array([-s, c])
+    pts = world_points if info.extent is None else np.concatenate([world_points, info.extent])
     t = pts @ d
-    info.extent = np.array([rho * n + t.min() * d, rho * n + t.max() * d])
+    foot = np.array([rho * c, rho * s])
+    info.extent = np.array([foot + t.min() * d, foot + t.max() * d])
+
+
+#: From this many pairs on, extents are grown in one batch (measured break-even: about 4).
+_BATCH_FROM = 4
 
 
 def grow_extents(state: JointState, lines: LineObservations, pairs: list[tuple[int, int]]) -> None:
-    """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``."""
-    for i, j in pairs:
-        grow_extent(state, j, transform_points(state.pose, lines.endpoints[i]))
+    """Grow the extents of features j by observed segments i, for (i, j) in ``pairs``: what
+    :func:`grow_extent` does pair by pair, in one batch (the same products, bit for bit)."""
+    if not pairs:
+        return
+    rows = [i for i, _ in pairs]
+    cols = [j for _, j in pairs]
+    world = transform_points(state.pose, lines.endpoints[rows].reshape(-1, 2)).reshape(-1, 2, 2)
+    if len(cols) < _BATCH_FROM or len(set(cols)) < len(cols):
+        # Few pairs (a batch costs more), or a feature grown twice: in order, one at a time.
+        for k, j in enumerate(cols):
+            grow_extent(state, j, world[k])
+        return
+    rho, phi = state.feature_values(cols).T
+    c, s = np.cos(phi), np.sin(phi)
+    d = np.stack([-s, c], axis=1)  # (k, 2) directions
+    t = np.matmul(world, d[:, :, None])[:, :, 0]  # (k, 2) positions of the segments' ends
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    features = [state.features[j] for j in cols]
+    has = [k for k, f in enumerate(features) if f.extent is not None]
+    if has:
+        extents = np.array([features[k].extent for k in has])  # (h, 2, 2)
+        t_old = np.matmul(extents, d[has][:, :, None])[:, :, 0]
+        lo[has] = np.minimum(lo[has], t_old.min(axis=1))
+        hi[has] = np.maximum(hi[has], t_old.max(axis=1))
+    foot = np.stack([rho * c, rho * s], axis=1)
+    grown = np.stack([foot + lo[:, None] * d, foot + hi[:, None] * d], axis=1)  # (k, 2, 2)
+    for f, extent in zip(features, grown, strict=True):
+        f.extent = extent
 
 
 class MapKeeper:
@@ -329,12 +358,11 @@ class MapKeeper:
             near = np.zeros(compat.shape[1], dtype=bool)
             if compat.shape[0]:
                 near = np.asarray((compat.d2 < wide).any(axis=0), dtype=bool)
+            features, near_list = state.features, near.tolist()
             candidates = [
-                int(j)
-                for c, j in enumerate(compat.feature_indices)
-                if int(j) not in paired
-                and not near[c]
-                and state.features[int(j)].created_step < step
+                j
+                for c, j in enumerate(compat.feature_indices.tolist())
+                if j not in paired and not near_list[c] and features[j].created_step < step
             ]
             if not candidates:
                 continue

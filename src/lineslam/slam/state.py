@@ -19,7 +19,8 @@ Every reader inside this class takes what it needs from the lower triangle.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -200,7 +201,7 @@ class JointState:
         idx = np.flatnonzero(self._kinds == int(kind))
         if confirmed is None:
             return idx
-        return idx[[self.features[int(i)].confirmed == confirmed for i in idx]].astype(np.intp)
+        return idx[[self.features[i].confirmed == confirmed for i in idx.tolist()]].astype(np.intp)
 
     def index_of(self, feature_id: int) -> int:
         return self._index_of_id[feature_id]
@@ -465,6 +466,19 @@ def _kalman_downdate(
     p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
     p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
     return float(white @ white)
+
+
+@contextmanager
+def pose_variance_added(state: JointState, extra: Sequence[float]) -> Iterator[None]:
+    """Within the block, the robot's variances (P's diagonal x, y, θ) raised by ``extra``
+    (what-if gating without a copy of the state); restored exactly on leaving it."""
+    diag = np.arange(POSE_DIM)
+    kept = state._P[diag, diag].copy()
+    state._P[diag, diag] = kept + np.asarray(extra, dtype=float)
+    try:
+        yield
+    finally:
+        state._P[diag, diag] = kept
 
 
 # -- the covariance buffer's lower-triangle storage ---------------------------------------------
