@@ -125,7 +125,7 @@ def run_one(task: Task) -> dict:
         rpe_over_distance,
         truth_at_steps,
     )
-    from lineslam.jobs.runner import run_source
+    from lineslam.jobs.runner import run_source_tracked
     from lineslam.sources import guess_kind
     from lineslam.sources.recommended import recommended_config
     from lineslam.sources.tum import read_relations, read_tum
@@ -152,7 +152,7 @@ def run_one(task: Task) -> dict:
         fused.extend(step.fused_feature_ids)
 
     started = time.perf_counter()
-    result = run_source(path, kind, config, on_step=on_step)
+    result, tracks = run_source_tracked(path, kind, config, on_step=on_step)
     elapsed = time.perf_counter() - started
     poses = result.poses if way == "slam" else result.odometry_poses
     if building.reference is not None:
@@ -187,7 +187,9 @@ def run_one(task: Task) -> dict:
         from lineslam.evaluate import run_metrics
         from lineslam.output import write_results
 
-        write_results(result, out_dir / building.name, run_metrics(result) | row, plots=True)
+        reference = None if building.reference is None else (stamps, ref_poses)
+        metrics = run_metrics(result, tracks) | row
+        write_results(result, out_dir / building.name, metrics, True, reference, tracks)
     return row
 
 

@@ -312,6 +312,10 @@ def wheel_odometry_at(
     return out
 
 
+#: How the plots name a motion model's dead reckoning ("ICP dead reckoning", not "odometry").
+_MOTION_INPUT_NAMES = {"icp": "ICP", "scan_to_map": "scan-to-map"}
+
+
 def dead_reckoning_tracks(result: Result, wheel_odometry: FloatArray | None) -> list[PathTrack]:
     """``odometry`` — always the wheel odometry — and, when the configured motion model is
     another input (ICP, scan-to-map matching, ...), ``{model}_dead_reckoning``: that motion
@@ -324,7 +328,7 @@ def dead_reckoning_tracks(result: Result, wheel_odometry: FloatArray | None) -> 
         PathTrack("odometry", "wheel odometry", np.asarray(wheel_odometry, dtype=float)),
         PathTrack(
             f"{model}_dead_reckoning",
-            f"{model} dead reckoning (the motion input)",
+            f"{_MOTION_INPUT_NAMES.get(model, model)} dead reckoning (the motion input)",
             result.odometry_poses,
         ),
     ]

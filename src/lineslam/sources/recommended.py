@@ -102,6 +102,18 @@ _REAL_ODOMETRY: dict[str, Any] = {
         "line_sigma_rho_m": 0.02,
         "line_sigma_phi_deg": 0.5,
         "revisit": True,
+        # Duplicate walls fused (slam/fuse.py): every 10 steps and after a revisit closure, two
+        # confirmed lines whose difference is jointly compatible at 99% under the full
+        # covariance and whose extents lie within 0.5 m become one. Over the seven development
+        # logs with this whole default, fusion off → on: duplicate walls Belgioioso 2.5 → 1.3%,
+        # CSAIL 3.7 → 2.4%, Freiburg campus 5.8 → 2.9%, Infinite Corridor 9.1 → 5.5%, Örebro
+        # 5.0 → 1.8%, Intel 0.9 → 0.5%, Freiburg 079 0.2 → 0%; SLAM ATE (m) 0.118 → 0.118,
+        # 0.278 → 0.279, 1.60 → 1.56, 6.35 → 5.95, 0.188 → 0.224, Intel relation error 0.0317 →
+        # 0.0315 m, Freiburg 079 0.167 → 0.362. Freiburg 079 swings with any change of the
+        # fusion (0.999 gate: 2.08 m, every 20 steps: 1.67, 0.2 m gap: 0.23), the others do not
+        # (the 0.999 gate: Freiburg campus 2.67 m, Intel 0.038 m). A σ floor on the gate fuses
+        # distinct walls (Infinite Corridor 83 m).
+        "fuse": True,
     },
 }
 
