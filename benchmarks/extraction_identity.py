@@ -12,7 +12,6 @@ of lines must match and lines, covariances and end points agree to 1e-9.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import sys
@@ -27,18 +26,13 @@ from lineslam.frontend import line_extraction as new
 from lineslam.frontend.bench import synthetic_room_scans
 from lineslam.records import ScanRecord
 from lineslam.sources import open_source
+from reference_copy import load_module_copy
 
 TOLERANCE = 1e-9
 
 
 def load_reference(path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location("reference_line_extraction", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"{path}: not a Python module")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_module_copy(path, "reference_line_extraction")
 
 
 def log_scans(path: Path, limit: int | None) -> Iterator[ScanRecord]:

@@ -15,7 +15,6 @@ the largest difference of the increments and covariances, and the CPU time of ea
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import sys
@@ -27,18 +26,13 @@ from typing import Any
 import numpy as np
 
 from lineslam.frontend import icp as new
+from reference_copy import load_module_copy
 
 Call = tuple[Any, ...]
 
 
 def load_reference(path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location("reference_icp", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"{path}: not a Python module")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_module_copy(path, "reference_icp")
 
 
 def record_intel_calls(intel: Path) -> list[Call]:
