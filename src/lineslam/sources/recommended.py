@@ -71,6 +71,11 @@ _REAL_ODOMETRY: dict[str, Any] = {
             # relation error 0.0335 (0.0337) → 0.0317, Freiburg campus 1.40 (1.22) → 1.60,
             # Infinite Corridor 6.91 (5.39) → 6.35; the share of steps inside the 99% bound
             # rises everywhere (Belgioioso 0.09 → 0.61, CSAIL 0.09 → 0.80, Örebro 0.02 → 0.56).
+            # A less cautious 20 (issue 11, with fusion on; branch tune) lets ICP's heading
+            # outweigh the line updates at corners: Freiburg campus 1.56 → 0.82 m, Belgioioso
+            # 0.118 → 0.100, Intel relation error 0.0315 → 0.0277 m, Infinite Corridor 5.95 →
+            # 5.74, but Freiburg 079 0.36 → 1.77 and fewer steps inside the 99% bound
+            # (Belgioioso 0.61 → 0.28, Örebro 0.43 → 0.26): not taken, the calibrated value stays.
             "covariance_scale": 39.0,
             "correspondence_exponent": 1.0,
             "min_sigma_xy_m": 0.0,
