@@ -19,7 +19,10 @@ def run_real(path: Path):
     return config, result
 
 
-def test_intel_relation_error_far_below_raw_odometry(data_dir: Path) -> None:
+@pytest.fixture(scope="module")
+def intel_run(data_dir: Path):
+    """Intel with the default configuration, and its metrics against GMapping's trajectory
+    and Kümmerle's relations (run once for the tests below)."""
     log = dataset(data_dir, "intel-lab/intel-raw.clf")
     _, result = run_real(log)
     metrics = reference_metrics(
@@ -27,11 +30,17 @@ def test_intel_relation_error_far_below_raw_odometry(data_dir: Path) -> None:
         dataset(data_dir, "intel-lab/intel-reference.tum"),
         dataset(data_dir, "intel-lab/intel.relations"),
     )
+    return result, metrics
+
+
+def test_intel_relation_error_far_below_raw_odometry(intel_run) -> None:
+    result, metrics = intel_run
     slam, raw = metrics["relations"], metrics["odometry_relations"]
     assert slam["count"] == raw["count"] == 90
     # Kümmerle's raw odometry error on these 90 relations is 3.3 ± 7.4 m (the data README);
     # the filter's motion input here is scan matching seeded with that odometry.
-    assert slam["trans_mean_m"] <= 0.1
+    # Issue 11's bound: GMapping's own grid result on the same 90 relations is 0.0363 m.
+    assert slam["trans_mean_m"] <= 0.036
     assert slam["rot_mean_deg"] <= 1.0
     assert slam["trans_mean_m"] < 0.5 * raw["trans_mean_m"]
     assert result.steps == 910
@@ -82,12 +91,6 @@ def test_freiburg_corrected_log_with_added_odometry_noise(data_dir: Path) -> Non
     "error 0.032 m) but globally bent: aligned ATE against GMapping 0.60 m, its motion input "
     "0.52 m (scan-to-scan default: 0.18 m)",
 )
-def test_intel_slam_beats_its_motion_input_against_the_reference(data_dir: Path) -> None:
-    log = dataset(data_dir, "intel-lab/intel-raw.clf")
-    _, result = run_real(log)
-    metrics = reference_metrics(
-        result,
-        dataset(data_dir, "intel-lab/intel-reference.tum"),
-        dataset(data_dir, "intel-lab/intel.relations"),
-    )
+def test_intel_slam_beats_its_motion_input_against_the_reference(intel_run) -> None:
+    _, metrics = intel_run
     assert metrics["reference_ate_rmse_m"] < metrics["odometry_reference_ate_rmse_m"]
