@@ -70,12 +70,17 @@ def assert_final_pose_matches(
 
 
 def assert_markers_flowed(
-    maps: list[dict[str, Any]], expected: Any, start: float, end: float, during_share: float
+    maps: list[dict[str, Any]],
+    expected: Any,
+    start: float,
+    end: float,
+    during_share: float,
+    share: float = 0.9,
 ) -> None:
-    """Markers came at (nearly) every step, ``during_share`` of them while the bag played,
-    and the last ones show the offline run's map."""
-    assert len(maps) >= 0.9 * expected.steps
+    """Markers came for at least ``share`` of the steps, ``during_share`` of them while the
+    bag played, and the last ones show the offline run's map."""
+    assert len(maps) >= share * expected.steps, (len(maps), expected.steps)
     during = [m for m in maps if start <= m["received"] <= end]
-    assert len(during) >= during_share * expected.steps
+    assert len(during) >= during_share * expected.steps, (len(during), expected.steps)
     assert maps[-1]["namespaces"].get("segments") == 1
     assert maps[-1]["namespaces"].get("ids", 0) == len(expected.map)

@@ -86,8 +86,11 @@ def test_node_matches_lineslam_run_on_sena(ros2: Ros2Session, sena_ros2: Path) -
         np.abs(np.remainder(got[:, 2] - expected.poses[:, 2] + np.pi, 2 * np.pi) - np.pi) < TOL
     )
 
-    # Markers kept flowing during playback, not in one burst at the end.
-    assert_markers_flowed(probe.messages(MAP), expected, start, end, during_share=0.3)
+    # Markers kept flowing during playback, not in one burst at the end. The map topic keeps
+    # only its newest message (KEEP_LAST 1, latched, what rviz2 wants), so when one odometry
+    # message completes several scans the reliable writer replaces maps a slow probe has not
+    # acknowledged yet: 203 of 225 arrived on an idle machine, all 225 on a busy one.
+    assert_markers_flowed(probe.messages(MAP), expected, start, end, during_share=0.3, share=0.6)
 
 
 def test_node_survives_dropped_late_reordered_and_broken_messages(
