@@ -17,7 +17,7 @@ from collections import deque
 import numpy as np
 
 from lineslam.arrays import FloatArray
-from lineslam.geometry import between
+from lineslam.geometry import between, transform_points
 
 
 class LocalPointMap:
@@ -51,11 +51,10 @@ class LocalPointMap:
 
     def points_in(self, pose: FloatArray) -> FloatArray:
         """Every kept point in the frame of ``pose``, one per voxel (the newest scan's first)."""
-        parts = []
-        for scan_pose, points, _ in reversed(self._scans):
-            rel = between(pose, scan_pose)
-            c, s = math.cos(float(rel[2])), math.sin(float(rel[2]))
-            parts.append(points @ np.array([[c, s], [-s, c]]) + rel[:2])
+        parts = [
+            transform_points(between(pose, scan_pose), points)
+            for scan_pose, points, _ in reversed(self._scans)
+        ]
         if not parts:
             return np.zeros((0, 2))
         pts = np.vstack(parts)
