@@ -16,6 +16,11 @@ row keeps the file's covariance; see sources/recommended.py).
 
 Targets (issue 14): Victoria Park ≤ 180 features, ≤ 3 m from the known run, ≤ 30 s; MRCLAM
 robots 1–5 ≤ 10% wrong pairings and ATE ≤ 1.2× the known run's.
+
+Pairings are judged against the label of the sighting that created the feature ("wrong"); the
+column "by majority" judges them against the label most of the feature's pairings carry (a
+feature made from one landmark's sighting that ends up standing for its neighbour is wrong by
+the first count on every later pairing, right by the second).
 """
 
 from __future__ import annotations
@@ -53,6 +58,10 @@ def _run(path: Path, kind: str, overrides: dict[str, Any]) -> tuple[Any, dict[st
     return result, run_metrics(result), time.perf_counter() - t0
 
 
+def _share(part: int, total: int) -> str:
+    return f"{part} ({part / max(total, 1):.0%})"
+
+
 def _row(*cells: object) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
@@ -74,14 +83,21 @@ def main() -> None:
     every = _overrides(args.set_all)
     methods = [m for m in args.methods.split(",") if m]
     lines = [
-        _row("run", "features (true)", "trajectory", "pairings wrong / all", "time"),
-        _row("---", "---", "---", "---", "---"),
+        _row("run", "features (true)", "trajectory", "pairings wrong / all", "by majority", "time"),
+        _row("---", "---", "---", "---", "---", "---"),
     ]
     if not args.skip_victoria:
         vp = args.data / "victoria-park" / "victoria_park.txt"
         ref, m, dt = _run(vp, "victoria", {"association": {"known": True}})
         lines.append(
-            _row("Victoria Park, known", f"{m['features']} (151)", "reference", "—", f"{dt:.0f} s")
+            _row(
+                "Victoria Park, known",
+                f"{m['features']} (151)",
+                "reference",
+                "—",
+                "—",
+                f"{dt:.0f} s",
+            )
         )
         for method in methods:
             ov = merge_overrides({"association": {"known": False, "method": method}}, extra)
@@ -95,6 +111,7 @@ def main() -> None:
                     f"{m['features']} (151)",
                     f"{ate:.2f} m from known (odometry {odo:.1f} m)",
                     f"{a.wrong} / {a.correct + a.wrong}",
+                    _share(a.wrong_by_majority, a.correct + a.wrong),
                     f"{dt:.0f} s",
                 )
             )
@@ -112,6 +129,7 @@ def main() -> None:
                 f"{known['features']} (15)",
                 f"{k_ate:.3f} m ATE",
                 "—",
+                "—",
                 f"{dt:.0f} s",
             )
         )
@@ -127,6 +145,7 @@ def main() -> None:
                     f"{m['features']} (15)",
                     f"{m['ate_rmse_m']:.3f} m ({m['ate_rmse_m'] / k_ate:.2f}× known)",
                     f"{a.wrong} / {total} ({a.wrong / max(total, 1):.0%})",
+                    _share(a.wrong_by_majority, total),
                     f"{dt:.0f} s",
                 )
             )

@@ -192,6 +192,9 @@ class PointsConfig(_Section):
     #: A scan's only pairing is not made when its predicted bearing σ (robot heading and
     #: landmark together) exceeds this (degrees): one sighting cannot check itself.
     lone_pairing_max_bearing_sigma_deg: float | None = Field(None, gt=0.0)
+    #: A scan's only pairing is not made when another confirmed point is inside this χ²(2)
+    #: gate (confidence) of the sighting: alone, a sighting cannot tell neighbours apart.
+    lone_pairing_rival_confidence: float | None = Field(None, gt=0.0, lt=1.0)
 
 
 class EkfConfig(_Section):

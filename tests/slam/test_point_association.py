@@ -321,3 +321,59 @@ def test_a_lone_pairing_under_a_wide_heading_gate_is_not_made() -> None:
     held = associate_points(lone, state, strict)
     assert held.pairs == [] and held.ambiguous == [0]
     assert associate_points(both, state, strict).pairs == [(0, 0), (1, 1)]
+
+
+def _neighbours_and_far_landmark(pose_cov: np.ndarray) -> tuple[JointState, np.ndarray]:
+    """Two tubes 0.25 m apart across the line of sight, 3.7 m ahead, and a far landmark."""
+    pts = np.array([[3.7, 0.0], [3.7, 0.25], [2.0, -3.0]])
+    return _mapped(pts, pose_cov), pts
+
+
+def test_a_lone_sighting_that_a_mapped_neighbour_also_explains_is_not_paired() -> None:
+    state, pts = _neighbours_and_far_landmark(np.diag([1e-4, 1e-4, np.deg2rad(2.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), pts)[0]
+    r = np.tile(R_POINT, (3, 1, 1))
+    lone = compatibility(state, FeatureKind.POINT, z[:1], r[:1], np.arange(3))
+    # Under a 2° heading σ the neighbour is inside the sighting's 99% gate too.
+    assert float(lone.d2[0, 1]) < 9.21
+    plain = _gates("jcbb")
+    strict = _gates("jcbb", lone_pairing_rival_confidence=0.99)
+    assert associate_points(lone, state, plain).pairs == [(0, 0)]
+    held = associate_points(lone, state, strict)
+    assert held.pairs == [] and held.ambiguous == [0]
+    # Seen with the far landmark, the two sightings check each other: both pair.
+    pair = compatibility(state, FeatureKind.POINT, z[[0, 2]], r[:2], np.arange(3))
+    assert associate_points(pair, state, strict).pairs == [(0, 0), (1, 2)]
+
+
+def test_a_lone_sighting_with_no_mapped_neighbour_near_is_paired() -> None:
+    state, pts = _neighbours_and_far_landmark(np.diag([1e-4, 1e-4, np.deg2rad(0.2) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), pts)[0]
+    r = np.tile(R_POINT, (3, 1, 1))
+    lone = compatibility(state, FeatureKind.POINT, z[2:], r[2:], np.arange(3))
+    strict = _gates("jcbb", lone_pairing_rival_confidence=0.99)
+    assert associate_points(lone, state, strict).pairs == [(0, 2)]
+    # With a precise heading the tubes 0.25 m apart are told apart, even alone.
+    near = compatibility(state, FeatureKind.POINT, z[:1], r[:1], np.arange(3))
+    assert float(near.d2[0, 1]) > 9.21
+    assert associate_points(near, state, strict).pairs == [(0, 0)]
+
+
+def test_pairings_are_judged_against_the_creating_label_and_by_majority() -> None:
+    from lineslam.slam.telemetry import AssociationCounts
+
+    pts = np.array([[3.0, 0.0], [3.0, 2.0]])
+    state = JointState(np.zeros(3), covariance=np.diag([1e-10, 1e-10, 1e-10]))
+    z0 = POINT_MODEL.predict(np.zeros(3), pts)[0]
+    r = np.tile(R_POINT, (2, 1, 1))
+    state.augment(z0, r, FeatureKind.POINT, truth_ids=[7, 9])  # created from 7 and from 9
+    counts = AssociationCounts()
+    compat = compatibility(state, FeatureKind.POINT, z0, r, np.arange(2))
+    # Feature 0 (made from landmark 7) is then paired with landmark 8 three times, 7 once;
+    # feature 1 with 9 twice.
+    for labels in ([8, 9], [8, 9], [8, -1], [7, -1]):
+        counts.score(
+            state, Association(pairs=[(0, 0), (1, 1)]), compat, np.array(labels), set(), True
+        )
+    assert (counts.correct, counts.wrong) == (3, 3)
+    assert counts.wrong_by_majority == 1

@@ -16,6 +16,9 @@ of a landmark already mapped. What this module adds, for points only (lines keep
 - **A separate, wider gate for new landmarks**: an unpaired sighting is new only when it is
   outside the ``new_landmark_confidence`` gate of every point, confirmed or tentative;
   otherwise it is ambiguous and neither paired nor added.
+- **Lone pairings** (a scan's hypothesis of one pairing) are made only when they can be told
+  apart: not under a heading σ above ``points.lone_pairing_max_bearing_sigma_deg``, and not
+  when another confirmed point is inside the ``points.lone_pairing_rival_confidence`` gate.
 - **Tentative points** (``points.min_observations``), as Guivant & Nebot's tentative landmark
   list: in x and P from the first sighting, out of association and the map until confirmed.
   With ``points.refine_tentatives`` every sighting of a tentative point refines it by a
@@ -61,6 +64,7 @@ class PointGates:
     same_scan_exclusion: bool = False
     refine_tentatives: bool = False
     lone_max_bearing_sigma: float | None = None  # radians
+    lone_rival_confidence: float | None = None
 
     @property
     def pair(self) -> float:
@@ -93,6 +97,7 @@ class PointGates:
                 if p.lone_pairing_max_bearing_sigma_deg is None
                 else float(np.radians(p.lone_pairing_max_bearing_sigma_deg))
             ),
+            lone_rival_confidence=p.lone_pairing_rival_confidence,
         )
 
 
@@ -155,12 +160,24 @@ def _without_lone_wide_pairing(
     """Drop a hypothesis of one pairing whose predicted bearing σ exceeds
     ``gates.lone_max_bearing_sigma``: with the robot's heading that uncertain (after a long
     stretch without sightings) one sighting fits whichever landmark the gate happens to hold,
-    and nothing in the scan checks it; two or more pairings check each other (JCBB)."""
-    limit = gates.lone_max_bearing_sigma
-    if limit is None or len(pairs) != 1:
+    and nothing in the scan checks it; two or more pairings check each other (JCBB).
+
+    With ``gates.lone_rival_confidence`` the lone pairing is also dropped when another
+    confirmed point lies inside that (wider) gate of the sighting: under MRCLAM's typical 2°
+    heading σ a tube's neighbour 0.2 m away is inside the pairing gate for 85–93% of single
+    sightings (benchmarks/mrclam_separability.py), so a lone sighting does not decide between
+    them; seen with another landmark, the joint test does."""
+    if len(pairs) != 1:
         return pairs
     i, c = pairs[0]
-    return [] if float(compat.covariances[i, c, 1, 1]) > limit**2 else pairs
+    limit = gates.lone_max_bearing_sigma
+    if limit is not None and float(compat.covariances[i, c, 1, 1]) > limit**2:
+        return []
+    if gates.lone_rival_confidence is not None:
+        near = compat.d2[i] < chi2_threshold(gates.lone_rival_confidence, 2)
+        if int(near.sum()) - int(near[c]) > 0:
+            return []
+    return pairs
 
 
 def _with_new_and_ambiguous(

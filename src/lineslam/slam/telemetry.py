@@ -7,6 +7,7 @@ Nothing here changes x or P; it reads the joint state through :class:`JointState
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -74,12 +75,31 @@ class StepOutput:
 
 @dataclass
 class AssociationCounts:
-    """Association quality, known only when the source labels observations with truth."""
+    """Association quality, known only when the source labels observations with truth.
+
+    A pairing is *wrong* when the feature's truth id — the label of the observation that
+    created it — differs from the observation's label. A feature created from one landmark's
+    sighting that ends up standing for a neighbour (MRCLAM's clusters) makes every later
+    pairing with that neighbour wrong; ``wrong_by_majority`` judges each pairing instead
+    against the label most of its feature's pairings carry (the feature's identity by vote),
+    for comparison.
+    """
 
     correct: int = 0
     wrong: int = 0
     missed: int = 0
     duplicates: int = 0
+    #: Feature id → how many of its judged pairings carried each observation label.
+    labels_by_feature: dict[int, Counter[int]] = field(default_factory=dict)
+
+    @property
+    def wrong_by_majority(self) -> int:
+        """Pairings whose label is not the most common one among their feature's pairings."""
+        return sum(
+            sum(tally.values()) - tally.most_common(1)[0][1]
+            for tally in self.labels_by_feature.values()
+            if tally
+        )
 
     def score(
         self,
@@ -100,6 +120,8 @@ class AssociationCounts:
             if skip_unlabelled and int(labels[i]) < 0:
                 continue
             j = int(compat.feature_indices[col])
+            tally = self.labels_by_feature.setdefault(state.features[j].id, Counter())
+            tally[int(labels[i])] += 1
             if state.features[j].truth_id == int(labels[i]):
                 self.correct += 1
             else:
