@@ -126,3 +126,26 @@ def test_icp_odometry_beats_raw_odometry_on_intel(data_dir: Path) -> None:
     assert icp["trans_mean_m"] < 0.25 * odo["trans_mean_m"]
     assert icp["rot_mean_deg"] < 0.25 * odo["rot_mean_deg"]
     assert icp["trans_std_m"] < odo["trans_std_m"]
+
+
+def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Path) -> None:
+    """The source's profile for runs without ids (sources/recommended.py): on robot 2, where
+    one lone pairing after a 48 s gap used to turn the filter by 120° (6 m ATE, 17× the known
+    run's), the lone pairings it holds back keep the path within 3× the known run's ATE."""
+    from lineslam.configure import layered_config
+
+    robot = {"source": {"robot": 2}}
+    known = run_metrics(
+        run_source(
+            mrclam,
+            "mrclam",
+            layered_config("mrclam", overrides={**robot, "association": {"known": True}}),
+        )
+    )
+    config = layered_config("mrclam", overrides=robot)
+    assert config.points.lone_pairing_rival_confidence is not None  # the profile applies
+    result = run_source(mrclam, "mrclam", config)
+    m = run_metrics(result)
+    assert m["ate_rmse_m"] < 3.0 * known["ate_rmse_m"]
+    counts = result.associations
+    assert counts.wrong_by_majority < 0.35 * (counts.correct + counts.wrong)

@@ -151,6 +151,29 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
     "points": {"method": "jcbb", "min_observations": 3, "new_landmark_confidence": 0.99999},
 }
 
+# MRCLAM without ids (the default there): joint compatibility with ties broken by the joint D²
+# and only the pairings every best hypothesis shares; the new-landmark gate ignores points
+# paired in the same scan; points tentative until seen 3 times, refined meanwhile; a scan's
+# lone pairing not made under a heading σ above 6° nor when another mapped point is inside
+# its 99% gate (a lone sighting cannot tell a tube from its neighbour 0.2 m away: 85–93% of
+# them have it inside the pairing gate under a 2° heading σ, benchmarks/mrclam_separability.py).
+# Dataset 6, robots 1–5 (benchmarks/points.py), ATE / wrong pairings, the default before →
+# this: 0.21 → 0.45, 6.07 → 0.96, 1.01 → 0.83, 2.18 → 0.56, 0.95 → 0.39 m; 56 → 38, 58 → 59,
+# 45 → 35, 61 → 32, 56 → 45%. Points settings only: runs with ids are unchanged. The issue's
+# targets (≤ 10% wrong, ≤ 1.2× the known run's ATE) are not met.
+_MRCLAM_WITHOUT_IDS: dict[str, Any] = {
+    "points": {
+        "method": "jcbb",
+        "break_ties": True,
+        "unique_pairings": True,
+        "same_scan_exclusion": True,
+        "min_observations": 3,
+        "refine_tentatives": True,
+        "lone_pairing_max_bearing_sigma_deg": 6.0,
+        "lone_pairing_rival_confidence": 0.99,
+    },
+}
+
 RECOMMENDED: dict[str, dict[str, Any]] = {
     "sim": {},
     "carmen": _REAL_ODOMETRY,
@@ -162,6 +185,7 @@ RECOMMENDED: dict[str, dict[str, Any]] = {
 
 #: Recommendations that apply only when the run associates by geometry (association.known off).
 RECOMMENDED_WITHOUT_IDS: dict[str, dict[str, Any]] = {
+    "mrclam": _MRCLAM_WITHOUT_IDS,
     "victoria": _VICTORIA_WITHOUT_IDS,
 }
 
