@@ -86,6 +86,11 @@ class AssociationConfig(_Section):
     #: like 1/n, but real walls are not planes and neighbouring beams' errors are correlated.
     line_sigma_rho_m: float = Field(0.0, ge=0.0)
     line_sigma_phi_deg: float = Field(0.0, ge=0.0)
+    #: Wall unevenness δ (m) seen by one segment: a segment of length L fitted to a wall whose
+    #: surface wanders by δ has an orientation error of about δ / L, so (δ / L)² is added to
+    #: the φ variance of the wall model error (turned about the segment's middle, like
+    #: ``line_sigma_phi_deg``). 0: off.
+    line_unevenness_m: float = Field(0.0, ge=0.0)
     #: The turn of the wall model error is about the observed segment's middle ("segment"),
     #: or about the line's foot point ("foot", the ρ, φ axes: as before issue 11's second
     #: session; it inflates far segments' offsets by their distance along the line).

@@ -86,7 +86,8 @@ class _StepResult:
 
 
 def with_model_error(lines: LineObservations | None, config: Config) -> LineObservations | None:
-    """Lines with the wall model error (association.line_sigma_*) added to their covariance.
+    """Lines with the wall model error (association.line_sigma_*, line_unevenness_m) added to
+    their covariance.
 
     The error is the wall's, so it acts where the wall was seen: an offset across the wall
     (σ ``line_sigma_rho_m``) and a turn about the observed segment's middle (σ
@@ -95,29 +96,54 @@ def with_model_error(lines: LineObservations | None, config: Config) -> LineObse
     J diag(σs², σφ²) Jᵀ, J = [[1, t], [0, 1]]. A turn about the foot point would move a
     segment seen 30 m along its line by 30 m · σφ (26 cm at 0.5°), which outdoors, where
     façades are seen far along their lines, drowns the walls (issue 11, Freiburg campus).
+
+    The turn's variance also holds (δ / L)² for a segment of length L when the wall's surface
+    wanders by δ (``line_unevenness_m``): a short piece of an uneven wall is tilted by its
+    bumps, a long one averages them (:func:`segment_unevenness_variance`).
     """
     cfg = config.association
-    if lines is None or (cfg.line_sigma_rho_m == 0.0 and cfg.line_sigma_phi_deg == 0.0):
+    if lines is None or (
+        cfg.line_sigma_rho_m == 0.0
+        and cfg.line_sigma_phi_deg == 0.0
+        and cfg.line_unevenness_m == 0.0
+    ):
         return lines
-    if cfg.line_model_error_about == "foot":
-        extra = np.diag([cfg.line_sigma_rho_m**2, np.deg2rad(cfg.line_sigma_phi_deg) ** 2])
-        return replace(lines, covariances=lines.covariances + extra)
-    return replace(lines, covariances=lines.covariances + segment_model_error(lines, cfg))
+    about_middle = cfg.line_model_error_about == "segment"
+    extra = segment_model_error(lines, cfg, about_middle)
+    return replace(lines, covariances=lines.covariances + extra)
 
 
-def segment_model_error(lines: LineObservations, cfg: AssociationConfig) -> FloatArray:
+def segment_model_error(
+    lines: LineObservations, cfg: AssociationConfig, about_middle: bool = True
+) -> FloatArray:
     """(k, 2, 2): the wall model error of each line as an offset and a turn about the middle
-    of its observed segment (see :func:`with_model_error`)."""
+    of its observed segment (``about_middle`` False: about the foot point; see
+    :func:`with_model_error`)."""
     phi = lines.lines[:, 1]
-    middle = lines.endpoints.mean(axis=1)  # (k, 2)
-    t = -middle[:, 0] * np.sin(phi) + middle[:, 1] * np.cos(phi)
+    if about_middle:
+        middle = lines.endpoints.mean(axis=1)  # (k, 2)
+        t = -middle[:, 0] * np.sin(phi) + middle[:, 1] * np.cos(phi)
+    else:
+        t = np.zeros_like(phi)
     s2 = cfg.line_sigma_rho_m**2
-    p2 = np.deg2rad(cfg.line_sigma_phi_deg) ** 2
+    p2 = np.deg2rad(cfg.line_sigma_phi_deg) ** 2 + segment_unevenness_variance(lines, cfg)
     extra = np.empty((len(phi), 2, 2))
     extra[:, 0, 0] = s2 + t * t * p2
     extra[:, 0, 1] = extra[:, 1, 0] = t * p2
     extra[:, 1, 1] = p2
     return extra
+
+
+def segment_unevenness_variance(lines: LineObservations, cfg: AssociationConfig) -> FloatArray:
+    """(k,): (δ / L)² in rad², the orientation error that a wall's unevenness δ
+    (``association.line_unevenness_m``) gives a segment fitted over its length L (0 when δ
+    is 0). On the Infinite Corridor's sightings against their line seen from the reference
+    poses, the φ error beyond the fit's own covariance is about 0.76° at L ≈ 1.5 m, 0.55° at
+    3 m and 0.35° at 6 m: δ ≈ 2 cm on top of a 0.3° floor (issue 11)."""
+    if cfg.line_unevenness_m == 0.0:
+        return np.zeros(len(lines))
+    length = np.linalg.norm(lines.endpoints[:, 1] - lines.endpoints[:, 0], axis=1)
+    return np.asarray((cfg.line_unevenness_m / np.maximum(length, 1e-3)) ** 2)
 
 
 class Slam:
