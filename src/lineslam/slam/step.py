@@ -137,9 +137,10 @@ def segment_model_error(
 def segment_unevenness_variance(lines: LineObservations, cfg: AssociationConfig) -> FloatArray:
     """(k,): (δ / L)² in rad², the orientation error that a wall's unevenness δ
     (``association.line_unevenness_m``) gives a segment fitted over its length L (0 when δ
-    is 0). On the Infinite Corridor's sightings against their line seen from the reference
-    poses, the φ error beyond the fit's own covariance is about 0.76° at L ≈ 1.5 m, 0.55° at
-    3 m and 0.35° at 6 m: δ ≈ 2 cm on top of a 0.3° floor (issue 11)."""
+    is 0). Off in every default: on four development buildings, sightings against their line
+    seen from the reference poses show that the fit's own covariance already covers short
+    segments; the model is most short of the error at 1–2 m, which no δ / L term fits
+    (issue 11)."""
     if cfg.line_unevenness_m == 0.0:
         return np.zeros(len(lines))
     length = np.linalg.norm(lines.endpoints[:, 1] - lines.endpoints[:, 0], axis=1)
