@@ -106,6 +106,16 @@ _REAL_ODOMETRY: dict[str, Any] = {
         "confidence": 0.95,
         "line_sigma_rho_m": 0.02,
         "line_sigma_phi_deg": 0.5,
+        # A φ error growing as the segment shortens (association.line_unevenness_m δ: (δ/L)²
+        # on top, issue 11) was measured and not taken. δ 2 cm with 0.3° here: Infinite
+        # Corridor 5.95 → 2.99 m, Freiburg campus 1.56 → 0.92, Örebro 0.224 → 0.210, Intel
+        # relation error 0.0315 → 0.0356 m (aligned ATE 0.605 → 0.093), Freiburg 079 0.362 →
+        # 0.320, but CSAIL 0.279 → 0.371, Belgioioso 0.118 → 0.128 and the corridor's
+        # duplicates 5.5 → 7.0%. Nearby values lose the corridor again (δ 1.5 cm: 6.67 m; δ 2 cm
+        # with 0.5°: 3.15 m but Belgioioso 0.288), and the loop's heading drift (−6…−9°) is the
+        # same in every variant: the corridor's gain is a closure that happens to succeed. The
+        # sightings against the reference poses do not show a δ/L error either (the fit's own
+        # covariance covers short segments).
         "revisit": True,
         # Duplicate walls fused (slam/fuse.py): every 10 steps and after a revisit closure, two
         # confirmed lines whose difference is jointly compatible at 99% under the full
