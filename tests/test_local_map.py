@@ -89,3 +89,40 @@ def test_a_turn_far_unlike_the_logs_own_odometry_is_rejected_but_not_its_usual_s
     for dz in rng.normal(scale=np.deg2rad(0.1), size=30):
         assert not good._heading_outlier(u_odom + np.array([0.0, 0.0, dz]), u_odom, q)
     assert good._heading_outlier(u_odom + np.array([0.0, 0.0, np.deg2rad(20.0)]), u_odom, q)
+
+
+def _points_in_by_rebuild(local: LocalPointMap, pose: np.ndarray) -> np.ndarray:
+    """The definition: each scan placed on its own, stacked newest first, the first point of
+    each voxel kept in stack order."""
+    parts = [transform_points(between(pose, p), pts) for p, pts, _ in reversed(local._scans)]
+    pts = np.vstack(parts)
+    if local.voxel_m <= 0.0:
+        return pts
+    _, first = np.unique(np.floor(pts / local.voxel_m).astype(np.int64), axis=0, return_index=True)
+    return pts[np.sort(first)]
+
+
+def test_the_batched_map_equals_placing_each_scan_on_its_own_bit_for_bit() -> None:
+    rng = np.random.default_rng(7)
+    for voxel in (0.0, 0.05, 0.3):
+        local = LocalPointMap(path_m=3.0, max_scans=12, voxel_m=voxel)
+        pose = np.zeros(3)
+        for _ in range(30):
+            pose = compose(pose, np.array([*rng.normal(0.0, 0.2, 2), rng.normal(0.0, 0.3)]))
+            n = int(rng.integers(1, 200))  # scans of different sizes share the stack
+            local.add(pose, rng.uniform(-8.0, 8.0, (n, 2)))
+            here = compose(pose, rng.normal(0.0, 0.1, 3))
+            fast, slow = local.points_in(here), _points_in_by_rebuild(local, here)
+            assert fast.shape == slow.shape
+            assert np.array_equal(fast, slow)  # not close: the same bits
+
+
+def test_first_per_voxel_keeps_negative_and_far_cells_apart() -> None:
+    from lineslam.frontend.local_map import first_per_voxel
+
+    # cells (-1, 0), (0, -1), (0, 0): one 64-bit key each, negative indices included
+    near = np.array([[-0.01, 0.01], [0.01, -0.01], [-0.02, 0.02], [0.01, 0.02], [0.05, 0.05]])
+    np.testing.assert_array_equal(first_per_voxel(near, 0.1), near[[0, 1, 3]])
+    # cells beyond the key's range (here 10¹⁰): the row-wise path, same rule
+    far = np.vstack([near, [[1e9 + 0.01, 0.01], [1e9 + 0.02, 0.02]]])
+    np.testing.assert_array_equal(first_per_voxel(far, 0.1), far[[0, 1, 3, 5]])

@@ -17,7 +17,7 @@ from collections import deque
 import numpy as np
 
 from lineslam.arrays import FloatArray
-from lineslam.geometry import between, transform_points
+from lineslam.geometry import inverse, wrap_scalar
 
 
 class LocalPointMap:
@@ -50,16 +50,62 @@ class LocalPointMap:
             self._scans.popleft()
 
     def points_in(self, pose: FloatArray) -> FloatArray:
-        """Every kept point in the frame of ``pose``, one per voxel (the newest scan's first)."""
-        parts = [
-            transform_points(between(pose, scan_pose), points)
-            for scan_pose, points, _ in reversed(self._scans)
-        ]
-        if not parts:
+        """Every kept point in the frame of ``pose``, one per voxel (the newest scan's first).
+
+        The same values as placing each scan with ``transform_points(between(pose, scan_pose),
+        points)`` and keeping the first point of each voxel of the stack (newest scan first):
+        ⊖pose is computed once, every scan is turned by one batched matrix product (the same
+        2×2 product per point as a scan's own), and the voxels are told apart by one integer
+        key per point instead of ``np.unique`` over rows, which sorts a structured view."""
+        if not self._scans:
             return np.zeros((0, 2))
-        pts = np.vstack(parts)
+        scans = list(reversed(self._scans))
+        counts = [points.shape[0] for _, points, _ in scans]
+        width = max(counts)
+        stack = np.zeros((len(scans), width, 2))
+        turn = np.empty((len(scans), 2, 2))
+        shift = np.empty((len(scans), 1, 2))
+        valid = np.zeros((len(scans), width), dtype=bool)
+        # between(pose, b) = compose(inverse(pose), b), in compose's own float arithmetic.
+        xa, ya, ta = inverse(pose)[0].tolist()
+        c, s = float(np.cos(ta)), float(np.sin(ta))
+        for i, ((xb, yb, tb), points, _) in enumerate(
+            (scan_pose.tolist(), points, path) for scan_pose, points, path in scans
+        ):
+            theta = wrap_scalar(ta + tb)
+            cos_t, sin_t = np.cos(theta), np.sin(theta)
+            turn[i] = ((cos_t, sin_t), (-sin_t, cos_t))  # rotation(θ)ᵀ
+            shift[i, 0] = (xa + c * xb - s * yb, ya + s * xb + c * yb)
+            stack[i, : counts[i]] = points
+            valid[i, : counts[i]] = True
+        moved = stack @ turn
+        moved += shift
+        pts = moved[valid]
         if self.voxel_m <= 0.0:
             return pts
-        keys = np.floor(pts / self.voxel_m).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
-        return pts[np.sort(first)]
+        return first_per_voxel(pts, self.voxel_m)
+
+
+#: Voxel indices beyond this (in either axis) do not fit one 64-bit key.
+_KEY_LIMIT = 1 << 31
+
+
+def first_per_voxel(points: FloatArray, voxel_m: float) -> FloatArray:
+    """The first point (in the given order) of each voxel of size ``voxel_m``, in that order:
+    ``points[np.sort(np.unique(floor(points / voxel_m), axis=0, return_index=True)[1])]``."""
+    if points.shape[0] == 0:
+        return points
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    if int(np.abs(cells).max()) >= _KEY_LIMIT:
+        _, first = np.unique(cells, axis=0, return_index=True)
+        return points[np.sort(first)]
+    key = cells[:, 0] << 32
+    key += cells[:, 1]
+    order = np.argsort(key, kind="stable")  # stable: a voxel's first point comes first
+    ordered = key[order]
+    starts = np.empty(ordered.shape[0], dtype=bool)
+    starts[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=starts[1:])
+    keep = np.zeros(ordered.shape[0], dtype=bool)
+    keep[order[starts]] = True
+    return points[keep]
