@@ -143,6 +143,20 @@ def test_too_few_points_are_a_poor_match_without_raising() -> None:
     np.testing.assert_allclose(result.delta, 0.0)
 
 
+def test_a_single_straight_wall_without_prior_is_singular_and_does_not_raise() -> None:
+    # Points exactly on y = 1: every normal is (∓0, 1), so nothing constrains x at all (an
+    # exactly zero row of the normal equations, not merely a small eigenvalue).
+    wall = np.column_stack([np.arange(-2.0, 2.0, 0.05), np.ones(80)])
+    result = icp(prepare_reference(wall, PARAMS), wall, np.zeros(3), PARAMS)
+    assert not result.ok and result.reason == "singular normal equations"
+    assert result.iterations == 1 and np.all(np.isnan(result.covariance))
+    # With the odometry's prior the same scans match (x then comes from the prior).
+    prior = np.diag([0.1**2, 0.1**2, np.deg2rad(2.0) ** 2])
+    fused = icp(prepare_reference(wall, PARAMS), wall, np.zeros(3), PARAMS, prior)
+    assert fused.ok, fused.reason
+    np.testing.assert_allclose(fused.delta, 0.0, atol=1e-9)
+
+
 def _corridor() -> World:
     """Two long parallel walls: nothing constrains motion along x."""
     return World([Wall((-30.0, -1.0), (30.0, -1.0), "s"), Wall((-30.0, 1.0), (30.0, 1.0), "n")])

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.linalg.lapack import dgesv as _dgesv
 from scipy.spatial import cKDTree
 
 from lineslam.arrays import FloatArray, IntArray
@@ -365,82 +366,96 @@ def icp(
     if len(reference) < params.min_correspondences or n_src < params.min_correspondences:
         return _poor(u, "too few points", 0, 0, 0.0, float("nan"))
     gate = max(params.initial_max_distance_m, params.max_distance_m)
-    # Homogeneous source points (x, y, 1): one 3×3 product moves them into the lifted (x, y, 0)
-    # form the tree takes, another gives R'(θ)p for the θ column of the Jacobian.
+    # Homogeneous source points (x, y, 1): one 3×5 product moves them into the lifted (x, y, 0)
+    # form the tree takes (columns 0–2) and gives R'(θ)p for the θ column of the Jacobian
+    # (columns 3–4); each column is the same sum as in two separate products.
     src_h = np.ones((n_src, 3))
     src_h[:, :2] = src
     x, y, theta = u.tolist()
     x0, y0, theta0 = x, y, theta
+    prior_rows = None if prior is None else prior.tolist()
     it = 0
     e_all, match = np.zeros(0), np.zeros(0, dtype=bool)
-    info = np.zeros((3, 3))
+    moments: list[list[float]] = []
+    sigma2 = 1.0
     for it in range(1, params.max_iterations + 1):
         c, s = math.cos(theta), math.sin(theta)
-        moved = src_h @ np.array([[c, s, 0.0], [-s, c, 0.0], [x, y, 0.0]])
-        idx, match = reference.tree.nearest(moved, gate)
+        both = src_h @ np.array([[c, s, 0.0, -s, c], [-s, c, 0.0, -c, -s], [x, y, 0.0, 0.0, 0.0]])
+        idx, match = reference.tree.nearest(both[:, :3], gate)
         n = int(np.count_nonzero(match))
         if n < params.min_correspondences:
             return _poor(np.array([x, y, theta]), "too few correspondences", it, n, n / n_src, _NAN)
-        moments, e_all = _normal_moments(reference, src_h, moved, idx, match, (c, s), params)
+        moments, e_all = _normal_moments(reference, both, idx, match, params.huber_m)
         sigma2 = max(moments[3][3] / max(n - 3, 1), 1e-8)
-        info = np.array([r[:3] for r in moments[:3]]) / sigma2  # Λ_icp = Jᵀ W J / σ²
-        grad = np.array([moments[0][3], moments[1][3], moments[2][3]]) / sigma2
-        lhs = info
-        if prior is not None:
-            lhs = info + prior
-            grad += prior @ np.array([x - x0, y - y0, _wrap(theta - theta0)])
-        try:
-            step = np.linalg.solve(lhs, grad).tolist()
-        except np.linalg.LinAlgError:
+        # Λ_icp = Jᵀ W J / σ² and the gradient, element by element in floats (as numpy would).
+        lhs = [[m / sigma2 for m in row[:3]] for row in moments[:3]]
+        grad = [row[3] / sigma2 for row in moments[:3]]
+        if prior is not None and prior_rows is not None:
+            lhs = [
+                [a + b for a, b in zip(r, q, strict=True)]
+                for r, q in zip(lhs, prior_rows, strict=True)
+            ]
+            pull = (prior @ np.array([x - x0, y - y0, _wrap(theta - theta0)])).tolist()
+            grad = [g + p for g, p in zip(grad, pull, strict=True)]
+        solved = _solve3(lhs, grad)
+        if solved is None:
             return _poor(
                 np.array([x, y, theta]), "singular normal equations", it, n, n / n_src, _NAN
             )
-        x, y, theta = x - step[0], y - step[1], _wrap(theta - step[2])
-        small = max(abs(step[0]), abs(step[1]), abs(step[2])) < params.tolerance
+        dx, dy, dt = solved
+        x, y, theta = x - dx, y - dy, _wrap(theta - dt)
+        small = max(abs(dx), abs(dy), abs(dt)) < params.tolerance
         if small and gate <= params.max_distance_m:
             break
         # Converged at a coarse gate: jump to the fine one; else shrink the gate.
         gate = (
             params.max_distance_m if small else max(params.max_distance_m, gate * params.gate_decay)
         )
+    info = np.array([r[:3] for r in moments[:3]]) / sigma2
     return _judge(
         np.array([x, y, theta]), u0, e_all[match], n_src, info, prior, it, params, seed_covariance
     )
 
 
+def _solve3(lhs: list[list[float]], rhs: list[float]) -> list[float] | None:
+    """x with lhs · x = rhs (LAPACK's dgesv, as ``np.linalg.solve`` calls it, without its
+    wrapper's per-call checks); None when lhs is singular."""
+    _, _, solution, info = _dgesv(lhs, rhs)
+    if info != 0:
+        return None
+    return list(solution.tolist())
+
+
 def _normal_moments(
     reference: ReferenceScan,
-    src_h: FloatArray,
-    moved: FloatArray,
+    both: FloatArray,
     idx: IntArray,
     match: NDArray[np.bool_],
-    cos_sin: tuple[float, float],
-    params: IcpParams,
+    huber_m: float,
 ) -> tuple[list[list[float]], FloatArray]:
     """Huber-weighted Σ w r rᵀ over the rows r = (∂e/∂t_x, ∂e/∂t_y, ∂e/∂θ, e) of one
     iteration (a 4×4 nested list: Jᵀ W J, Jᵀ W e and Σ w e²), and every point's residual e.
 
+    ``both``: the moved points (x, y, 0) and R'(θ)p of each source point (n, 5).
     e = n·(R p + t − q) and ∂e/∂θ = n · R'(θ) p. Every point gets a row and unmatched ones
     weight 0: cheaper than selecting the matched ones (three boolean gathers), and zero
     terms leave the sums unchanged.
     """
-    c, s = cos_sin
     lines = reference.lines.take(idx, axis=0, mode="clip")  # cKDTree marks misses by k
     nx, ny = lines[:, 0], lines[:, 1]
-    turned = src_h @ np.array([[-s, c], [-c, -s], [0.0, 0.0]])
-    rows = np.empty((src_h.shape[0], 4))
+    rows = np.empty((both.shape[0], 4))
     rows[:, :2] = lines[:, :2]
     d_theta = rows[:, 2]
-    np.multiply(nx, turned[:, 0], out=d_theta)
-    d_theta += ny * turned[:, 1]
+    np.multiply(nx, both[:, 3], out=d_theta)
+    d_theta += ny * both[:, 4]
     e_all = rows[:, 3]
-    np.multiply(nx, moved[:, 0], out=e_all)
-    e_all += ny * moved[:, 1]
+    np.multiply(nx, both[:, 0], out=e_all)
+    e_all += ny * both[:, 1]
     e_all -= lines[:, 2]
     # Huber weights: 1 inside the threshold, h / |e| outside (exactly 1.0 at |e| = h).
     wts = np.abs(e_all)
-    np.maximum(wts, params.huber_m, out=wts)
-    np.divide(params.huber_m, wts, out=wts)
+    np.maximum(wts, huber_m, out=wts)
+    np.divide(huber_m, wts, out=wts)
     wts *= match
     return (rows.T @ (rows * wts[:, None])).tolist(), e_all
 
