@@ -250,3 +250,36 @@ def test_on_the_simulated_world_fusion_joins_only_copies_of_one_true_wall() -> N
     assert set(truth.tolist()) == set(plain_truth.tolist())  # no wall lost
     before, after = run_metrics(plain), run_metrics(fusing)
     assert after["ate_rmse_m"] <= 1.05 * before["ate_rmse_m"]
+
+
+def test_axis_neighbours_hold_every_pair_the_per_axis_gate_can_pass() -> None:
+    from lineslam.slam.fuse import axis_neighbours, chart_differences
+
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        n = int(rng.integers(2, 60))
+        # normals crowded near the chart's seams (0, ±π/2, π) and a few lines of large σ
+        phi = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2], n) + rng.normal(0.0, 0.05, n)
+        phi = np.pi - np.mod(np.pi - phi, 2 * np.pi)
+        reach = np.abs(rng.normal(0.0, 0.02, n)) * (1.0 + 30.0 * (rng.random(n) < 0.1))
+        floor = 0.01 * (trial % 2)
+        ia, ib = np.triu_indices(n, 1)
+        d, _ = chart_differences(
+            np.column_stack([np.ones(n), phi])[ia], np.column_stack([np.ones(n), phi])[ib]
+        )
+        wanted = np.abs(d[:, 1]) <= reach[ia] + reach[ib] + floor
+        fa, fb = axis_neighbours(phi, reach, floor)
+        found = set(zip(fa.tolist(), fb.tolist(), strict=True))
+        assert {(a, b) for a, b in zip(ia[wanted], ib[wanted], strict=True)} <= found
+        assert len(found) == fa.size and np.all(fa < fb)  # no pair twice, a < b
+        assert np.all(np.diff(fa * n + fb) > 0)  # np.triu_indices order
+        if trial == 0:
+            assert fa.size < ia.size  # it does prune
+
+
+def test_axis_neighbours_fall_back_to_all_pairs_on_non_finite_input() -> None:
+    from lineslam.slam.fuse import axis_neighbours
+
+    fa, fb = axis_neighbours(np.array([0.1, np.nan, 0.2]), np.full(3, 0.01), 0.0)
+    ia, ib = np.triu_indices(3, 1)
+    assert np.array_equal(fa, ia) and np.array_equal(fb, ib)

@@ -138,11 +138,43 @@ def _near_pairs(state: JointState, lines: np.ndarray, settings: FuseSettings) ->
     sigma = np.sqrt(np.maximum(np.diagonal(state.feature_covariances(lines), axis1=1, axis2=2), 0))
     limit = np.sqrt(chi2_threshold(settings.confidence, 2))
     floor = np.array([settings.floor_rho_m, settings.floor_phi_rad])
-    ia, ib = np.triu_indices(lines.size, 1)
+    ia, ib = axis_neighbours(values[:, 1], limit * sigma[:, 1], limit * settings.floor_phi_rad)
     d, _ = chart_differences(values[ia], values[ib])
     bound = limit * (sigma[ia] + sigma[ib] + floor)
     near = np.all(np.abs(d) <= bound, axis=1)
     return np.column_stack([ia[near], ib[near]])
+
+
+def axis_neighbours(
+    phi: FloatArray, reach: FloatArray, floor: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (a < b, in ``np.triu_indices`` order) that include every pair whose normals'
+    axes (φ mod π, the chart difference of :func:`chart_differences`) are at most
+    reach_a + reach_b + floor apart; usually far fewer than all pairs.
+
+    A pair is looked for from its line of larger reach r, within 2r + floor of it (and a
+    1e-9 margin for the rounding of the two ways of taking the difference), by a binary
+    search over the sorted axes (three copies, a period apart, for the wrap-around).
+    """
+    n = phi.shape[0]
+    if n < 2 or not (np.all(np.isfinite(phi)) and np.all(np.isfinite(reach))):
+        ia, ib = np.triu_indices(n, 1)
+        return ia, ib
+    axis = np.mod(phi, np.pi)
+    window = np.minimum(2.0 * reach + floor + 1e-9, 0.5 * np.pi)
+    order = np.argsort(axis, kind="stable")
+    ordered = axis[order]
+    copies = np.concatenate([ordered - np.pi, ordered, ordered + np.pi])
+    lo = np.searchsorted(copies, axis - window, side="left")
+    hi = np.searchsorted(copies, axis + window, side="right")
+    counts = hi - lo
+    owner = np.repeat(np.arange(n), counts)
+    offset = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    other = order[(np.repeat(lo, counts) + offset) % n]
+    keep = (other != owner) & (reach[other] <= reach[owner])
+    a, b = np.minimum(owner, other)[keep], np.maximum(owner, other)[keep]
+    key = np.unique(a * n + b)
+    return key // n, key % n
 
 
 def extent_gaps(extents_a: FloatArray, extents_b: FloatArray, lines_a: FloatArray) -> FloatArray:
