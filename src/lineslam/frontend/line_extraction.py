@@ -260,7 +260,7 @@ def _clusters(
 
     r, beams = pts.ranges, pts.beams
     gaps = beams[1:] - beams[:-1]
-    step_xy = np.diff(pts.xy, axis=1)
+    step_xy = pts.xy[:, 1:] - pts.xy[:, :-1]  # np.diff without its per-call overhead
     step_xy *= step_xy
     allowed = np.minimum(r[:-1], r[1:])
     table = _jump_table(step, grazing, max_step)
@@ -271,7 +271,7 @@ def _clusters(
     allowed += noise
     np.maximum(allowed, jump, out=allowed)
     allowed *= allowed
-    cut = (gaps > max_step) | (step_xy.sum(axis=0) > allowed)
+    cut = (gaps > max_step) | (step_xy[0] + step_xy[1] > allowed)  # as .sum(axis=0) adds
     starts = [0, *(cut.nonzero()[0] + 1).tolist()]
 
     joined = False
@@ -488,7 +488,7 @@ def _moments(
     normals[1, 1::2] = np.sin(phi)
     spread = normals.repeat(segments.runs, axis=1)
     spread *= pts.directions
-    c2 = spread.sum(axis=0)
+    c2 = spread[0] + spread[1]  # the same sum as .sum(axis=0), without a reduction
     c2 *= c2
     f = np.zeros((6, m + 1))
     w = f[0, :m]
