@@ -242,3 +242,15 @@ def test_step_without_a_scan_falls_back_to_odometry() -> None:
         out.append(step.motion_source)
     assert out == ["odometry", "odometry", "odometry"]
     assert slam.icp_counts["no scan"] == 2
+
+
+def test_row_sums_equal_numpys_bit_for_bit() -> None:
+    from lineslam.frontend.icp import _row_sums
+
+    rng = np.random.default_rng(5)
+    for k in range(1, 13):
+        for scale in (1e-3, 1.0, 1e4):
+            real = rng.normal(size=(300, k)) * scale * 10.0 ** rng.integers(-3, 4, (300, k))
+            both = real + 1j * rng.normal(size=(300, k)) * scale
+            for values in (real, both, both * 0.0):
+                assert np.array_equal(_row_sums(values), values.sum(axis=1))

@@ -269,7 +269,7 @@ def prepare_reference(
         return ReferenceScan(empty, empty, NearestIndex(empty, use_small_gicp), np.zeros((0, 3)))
     dist, idx = NearestIndex(pts, use_small_gicp).k_nearest(pts, k)
     w = (dist <= params.normal_radius_m).astype(float)  # (n, k)
-    count = w.sum(axis=1)
+    count = _row_sums(w)
     # Neighbours as complex offsets from their query point (the sums stay small and exact
     # enough in one pass): with W = Σw, the centred scatter gives
     # C = Σ w z² − (Σ w z)² / W = (S_xx − S_yy) + 2i S_xy and S_xx + S_yy = Σ w |z|² − |Σ w z|² / W.
@@ -277,11 +277,11 @@ def prepare_reference(
     local = z[idx]
     local -= z[:, None]
     weighted = local * w
-    s1 = weighted.sum(axis=1)
+    s1 = _row_sums(weighted)
     mean = s1 / np.maximum(count, 1.0)
-    c = (weighted * local).sum(axis=1)
+    c = _row_sums(weighted * local)
     c -= s1 * mean
-    trace = (weighted.real * local.real + weighted.imag * local.imag).sum(axis=1)
+    trace = _row_sums(weighted.real * local.real + weighted.imag * local.imag)
     trace -= (s1 * mean.conj()).real
     # Eigenvalues of [[S_xx, S_xy], [S_xy, S_yy]]: (trace ± |C|) / 2. The line direction is at
     # angle α = ½ arg C; the normal is perpendicular to it.
@@ -298,6 +298,27 @@ def prepare_reference(
     lines[:, :2] = ref_normals
     lines[:, 2] = np.einsum("ij,ij->i", ref_normals, ref_pts)
     return ReferenceScan(ref_pts, ref_normals, NearestIndex(ref_pts, use_small_gicp), lines)
+
+
+def _row_sums(values: NDArray[Any]) -> NDArray[Any]:
+    """``values.sum(axis=1)`` of an (n, k) array, bit for bit, by columns: numpy reduces each
+    short row on its own (a slow inner loop per row), here the same additions run down the
+    columns. The order is numpy's pairwise summation for short rows: sequential for fewer
+    than 8 reals; for 4–7 complex values the first four in two pairs, then the rest in turn.
+    Other shapes go to numpy."""
+    k = values.shape[1]
+    if values.dtype == np.float64 and 1 <= k < 8:
+        total = values[:, 0].copy()
+        for j in range(1, k):
+            total += values[:, j]
+        return total
+    if values.dtype == np.complex128 and 4 <= k < 8:
+        total = values[:, 0] + values[:, 1]
+        total += values[:, 2] + values[:, 3]
+        for j in range(4, k):
+            total += values[:, j]
+        return total
+    return np.asarray(values.sum(axis=1))
 
 
 _NAN = float("nan")
