@@ -109,7 +109,7 @@ def test_the_batched_map_equals_placing_each_scan_on_its_own_bit_for_bit() -> No
         pose = np.zeros(3)
         for _ in range(30):
             pose = compose(pose, np.array([*rng.normal(0.0, 0.2, 2), rng.normal(0.0, 0.3)]))
-            n = int(rng.integers(1, 200))  # scans of different sizes share the stack
+            n = int(rng.choice([0, 1, 1, *range(2, 200)]))  # sizes differ, empty, one point
             local.add(pose, rng.uniform(-8.0, 8.0, (n, 2)))
             here = compose(pose, rng.normal(0.0, 0.1, 3))
             fast, slow = local.points_in(here), _points_in_by_rebuild(local, here)

@@ -17,7 +17,7 @@ from collections import deque
 import numpy as np
 
 from lineslam.arrays import FloatArray
-from lineslam.geometry import inverse, wrap_scalar
+from lineslam.geometry import inverse, transform_points, wrap_scalar
 
 
 class LocalPointMap:
@@ -56,7 +56,9 @@ class LocalPointMap:
         points)`` and keeping the first point of each voxel of the stack (newest scan first):
         ⊖pose is computed once, every scan is turned by one batched matrix product (the same
         2×2 product per point as a scan's own), and the voxels are told apart by one integer
-        key per point instead of ``np.unique`` over rows, which sorts a structured view."""
+        key per point instead of ``np.unique`` over rows, which sorts a structured view.
+        A scan of one point is placed on its own: numpy multiplies a lone point by another
+        BLAS kernel (a vector product), whose rounding differs."""
         if not self._scans:
             return np.zeros((0, 2))
         scans = list(reversed(self._scans))
@@ -66,6 +68,7 @@ class LocalPointMap:
         turn = np.empty((len(scans), 2, 2))
         shift = np.empty((len(scans), 1, 2))
         valid = np.zeros((len(scans), width), dtype=bool)
+        thetas: list[float] = []
         # between(pose, b) = compose(inverse(pose), b), in compose's own float arithmetic.
         xa, ya, ta = inverse(pose)[0].tolist()
         c, s = float(np.cos(ta)), float(np.sin(ta))
@@ -73,6 +76,7 @@ class LocalPointMap:
             (scan_pose.tolist(), points, path) for scan_pose, points, path in scans
         ):
             theta = wrap_scalar(ta + tb)
+            thetas.append(theta)
             cos_t, sin_t = np.cos(theta), np.sin(theta)
             turn[i] = ((cos_t, sin_t), (-sin_t, cos_t))  # rotation(θ)ᵀ
             shift[i, 0] = (xa + c * xb - s * yb, ya + s * xb + c * yb)
@@ -80,6 +84,9 @@ class LocalPointMap:
             valid[i, : counts[i]] = True
         moved = stack @ turn
         moved += shift
+        for i in (i for i, n in enumerate(counts) if n == 1):
+            place = np.array([shift[i, 0, 0], shift[i, 0, 1], thetas[i]])  # between(pose, b)
+            moved[i, :1] = transform_points(place, scans[i][1])
         pts = moved[valid]
         if self.voxel_m <= 0.0:
             return pts
