@@ -63,6 +63,22 @@ def record(
         )
         return result
 
+    import lineslam.frontend.icp_failure as failure_module
+
+    original_reseeds = failure_module.match_with_reseeds
+
+    def reseeds_spy(*args: Any, **kwargs: Any) -> Any:
+        result, index = original_reseeds(*args, **kwargs)
+        # The winner's figures (the spy above saw the last of several runs).
+        current.update(
+            rms_m=result.rms_m,
+            correspondences=result.correspondences,
+            overlap=result.overlap,
+            seed_index=index,
+        )
+        return result, index
+
+    failure_module.match_with_reseeds = reseeds_spy  # type: ignore[assignment]
     original_information = s2m_module.ScanToMapMatcher._information
 
     def information_spy(self: Any, h: Any, u: Any) -> Any:
@@ -127,7 +143,7 @@ def record(
         "matched": np.array([r["matched"] for r in rows], dtype=bool),
     }
     if model == "icp":
-        for key in ("rms_m", "correspondences", "overlap"):
+        for key in ("rms_m", "correspondences", "overlap", "seed_index"):
             arrays[key] = np.array([float(r.get(key, np.nan)) for r in rows])
     else:
         arrays["hessian"] = np.array(

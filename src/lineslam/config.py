@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from lineslam.errors import ConfigError
 from lineslam.frontend.icp import IcpParams
+from lineslam.frontend.icp_failure import IcpRecoveryParams
 from lineslam.frontend.line_extraction import LineExtractionParams
 from lineslam.frontend.scan_to_map import ScanToMapParams
 from lineslam.sim.robot import SimConfig
@@ -42,6 +43,9 @@ class MotionConfig(_Section):
     model: Literal["odometry", "icp", "scan_to_map"] = "odometry"
     #: Scan matching when ``model`` is "icp" (see lineslam.frontend.icp).
     icp: IcpParams = IcpParams()
+    #: ICP's gross-failure recovery: extra seeds chosen by a robust score, and a covariance
+    #: widened at low overlap (lineslam.frontend.icp_failure; off unless configured).
+    icp_recovery: IcpRecoveryParams = IcpRecoveryParams()
     #: Scan-to-map matching when ``model`` is "scan_to_map" (lineslam.frontend.scan_to_map).
     scan_to_map: ScanToMapParams = ScanToMapParams()
     #: ICP: use the odometry increment and its Q (above) as a prior, not only as the seed, so

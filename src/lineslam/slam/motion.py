@@ -147,6 +147,10 @@ class IcpMotion:
         self._local_map: LocalPointMap | None = None
         self._pose = np.zeros(3)
         self._heading_z: deque[float] = deque(maxlen=100)
+        #: The last used match (the constant-velocity seed of icp_recovery); None after a
+        #: fallback. ``reseeded``: matches won by a seed other than the odometry's.
+        self._last_match: FloatArray | None = None
+        self.reseeded = 0
         if motion.icp.local_map_m > 0.0:
             from lineslam.frontend.local_map import LocalPointMap
 
@@ -210,7 +214,7 @@ class IcpMotion:
         """The increment between the previous step's scan and this one by ICP, seeded (and,
         with odometry, regularized) by the odometry increment; the odometry itself when the
         match is poor. Returns (u, Q, "icp" or "odometry")."""
-        from lineslam.frontend.icp import icp
+        from lineslam.frontend.icp_failure import match_with_reseeds, support_inflation
         from lineslam.frontend.line_extraction import scan_points
 
         reference = self._reference
@@ -221,7 +225,11 @@ class IcpMotion:
             self.counts["no scan"] += 1
             return u_odom, q_odom, "odometry"
         prior = q_odom if has_odometry and self.motion.icp_prior else None
-        result = icp(reference, points, u_odom, self.motion.icp, prior)
+        recovery = self.motion.icp_recovery
+        result, seed_index = match_with_reseeds(
+            reference, points, u_odom, self.motion.icp, recovery, prior, self._last_match
+        )
+        result = support_inflation(result, recovery)
         if result.ok and has_odometry and self._heading_outlier(result.delta, u_odom, q_odom):
             result = replace(result, ok=False, reason="turns unlike the odometry")
         if (
@@ -235,9 +243,12 @@ class IcpMotion:
         if not result.ok:
             self.keep_reference(scan, points, u_odom)
             self.counts[result.reason] += 1
+            self._last_match = None
             return u_odom, q_odom, "odometry"
         self.keep_reference(scan, points, result.delta)
         self.counts["icp"] += 1
+        self._last_match = result.delta
+        self.reseeded += seed_index > 0
         return result.delta, result.covariance, "icp"
 
 
