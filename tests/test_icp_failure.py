@@ -149,7 +149,9 @@ def test_low_overlap_inflates_the_covariance() -> None:
     low = support_inflation(_result(0.3), p)
     np.testing.assert_allclose(low.covariance, _result(0.3).covariance * 4.0)
     # at or above the threshold, or with the option off: unchanged
-    np.testing.assert_array_equal(support_inflation(_result(0.6), p).covariance, _result(0.6).covariance)
+    np.testing.assert_array_equal(
+        support_inflation(_result(0.6), p).covariance, _result(0.6).covariance
+    )
     off = support_inflation(_result(0.3), IcpRecoveryParams())
     np.testing.assert_array_equal(off.covariance, _result(0.3).covariance)
 
