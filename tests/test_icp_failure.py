@@ -201,3 +201,33 @@ def test_the_motion_input_recovers_the_fast_turn() -> None:
         errors[name] = (_heading_error_deg(delta, u), matcher.reseeded)
     assert errors["plain"][0] > 10.0 and errors["plain"][1] == 0
     assert errors["recovered"][0] < 0.5 and errors["recovered"][1] == 1
+
+
+def test_a_refinement_in_the_same_basin_does_not_replace_the_odometry_match() -> None:
+    """``other_basin_deg``: a winner within that heading of the first match is the same basin."""
+    reference, points, _, odom = _fast_turn(40.0, seed_short_deg=20.0)
+    single = icp(reference, points, odom, PARAMS)
+    # The right basin is 30° from the wrong one: a 40° rule makes it "the same".
+    same = RESEED.model_copy(update={"other_basin_deg": 40.0})
+    result, index = match_with_reseeds(reference, points, odom, PARAMS, same)
+    assert index == 0
+    np.testing.assert_array_equal(result.delta, single.delta)
+    other = RESEED.model_copy(update={"other_basin_deg": 2.0})
+    assert match_with_reseeds(reference, points, odom, PARAMS, other)[1] > 0
+
+
+def test_the_laser_log_default_recovers_the_fast_turn() -> None:
+    """The recovery configured for laser logs (sources/recommended.py) fires on the synthetic
+    fast turn: the wrong match turned 10° away from its seed."""
+    from lineslam.config import load_config
+    from lineslam.sources.recommended import recommended_config
+
+    config = load_config(None, {}, base=recommended_config("carmen"))
+    recovery = config.motion.icp_recovery
+    assert recovery.reseeding
+    reference, points, truth, odom = _fast_turn(40.0, seed_short_deg=20.0)
+    result, index = match_with_reseeds(reference, points, odom, PARAMS, recovery)
+    assert index > 0
+    assert _heading_error_deg(result.delta, truth) < 0.5
+    # The simulator's config has none (its motion input is not laser ICP).
+    assert not load_config(None, {}, base=recommended_config("sim")).motion.icp_recovery.reseeding

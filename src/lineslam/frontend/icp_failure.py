@@ -80,6 +80,13 @@ class IcpRecoveryParams(BaseModel):
         description="another seed's match replaces the odometry's only with at least this "
         "share of its points on a wall: below, the scene is too poorly seen to tell basins apart",
     )
+    other_basin_deg: float = Field(
+        0.0,
+        ge=0.0,
+        description="a match whose heading lies within this of the odometry-seeded one is the "
+        "same basin (the difference is convergence noise, not a gross failure) and does not "
+        "replace it (0: any may)",
+    )
     low_overlap: float = Field(
         0.0,
         ge=0.0,
@@ -119,6 +126,13 @@ def _weak(result: IcpResult, seed: FloatArray, share: float, p: IcpRecoveryParam
         return True
     turned = abs(float(wrap_angle(float(result.delta[2]) - float(seed[2]))))
     return p.reseed_turned_deg > 0.0 and turned >= math.radians(p.reseed_turned_deg)
+
+
+def _other_basin(result: IcpResult, first: IcpResult, p: IcpRecoveryParams) -> bool:
+    if p.other_basin_deg <= 0.0 or not first.ok:
+        return True
+    turned = abs(float(wrap_angle(float(result.delta[2]) - float(first.delta[2]))))
+    return turned >= math.radians(p.other_basin_deg)
 
 
 def extra_seeds(
@@ -161,7 +175,7 @@ def match_with_reseeds(
     threshold = max(best_share + recovery.score_margin, recovery.min_winner_share)
     for k, start in enumerate(extra_seeds(seed, last_increment, recovery), start=1):
         result = icp_module.icp(reference, points, start, params, seed_covariance)
-        if not result.ok:
+        if not result.ok or not _other_basin(result, first, recovery):
             continue
         share = inlier_share(reference, points, result.delta, d)
         if share > threshold:

@@ -81,6 +81,26 @@ _REAL_ODOMETRY: dict[str, Any] = {
             "min_sigma_xy_m": 0.0,
             "min_sigma_theta_deg": 0.0,
         },
+        # Gross-failure recovery (frontend/icp_failure.py, issue 11): a match that turned ≥ 3°
+        # away from its odometry seed (or failed) is tried again from the seed turned by ±10°,
+        # and a result in another basin (≥ 2° from the first) with ≥ 0.05 more of its points
+        # within 5 cm of a wall (and ≥ 0.4 in all) replaces it. Over the seven development
+        # logs this changes one match: Freiburg campus step 207, where the odometry-seeded
+        # match turns 4.6° too far (confirmed against the scans at the reference poses) at
+        # 0.43 of its points on a wall, against 0.57 from the −10° seed. SLAM ATE Freiburg
+        # campus 1.56 → 1.05 m (NEES inside 99% 0.17 → 0.21); the six others identical
+        # (Intel relation error 0.0315 m). Measured and not taken: trying the seeds whenever
+        # the share is below 0.6 (Infinite Corridor 5.95 → 9.97 m from one better match at step
+        # 1576, Freiburg 079 0.36 → 0.63), without the 2° basin rule (Freiburg 079 0.58 m),
+        # and the covariance × (0.6 / overlap)² at low overlap (Belgioioso 0.118 → 0.31 m).
+        "icp_recovery": {
+            "reseed_deg": [-10.0, 10.0],
+            "reseed_below_share": 0.0,
+            "reseed_turned_deg": 3.0,
+            "other_basin_deg": 2.0,
+            "score_margin": 0.05,
+            "min_winner_share": 0.4,
+        },
     },
     # Real scans hold clutter (people, chairs, glass): a line must be seen three times before it
     # enters the map, and lines predicted in view but missed three times in a row are deleted.
