@@ -11,8 +11,10 @@ Runs each building at stage ``predict`` (the motion input alone, no SLAM) and wr
 - ``u`` (N−1, 3), ``cov`` (N−1, 3, 3): the increment and covariance the filter was given;
 - ``u_odom``, ``q_odom``: the wheel-odometry increment and its Q (the matcher's seed / prior);
 - ``matched`` (N−1,) bool: the matcher's result was used (else the step fell back to odometry);
-- ICP: ``rms_m``, ``correspondences``, ``overlap``; scan-to-map: ``hessian`` (the raw (x, y, θ)
-  block of small_gicp's H, NaN on fallback), ``u_match`` (the match before odometry fusion).
+- ICP: ``rms_m``, ``correspondences``, ``overlap`` (of the winning match), ``seed_index`` (0: the
+  odometry seed won; 1…: an extra seed of motion.icp_recovery); scan-to-map: ``hessian``
+  (the raw (x, y, θ) block of small_gicp's H, NaN on fallback), ``u_match`` (the match before
+  odometry fusion).
 
 For ICP, record with ``motion.icp.covariance_scale=1`` and zero floors (the default here) so
 ``cov`` is the raw (Λ_icp + prior)⁻¹: the increment itself does not depend on those settings.
