@@ -11,8 +11,10 @@ Runs each building at stage ``predict`` (the motion input alone, no SLAM) and wr
 - ``u`` (N−1, 3), ``cov`` (N−1, 3, 3): the increment and covariance the filter was given;
 - ``u_odom``, ``q_odom``: the wheel-odometry increment and its Q (the matcher's seed / prior);
 - ``matched`` (N−1,) bool: the matcher's result was used (else the step fell back to odometry);
-- ICP: ``rms_m``, ``correspondences``, ``overlap``; scan-to-map: ``hessian`` (the raw (x, y, θ)
-  block of small_gicp's H, NaN on fallback), ``u_match`` (the match before odometry fusion).
+- ICP: ``rms_m``, ``correspondences``, ``overlap`` (of the winning match), ``seed_index`` (0: the
+  odometry seed won; 1…: an extra seed of motion.icp_recovery); scan-to-map: ``hessian``
+  (the raw (x, y, θ) block of small_gicp's H, NaN on fallback), ``u_match`` (the match before
+  odometry fusion).
 
 For ICP, record with ``motion.icp.covariance_scale=1`` and zero floors (the default here) so
 ``cov`` is the raw (Λ_icp + prior)⁻¹: the increment itself does not depend on those settings.
@@ -63,6 +65,22 @@ def record(
         )
         return result
 
+    import lineslam.frontend.icp_failure as failure_module
+
+    original_reseeds = failure_module.match_with_reseeds
+
+    def reseeds_spy(*args: Any, **kwargs: Any) -> Any:
+        result, index = original_reseeds(*args, **kwargs)
+        # The winner's figures (the spy above saw the last of several runs).
+        current.update(
+            rms_m=result.rms_m,
+            correspondences=result.correspondences,
+            overlap=result.overlap,
+            seed_index=index,
+        )
+        return result, index
+
+    failure_module.match_with_reseeds = reseeds_spy  # type: ignore[assignment]
     original_information = s2m_module.ScanToMapMatcher._information
 
     def information_spy(self: Any, h: Any, u: Any) -> Any:
@@ -127,7 +145,7 @@ def record(
         "matched": np.array([r["matched"] for r in rows], dtype=bool),
     }
     if model == "icp":
-        for key in ("rms_m", "correspondences", "overlap"):
+        for key in ("rms_m", "correspondences", "overlap", "seed_index"):
             arrays[key] = np.array([float(r.get(key, np.nan)) for r in rows])
     else:
         arrays["hessian"] = np.array(
