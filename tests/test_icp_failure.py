@@ -28,14 +28,18 @@ PARAMS = IcpParams()
 RESEED = IcpRecoveryParams(reseed_deg=(-10.0, 10.0), score_margin=0.05, min_winner_share=0.4)
 
 
-def _polygon_room(sides: int = 12, radius: float = 5.0, spacing: float = 0.05) -> np.ndarray:
+def _polygon_room(
+    sides: int = 12, radius: float = 5.0, spacing: float = 0.05, uneven: float = 0.0
+) -> np.ndarray:
     """Points on the walls of a regular polygon room (rotationally symmetric by 360°/sides)
-    with one straight stub inside that breaks the symmetry."""
+    with one straight stub inside that breaks the symmetry; ``uneven`` moves each corner
+    radially by up to that fraction of the radius (a nearly symmetric room)."""
+    corners = radius * (1.0 + uneven * np.random.default_rng(1).uniform(-1.0, 1.0, sides))
     parts = []
     for k in range(sides):
         a0, a1 = 2 * math.pi * k / sides, 2 * math.pi * (k + 1) / sides
-        p0 = radius * np.array([math.cos(a0), math.sin(a0)])
-        p1 = radius * np.array([math.cos(a1), math.sin(a1)])
+        p0 = corners[k] * np.array([math.cos(a0), math.sin(a0)])
+        p1 = corners[(k + 1) % sides] * np.array([math.cos(a1), math.sin(a1)])
         t = np.linspace(0.0, 1.0, int(np.linalg.norm(p1 - p0) / spacing), endpoint=False)
         parts.append(p0 + t[:, None] * (p1 - p0))
     t = np.linspace(0.0, 1.0, 50)
@@ -43,11 +47,11 @@ def _polygon_room(sides: int = 12, radius: float = 5.0, spacing: float = 0.05) -
     return np.vstack(parts)
 
 
-def _fast_turn(turn_deg: float, seed_short_deg: float, seed: int = 3):
+def _fast_turn(turn_deg: float, seed_short_deg: float, seed: int = 3, uneven: float = 0.0):
     """Reference and new scan of the polygon room across a fast turn, and an odometry seed that
     under-rotates by ``seed_short_deg``."""
     rng = np.random.default_rng(seed)
-    world = _polygon_room()
+    world = _polygon_room(uneven=uneven)
     a = np.array([0.3, -0.2, 0.4])
     u = np.array([0.1, 0.05, math.radians(turn_deg)])
     b = compose(a, u)
@@ -104,6 +108,20 @@ def test_reseeding_off_or_not_triggered_is_the_single_match() -> None:
     # ... but its heading moved 10° from the seed: that trigger fires.
     turned = RESEED.model_copy(update={"reseed_below_share": 0.0, "reseed_turned_deg": 5.0})
     _, index = match_with_reseeds(reference, points, odom, PARAMS, turned)
+    assert index > 0
+    # The turn trigger gated by the share: the wrong match (0.93 on a wall) passes a 0.9 gate
+    # untried and is tried below a 0.95 one.
+    gated = turned.model_copy(update={"reseed_turned_below_share": 0.9})
+    result, index = match_with_reseeds(reference, points, odom, PARAMS, gated)
+    assert index == 0
+    np.testing.assert_array_equal(result.delta, single.delta)
+    _, index = match_with_reseeds(
+        reference,
+        points,
+        odom,
+        PARAMS,
+        gated.model_copy(update={"reseed_turned_below_share": 0.95}),
+    )
     assert index > 0
 
 
@@ -218,16 +236,25 @@ def test_a_refinement_in_the_same_basin_does_not_replace_the_odometry_match() ->
 
 def test_the_laser_log_default_recovers_the_fast_turn() -> None:
     """The recovery configured for laser logs (sources/recommended.py) fires on the synthetic
-    fast turn: the wrong match turned 10° away from its seed."""
+    fast turn in a nearly symmetric room: the wrong match turned 10° away from its seed and
+    has under 0.6 of its points on a wall. In the exactly symmetric room the wrong match lies
+    on its walls (0.93): the default trusts it, as it trusts Intel's matches that turned far
+    from a poor odometry seed."""
     from lineslam.config import load_config
     from lineslam.sources.recommended import recommended_config
 
     config = load_config(None, {}, base=recommended_config("carmen"))
     recovery = config.motion.icp_recovery
     assert recovery.reseeding
-    reference, points, truth, odom = _fast_turn(40.0, seed_short_deg=20.0)
+    reference, points, truth, odom = _fast_turn(40.0, seed_short_deg=20.0, uneven=0.02)
+    single = icp(reference, points, odom, PARAMS)
+    assert _heading_error_deg(single.delta, truth) > 25.0
+    assert inlier_share(reference, points, single.delta, recovery.inlier_distance_m) < 0.6
     result, index = match_with_reseeds(reference, points, odom, PARAMS, recovery)
     assert index > 0
     assert _heading_error_deg(result.delta, truth) < 0.5
+    reference, points, truth, odom = _fast_turn(40.0, seed_short_deg=20.0)
+    _, index = match_with_reseeds(reference, points, odom, PARAMS, recovery)
+    assert index == 0
     # The simulator's config has none (its motion input is not laser ICP).
     assert not load_config(None, {}, base=recommended_config("sim")).motion.icp_recovery.reseeding

@@ -30,6 +30,7 @@ it from sources/recommended.py.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -63,6 +64,14 @@ class IcpRecoveryParams(BaseModel):
         0.0,
         ge=0.0,
         description="… or when it turned this much away from its seed (0: no such trigger)",
+    )
+    reseed_turned_below_share: float = Field(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        description="… the turn trigger fires only for a match with fewer of its points on a "
+        "wall than this (1: any): a match that lies on its walls is in the right basin even "
+        "when it turned far from a poor odometry seed",
     )
     inlier_distance_m: float = Field(
         0.05, gt=0.0, description="a scan point within this of a reference wall is an inlier"
@@ -120,12 +129,19 @@ def inlier_share(
     return float(np.mean(near & (residual < distance)))
 
 
-def _weak(result: IcpResult, seed: FloatArray, share: float, p: IcpRecoveryParams) -> bool:
-    """The odometry-seeded match may sit in a wrong basin: worth trying other seeds."""
-    if not result.ok or share < p.reseed_below_share:
+def _weak(
+    result: IcpResult, seed: FloatArray, share: Callable[[], float], p: IcpRecoveryParams
+) -> bool:
+    """The odometry-seeded match may sit in a wrong basin: worth trying other seeds.
+    ``share`` computes the match's :func:`inlier_share`, only when a trigger needs it."""
+    if not result.ok:
+        return True
+    if p.reseed_below_share > 0.0 and share() < p.reseed_below_share:
         return True
     turned = abs(float(wrap_angle(float(result.delta[2]) - float(seed[2]))))
-    return p.reseed_turned_deg > 0.0 and turned >= math.radians(p.reseed_turned_deg)
+    if p.reseed_turned_deg <= 0.0 or turned < math.radians(p.reseed_turned_deg):
+        return False
+    return p.reseed_turned_below_share >= 1.0 or share() < p.reseed_turned_below_share
 
 
 def _other_basin(result: IcpResult, first: IcpResult, p: IcpRecoveryParams) -> bool:
@@ -168,9 +184,16 @@ def match_with_reseeds(
     if not recovery.reseeding:
         return first, 0
     d = recovery.inlier_distance_m
-    best_share = inlier_share(reference, points, first.delta, d) if first.ok else -1.0
-    if not _weak(first, seed, best_share, recovery):
+    shares: list[float] = []
+
+    def first_share() -> float:
+        if not shares:
+            shares.append(inlier_share(reference, points, first.delta, d) if first.ok else -1.0)
+        return shares[0]
+
+    if not _weak(first, seed, first_share, recovery):
         return first, 0
+    best_share = first_share()
     best, best_index = first, 0
     threshold = max(best_share + recovery.score_margin, recovery.min_winner_share)
     for k, start in enumerate(extra_seeds(seed, last_increment, recovery), start=1):

@@ -93,10 +93,16 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # the share is below 0.6 (Infinite Corridor 5.95 → 9.97 m from one better match at step
         # 1576, Freiburg 079 0.36 → 0.63), without the 2° basin rule (Freiburg 079 0.58 m),
         # and the covariance × (0.6 / overlap)² at low overlap (Belgioioso 0.118 → 0.31 m).
+        # The turn trigger is for matches with under 0.6 of their points on a wall: Intel's
+        # wheel odometry is often 3° off, so 372 of its 909 matches turned that far and were
+        # tried again (ICP CPU 0.9 → 2.1 s) though none lost; 59 have a share under 0.6. Over the
+        # seven logs the only winners (Freiburg campus: a first match at 0.43, and one that had
+        # failed) stay triggered, so every result is unchanged.
         "icp_recovery": {
             "reseed_deg": [-10.0, 10.0],
             "reseed_below_share": 0.0,
             "reseed_turned_deg": 3.0,
+            "reseed_turned_below_share": 0.6,
             "other_basin_deg": 2.0,
             "score_margin": 0.05,
             "min_winner_share": 0.4,
