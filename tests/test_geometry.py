@@ -180,6 +180,36 @@ def test_wrap_scalar_is_wrap_angle_bit_for_bit(a: float) -> None:
     assert np.float64(g.wrap_scalar(a)).tobytes() == g.wrap_angle(a).tobytes()
 
 
+def test_wrap_angle_of_arrays_is_the_mod_formula_bit_for_bit() -> None:
+    """The fast path (a ``where`` instead of np.mod) gives np.mod's bits, in range and out of
+    it, at the edges (±π, ±2π from π, signed zeros, subnormals) and for NaN and ±inf."""
+    rng = np.random.default_rng(7)
+    two_pi = 2.0 * np.pi
+    steps = np.arange(-40, 41)
+    edges = np.concatenate(
+        [
+            [0.0, -0.0, np.pi, -np.pi, two_pi, -two_pi, 5e-324, -5e-324, 1e-300, -1e-300],
+            np.pi + steps * np.spacing(np.pi),
+            -np.pi + steps * np.spacing(np.pi),
+            np.pi - two_pi + steps * np.spacing(two_pi),
+            np.pi + two_pi + steps * np.spacing(two_pi),
+            [np.nan, np.inf, -np.inf],
+        ]
+    )
+    samples = [
+        rng.uniform(-np.pi, np.pi, 5000),
+        rng.uniform(-4 * np.pi, 4 * np.pi, 5000),
+        rng.normal(size=5000) * 1e-9,
+        edges,
+        rng.uniform(-np.pi, np.pi, (40, 50)),
+        *(rng.uniform(-2 * np.pi, 2 * np.pi, size) for size in range(70)),
+    ]
+    with np.errstate(invalid="ignore"):
+        for a in samples:
+            want = np.pi - np.mod(np.pi - a, two_pi)
+            assert np.asarray(g.wrap_angle(a)).tobytes() == np.asarray(want).tobytes()
+
+
 def test_compound_and_inverse_in_floats_match_the_array_formulas() -> None:
     rng = np.random.default_rng(3)
     for _ in range(200):

@@ -16,15 +16,23 @@ from numpy.typing import ArrayLike
 
 from lineslam.arrays import FloatArray
 
+_TWO_PI = 2.0 * math.pi
+#: From this many angles on, ``wrap_angle`` takes its fast path (below, np.mod is cheaper).
+_WRAP_FAST_SIZE = 32
+
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
-    """Wrap angles into (−π, π]."""
+    """Wrap angles into (−π, π]: π − ((π − a) mod 2π).
+
+    np.mod costs about 10 ns an angle (fmod). Where every |π − a| < 2π, fmod(y, 2π) is y
+    itself, and np.mod moves a negative one up by one 2π (one rounded addition), so the
+    ``where`` below gives the same bits; otherwise np.mod does it (and NaN and ±inf go there).
+    """
     a = np.asarray(angle, dtype=float)
-    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    return wrapped
-
-
-_TWO_PI = 2.0 * math.pi
+    y = np.pi - a
+    if y.size < _WRAP_FAST_SIZE or not np.abs(y).max() < _TWO_PI:
+        return np.pi - np.mod(y, _TWO_PI)
+    return np.pi - np.where(y < 0.0, y + _TWO_PI, y)
 
 
 def wrap_scalar(angle: float) -> float:

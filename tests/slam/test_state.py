@@ -61,8 +61,11 @@ def test_predict_equals_dense_formula_and_touches_only_robot_rows() -> None:
     g[:3] = j2
     np.testing.assert_allclose(state.x[:3], pose)
     np.testing.assert_allclose(state.x[3:], x0[3:])
+    # The robot–feature cross blocks as read from the lower triangle (before P mirrors it).
+    cross = state.robot_feature_covariances(np.arange(6))
     np.testing.assert_allclose(state.P, f @ p0 @ f.T + g @ q @ g.T, atol=1e-14)
     np.testing.assert_array_equal(state.P[3:, 3:], p0[3:, 3:])
+    np.testing.assert_array_equal(cross, state.P[:3, 3:].reshape(3, 6, 2).transpose(1, 0, 2))
 
 
 def test_predict_grows_pose_uncertainty() -> None:

@@ -46,7 +46,7 @@ class LineModel:
         v[..., 0] = sign * z[:, None, 0] - predicted[None, :, 0]
         v[..., 1] = wrap_angle(np.where(flip, dphi - np.pi, dphi))
         # (−ρ, φ+π) has Jacobian D = diag(−1, 1): only the ρ–φ cross terms change sign.
-        r_aligned = np.broadcast_to(r[:, None], (*dphi.shape, 2, 2)).copy()
+        r_aligned = np.repeat(r[:, None], dphi.shape[1], axis=1)  # (m, n, 2, 2), one copy
         r_aligned[..., 0, 1] *= sign
         r_aligned[..., 1, 0] *= sign
         return v, r_aligned

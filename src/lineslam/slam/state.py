@@ -6,15 +6,17 @@ to which feature (open_vins' StateHelper idea). Layout of x (N = 3 + 2n):
 
     x = [x_r (3) | f_0 (2) | f_1 (2) | ... | f_{n−1} (2)]
 
-Costs: predict O(N) (only the robot rows and columns change), augment O(k·N) for k new
+Costs: predict O(N) (only the robot block and columns change), augment O(k·N) for k new
 features (P is kept in a buffer with spare capacity, so growing does not copy N² entries),
 update O(m·N²) for m observations, never building a dense N×N Jacobian.
 
 Storage of P. The buffer is Fortran-ordered and the update is a BLAS ``dsyrk`` downdate of its
 lower triangle in place (no N×N temporary, half the arithmetic and half the memory traffic of a
-full update): the lower triangle (i ≥ j) and the robot rows and columns are always current; the
-rest of the upper triangle is brought up to date only when the whole P is asked for (``P``).
-Every reader inside this class takes what it needs from the lower triangle.
+full update): the lower triangle (i ≥ j) and the robot block are always current; the upper
+triangle, the robot rows included, is brought up to date only when the whole P is asked for
+(``P``). Every reader inside this class takes what it needs from the lower triangle, so the
+prediction writes only the robot columns (contiguous in the buffer) and no step writes or reads
+the robot rows (one cache line per column of P: 2,000 lines at n = 1,000, each a miss).
 """
 
 from __future__ import annotations
@@ -100,7 +102,7 @@ class JointState:
         cap = POSE_DIM + FEATURE_DIM * max(capacity, 1)
         self._x = np.zeros(cap)
         self._P = np.zeros((cap, cap), order="F")
-        self._upper_stale = False  # the upper triangle (beyond the robot rows) lags the lower
+        self._upper_stale = False  # the upper triangle (robot rows included) lags the lower
         self._dim = POSE_DIM
         self._x[:POSE_DIM] = np.asarray(pose, dtype=float)
         if covariance is not None:
@@ -190,7 +192,7 @@ class JointState:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
         idx = np.asarray(indices, dtype=int)
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
+        return np.ascontiguousarray(self._P[cols, :POSE_DIM].transpose(0, 2, 1))
 
     def robot_feature_blocks(self, indices: Indices) -> FloatArray:
         """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
@@ -217,7 +219,9 @@ class JointState:
     def predict(self, u: FloatArray, q: FloatArray) -> None:
         """x_r ← x_r ⊕ u;  P ← F P Fᵀ + G Q Gᵀ with F = blockdiag(J1⊕, I), G = [J2⊕; 0].
 
-        Only the robot block and the robot–map cross blocks change: O(N).
+        Only the robot block and the robot–map cross blocks change: O(N), and of the cross
+        blocks only the lower triangle's robot columns are written (the upper triangle's robot
+        rows are mirrored when the whole P is asked for).
         """
         n = self._dim
         new_pose, j1, j2 = compound(self._x[:POSE_DIM], u)
@@ -227,9 +231,8 @@ class JointState:
         self._P[:POSE_DIM, :POSE_DIM] = 0.5 * (p_rr + p_rr.T)
         if n > POSE_DIM:
             # From the robot columns (contiguous in the Fortran buffer), not the strided rows.
-            cross_t = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
-            self._P[POSE_DIM:n, :POSE_DIM] = cross_t
-            self._P[:POSE_DIM, POSE_DIM:n] = cross_t.T
+            self._P[POSE_DIM:n, :POSE_DIM] = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
+            self._upper_stale = True
 
     # -- augmentation -----------------------------------------------------------------------
 
@@ -265,7 +268,9 @@ class JointState:
         n = self._dim
         self._reserve(n + FEATURE_DIM * k)
         new = slice(n, n + FEATURE_DIM * k)
-        cross = g_r @ self._P[:POSE_DIM, :n]  # (2k, N): G_x P with G_x touching only x_r
+        # (2k, N): G_x P with G_x touching only x_r. P's robot rows, from its robot columns
+        # (lower triangle) laid out as the rows are in the buffer (the same BLAS call, bits).
+        cross = g_r @ np.asfortranarray(self._P[:n, :POSE_DIM].T)
         self._x[new] = values.ravel()
         self._P[new, :n] = cross
         self._P[:n, new] = cross.T
@@ -455,15 +460,15 @@ def _kalman_downdate(
     x: FloatArray, p_buf: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
 ) -> float:
     """x ← x + W L⁻¹ v, P ← P − W Wᵀ (lower triangle, dsyrk) for S = L Lᵀ and W = P Hᵀ L⁻ᵀ;
-    the robot rows and block are kept whole. Returns the NIS vᵀ S⁻¹ v."""
+    the robot block is kept whole. Returns the NIS vᵀ S⁻¹ v."""
     p = p_buf[:n, :n]
     l_inv = _inverse_cholesky(s)
-    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
+    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ (Fortran-ordered)
     white = l_inv @ np.ravel(innov)
     x[:n] += w @ white
-    syrk_lower_inplace(p_buf, n, w, -1.0)
-    # Keep the robot rows and the robot block whole (predict and augment read them).
-    p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+    # dsyrk is faster on W with each state row's 2m entries contiguous (one small copy).
+    syrk_lower_inplace(p_buf, n, np.ascontiguousarray(w), -1.0)
+    # Keep the robot block whole (predict reads it so).
     p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
     return float(white @ white)
 
