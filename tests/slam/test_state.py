@@ -151,8 +151,15 @@ def test_batched_update_equals_sequential_in_linear_case() -> None:
     np.testing.assert_allclose(batch.P, seq.P, atol=1e-9)
 
 
-def test_update_equals_dense_kalman_formula_and_stays_symmetric_psd() -> None:
+@pytest.mark.parametrize("history", ["augmented", "predicted", "updated"])
+def test_update_equals_dense_kalman_formula_and_stays_symmetric_psd(history: str) -> None:
+    """From a fresh map, after a prediction (P's robot rows not yet mirrored) and after an
+    update (P's upper triangle not yet mirrored): the update reads P the same way."""
     state, idx, h_r, h_f, r, v = linear_case(3, RNG)
+    if history != "augmented":
+        state.predict(np.array([0.1, 0.02, 0.05]), np.diag([1e-3, 1e-3, 1e-4]))
+    if history == "updated":
+        state.update(idx[:1], v[:1] * 0.5, h_r[:1], h_f[:1], r[:1] * 4.0)
     n = state.dim
     h = np.zeros((6, n))
     for i, j in enumerate(idx):
@@ -162,7 +169,7 @@ def test_update_equals_dense_kalman_formula_and_stays_symmetric_psd() -> None:
     r_big = np.zeros((6, 6))
     for i in range(3):
         r_big[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = r[i]
-    p0, x0 = state.P.copy(), state.x.copy()
+    p0, x0 = state.copy().P.copy(), state.x.copy()  # the copy mirrors P, not the state
     s = h @ p0 @ h.T + r_big
     k = p0 @ h.T @ np.linalg.inv(s)
     report = state.update(idx, v, h_r, h_f, r)

@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,7 +32,7 @@ from scipy.linalg.lapack import dpotrf, dtrtri
 
 from lineslam.arrays import FloatArray
 from lineslam.features import FEATURE_DIM, FeatureKind, model_for
-from lineslam.geometry import compound, wrap_angle
+from lineslam.geometry import compound, wrap_scalar
 from lineslam.slam.blas import syrk_lower_inplace
 
 POSE_DIM = 3
@@ -103,6 +104,7 @@ class JointState:
         self._x = np.zeros(cap)
         self._P = np.zeros((cap, cap), order="F")
         self._upper_stale = False  # the upper triangle (robot rows included) lags the lower
+        self._robot_rows_stale = False  # only the robot rows of the upper triangle lag
         self._dim = POSE_DIM
         self._x[:POSE_DIM] = np.asarray(pose, dtype=float)
         if covariance is not None:
@@ -140,10 +142,13 @@ class JointState:
     @property
     def P(self) -> FloatArray:
         """The covariance (a view: do not keep it across augment, update or remove)."""
+        n = self._dim
         if self._upper_stale:
-            _mirror_lower(self._P, self._dim)
-            self._upper_stale = False
-        return self._P[: self._dim, : self._dim]
+            _mirror_lower(self._P, n)
+        elif self._robot_rows_stale:
+            self._P[:POSE_DIM, POSE_DIM:n] = self._P[POSE_DIM:n, :POSE_DIM].T
+        self._upper_stale = self._robot_rows_stale = False
+        return self._P[:n, :n]
 
     def _lower_take(self, rows: NDArray[np.integer], cols: NDArray[np.integer]) -> FloatArray:
         """P[rows, cols] (broadcast index arrays) read from the lower triangle only."""
@@ -156,9 +161,12 @@ class JointState:
 
     def _columns(self, cols: NDArray[np.integer]) -> FloatArray:
         """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
-        if not self._upper_stale:
-            return np.ascontiguousarray(self._P[: self._dim, cols])
-        return _columns_from_lower(self._P, self._dim, cols)
+        if self._upper_stale:
+            return _columns_from_lower(self._P, self._dim, cols)
+        out = np.ascontiguousarray(self._P[: self._dim, cols])
+        if self._robot_rows_stale:  # their top rows from the robot columns
+            out[:POSE_DIM] = self._P[cols, :POSE_DIM].T
+        return out
 
     @property
     def pose(self) -> FloatArray:
@@ -232,7 +240,7 @@ class JointState:
         if n > POSE_DIM:
             # From the robot columns (contiguous in the Fortran buffer), not the strided rows.
             self._P[POSE_DIM:n, :POSE_DIM] = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
-            self._upper_stale = True
+            self._robot_rows_stale = True
 
     # -- augmentation -----------------------------------------------------------------------
 
@@ -339,7 +347,7 @@ class JointState:
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
-        self._x[2] = wrap_angle(self._x[2])
+        self._x[2] = wrap_scalar(float(self._x[2]))
         if self.features:
             _canonicalize_features(self._x, self._P, self._dim, self._indices_by_kind())
 
@@ -451,9 +459,12 @@ def _apply_update(
     return UpdateReport(nis, int(s.shape[0]))
 
 
+_COMPONENTS = np.arange(FEATURE_DIM)
+
+
 def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
     """State rows (2m,) of features ``idx``."""
-    return (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()
+    return (FEATURE_DIM * idx[:, None] + (POSE_DIM + _COMPONENTS)).ravel()
 
 
 def _kalman_downdate(
@@ -541,11 +552,11 @@ def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
 
 
 def _columns_from_lower(p: FloatArray, n: int, cols: NDArray[np.integer]) -> FloatArray:
-    """Whole symmetric columns of p[:n, :n] (N, len(cols)) read from its lower triangle."""
-    out = np.empty((n, cols.shape[0]))
-    for i, c in enumerate(cols.tolist()):
-        out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
-        out[c:, i] = p[c:n, c]
+    """Whole symmetric columns of p[:n, :n] (N, len(cols), C-ordered) read from its lower
+    triangle: column c below the diagonal, and above it row c (three numpy calls, not two
+    per column)."""
+    out = np.ascontiguousarray(p[:n, cols])
+    np.copyto(out, p[cols, :n].T, where=np.arange(n)[:, None] < cols)
     return out
 
 
@@ -585,7 +596,15 @@ def _inverse_cholesky(s: FloatArray) -> FloatArray:
     l_inv, info = dtrtri(chol, lower=1, overwrite_c=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
-    return np.asarray(np.tril(l_inv))
+    out = np.ascontiguousarray(l_inv)  # C-ordered, as np.tril would return it
+    out[_strict_upper(out.shape[0])] = 0.0
+    return out
+
+
+@lru_cache(maxsize=64)
+def _strict_upper(k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Indices of the strict upper triangle of a k × k matrix."""
+    return np.triu_indices(k, 1)
 
 
 def _grown(x: FloatArray, p: FloatArray, dim: int, cap: int) -> tuple[FloatArray, FloatArray]:
