@@ -150,18 +150,22 @@ def compare(n: int, repeats: int, seed: int = 0) -> dict[str, Any]:
     base = dense_map(n, rng)
     u, dt = np.array([1.0, 0.1]), 0.1
     z = observations_of(base, rng.choice(n, 5, replace=False), rng)
-    times = []
+    times, walls = [], []
     for _ in range(repeats):
         slam = DenseEkfSlam(base.x.copy(), base.p.copy(), base.q, base.r, base.gate)
-        t0 = time.perf_counter()
+        w0, t0 = time.perf_counter(), time.process_time()
         slam.step(u, dt, z)
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
+        walls.append(time.perf_counter() - w0)
+    # CPU time, the clock filter_step_row uses: on a shared machine wall time also counts
+    # the time other processes hold the core (the wall figure is shown for reference).
     dense_ms = float(np.median(times) * 1e3)
     row = filter_step_row(n, repeats=max(30, repeats))
     return {
         "n": n,
         "N": 3 + 2 * n,
         "dense_step_ms": dense_ms,
+        "dense_wall_ms": float(np.median(walls) * 1e3),
         "lineslam_step_ms": row["step_ms"],
         "speedup": dense_ms / row["step_ms"],
         "target_ratio": dense_ms / row["step_ms"] / 600.0,
@@ -177,7 +181,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     rows = [compare(int(s), args.repeats) for s in args.sizes.split(",")]
-    table = Table(title="dense textbook EKF-SLAM step vs lineslam, 5 observations (median ms)")
+    table = Table(title="dense textbook EKF-SLAM step vs lineslam, 5 observations (median CPU ms)")
     for col in rows[0]:
         table.add_column(col, justify="right")
     for r in rows:

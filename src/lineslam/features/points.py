@@ -57,8 +57,8 @@ class PointModel:
         pred = np.asarray(predicted, dtype=float).reshape(-1, 2)
         v = z[:, None, :] - pred[None, :, :]  # (m, n, 2)
         v[..., 1] = wrap_angle(v[..., 1])
-        m, n = v.shape[0], v.shape[1]
-        r_aligned = np.broadcast_to(np.asarray(r, dtype=float)[:, None], (m, n, 2, 2)).copy()
+        # (m, n, 2, 2): one copy of each R_i per feature
+        r_aligned = np.repeat(np.asarray(r, dtype=float)[:, None], v.shape[1], axis=1)
         return v, r_aligned
 
     def initialize(
