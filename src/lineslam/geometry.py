@@ -25,14 +25,15 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     """Wrap angles into (−π, π]: π − ((π − a) mod 2π).
 
     np.mod costs about 10 ns an angle (fmod). Where every |π − a| < 2π, fmod(y, 2π) is y
-    itself, and np.mod moves a negative one up by one 2π (one rounded addition), so the
-    ``where`` below gives the same bits; otherwise np.mod does it (and NaN and ±inf go there).
+    itself, and np.mod moves a negative one up by one 2π (one rounded addition), so adding 2π
+    where y < 0 gives the same bits; otherwise np.mod does it (and NaN and ±inf go there).
     """
     a = np.asarray(angle, dtype=float)
-    y = np.pi - a
-    if y.size < _WRAP_FAST_SIZE or not np.abs(y).max() < _TWO_PI:
+    y = np.pi - a  # a new array: the rest works in it
+    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < y.min() <= y.max() < _TWO_PI:
         return np.pi - np.mod(y, _TWO_PI)
-    return np.pi - np.where(y < 0.0, y + _TWO_PI, y)
+    np.add(y, _TWO_PI, out=y, where=y < 0.0)
+    return np.subtract(np.pi, y, out=y)
 
 
 def wrap_scalar(angle: float) -> float:
