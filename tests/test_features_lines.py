@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lineslam import geometry as g
 from lineslam.features.lines import LINE_MODEL
@@ -75,3 +76,29 @@ def test_normalize_flips_negative_rho() -> None:
     f, d = LINE_MODEL.normalize(np.array([1.0, 4.0]))
     np.testing.assert_allclose(f, [1.0, 4.0 - 2 * np.pi])
     np.testing.assert_allclose(d, np.eye(2))
+
+
+@pytest.mark.parametrize("with_negative_rho", [False, True])
+def test_canonicalize_in_place_gives_canonical_bits(with_negative_rho: bool) -> None:
+    """The in-place pass of the update equals ``canonical`` bit for bit (φ in and out of
+    range, tiny φ where wrapping is not the identity), and reports the same sign flips."""
+    from lineslam.features.points import POINT_MODEL
+
+    rng = np.random.default_rng(4)
+    lines = np.column_stack(
+        [
+            rng.uniform(0.0, 9.0, 400),
+            np.concatenate([rng.uniform(-4, 4, 300), 1e-9 * rng.normal(size=100)]),
+        ]
+    )
+    if with_negative_rho:
+        lines[::7, 0] *= -1.0
+    want, want_negate = LINE_MODEL.canonical(lines)
+    got = lines.copy()
+    negate = LINE_MODEL.canonicalize(got)
+    assert got.tobytes() == want.tobytes()
+    assert np.array_equal(np.zeros_like(want_negate) if negate is None else negate, want_negate)
+    assert (negate is not None) == with_negative_rho
+    points = lines.copy()
+    assert POINT_MODEL.canonicalize(points) is None
+    assert points.tobytes() == POINT_MODEL.canonical(lines)[0].tobytes()

@@ -59,3 +59,8 @@ class FeatureModel(Protocol):
         """Which of (n, 2) features ``canonical`` would change (n,): the others are left
         bit-identical by it, so only these need the (costlier) pass."""
         ...
+
+    def canonicalize(self, features: FloatArray) -> NDArray[np.bool_] | None:
+        """``canonical`` in place on (n, 2) features (e.g. a view of x), the same bits: which
+        components changed sign (n, 2), or None when none did."""
+        ...

@@ -71,6 +71,14 @@ class LineModel:
         negate[:, 0] = flip
         return out, negate
 
+    def canonicalize(self, features: FloatArray) -> np.ndarray | None:
+        # Without a ρ < 0, canonical only wraps φ (the identity where φ is already wrapped).
+        if not (features[:, 0] < 0.0).any():
+            features[:, 1] = wrap_angle(features[:, 1])
+            return None
+        features[:], negate = self.canonical(features)
+        return negate
+
     def off_canonical(self, features: FloatArray) -> np.ndarray:
         # wrap_angle is not the identity on every in-range φ (e.g. tiny |φ|), so compare with
         # it rather than with the bounds: rows left out stay exactly what canonical gives.

@@ -83,5 +83,8 @@ class PointModel:
     def off_canonical(self, features: FloatArray) -> NDArray[np.bool_]:
         return np.zeros(features.shape[0], dtype=bool)
 
+    def canonicalize(self, features: FloatArray) -> NDArray[np.bool_] | None:
+        return None
+
 
 POINT_MODEL = PointModel()

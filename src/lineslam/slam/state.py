@@ -522,21 +522,19 @@ def _canonicalize_features(
     every component whose sign flips.
 
     An update moves every feature (through the correlations), so any of them may leave its
-    canonical form, but few do: one vectorized test finds them and only those are redone
-    (the rest are already what ``canonical`` would return, bit for bit)."""
+    canonical form: each kind's model puts them back in place in one vectorized pass (lines:
+    one wrap of every φ unless some ρ < 0), with the bits of ``canonical``."""
     values = x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
     for kind, of_kind in kind_indices.items():
         model = model_for(kind)
-        if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
-            moved = np.flatnonzero(model.off_canonical(values))
+        if of_kind.shape[0] == values.shape[0]:  # one kind only: in place, no gather
+            negate = model.canonicalize(values)
         else:
-            moved = of_kind[model.off_canonical(values[of_kind])]
-        if moved.size == 0:
-            continue
-        canon, negate = model.canonical(values[moved])
-        values[moved] = canon
-        if negate.any():
-            rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
+            subset = values[of_kind]
+            negate = model.canonicalize(subset)
+            values[of_kind] = subset
+        if negate is not None and negate.any():
+            rows = (POSE_DIM + FEATURE_DIM * of_kind[:, None] + _COMPONENTS)[negate]
             p[rows, :n] *= -1.0
             p[:n, rows] *= -1.0
 
