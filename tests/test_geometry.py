@@ -201,8 +201,10 @@ def test_wrap_angle_of_arrays_is_the_mod_formula_bit_for_bit() -> None:
         rng.uniform(-4 * np.pi, 4 * np.pi, 5000),
         rng.normal(size=5000) * 1e-9,
         edges,
-        rng.uniform(-np.pi, np.pi, (40, 50)),
+        np.concatenate([edges[:-3], rng.uniform(-np.pi, np.pi, 5000)]),  # edges, fast path
+        rng.uniform(-np.pi, np.pi, (80, 60)),
         *(rng.uniform(-2 * np.pi, 2 * np.pi, size) for size in range(70)),
+        *(rng.uniform(-np.pi, np.pi, g._WRAP_FAST_SIZE + d) for d in (-1, 0, 1)),
     ]
     with np.errstate(invalid="ignore"):
         for a in samples:

@@ -17,8 +17,11 @@ from numpy.typing import ArrayLike
 from lineslam.arrays import FloatArray
 
 _TWO_PI = 2.0 * math.pi
-#: From this many angles on, ``wrap_angle`` takes its fast path (below, np.mod is cheaper).
-_WRAP_FAST_SIZE = 32
+#: From this many angles on, ``wrap_angle`` takes its fast path. It makes six numpy calls to
+#: np.mod's three: with cold caches (a filter step after a pass over a large P) each call
+#: costs ~10 µs, so below a few thousand angles np.mod is cheaper (measured: 1.3–1.8× slower
+#: at 400–2,400 angles, 0.9× at 6,000; with warm caches 4–7× faster from ~100 angles on).
+_WRAP_FAST_SIZE = 4096
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
