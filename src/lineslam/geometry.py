@@ -16,15 +16,27 @@ from numpy.typing import ArrayLike
 
 from lineslam.arrays import FloatArray
 
+_TWO_PI = 2.0 * math.pi
+#: From this many angles on, ``wrap_angle`` takes its fast path. It makes six numpy calls to
+#: np.mod's three: with cold caches (a filter step after a pass over a large P) each call
+#: costs ~10 µs, so below a few thousand angles np.mod is cheaper (measured: 1.3–1.8× slower
+#: at 400–2,400 angles, 0.9× at 6,000; with warm caches 4–7× faster from ~100 angles on).
+_WRAP_FAST_SIZE = 4096
+
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
-    """Wrap angles into (−π, π]."""
+    """Wrap angles into (−π, π]: π − ((π − a) mod 2π).
+
+    np.mod costs about 10 ns an angle (fmod). Where every |π − a| < 2π, fmod(y, 2π) is y
+    itself, and np.mod moves a negative one up by one 2π (one rounded addition), so adding 2π
+    where y < 0 gives the same bits; otherwise np.mod does it (and NaN and ±inf go there).
+    """
     a = np.asarray(angle, dtype=float)
-    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    return wrapped
-
-
-_TWO_PI = 2.0 * math.pi
+    y = np.pi - a  # a new array: the rest works in it
+    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < y.min() <= y.max() < _TWO_PI:
+        return np.pi - np.mod(y, _TWO_PI)
+    np.add(y, _TWO_PI, out=y, where=y < 0.0)
+    return np.subtract(np.pi, y, out=y)
 
 
 def wrap_scalar(angle: float) -> float:

@@ -46,7 +46,7 @@ class LineModel:
         v[..., 0] = sign * z[:, None, 0] - predicted[None, :, 0]
         v[..., 1] = wrap_angle(np.where(flip, dphi - np.pi, dphi))
         # (−ρ, φ+π) has Jacobian D = diag(−1, 1): only the ρ–φ cross terms change sign.
-        r_aligned = np.broadcast_to(r[:, None], (*dphi.shape, 2, 2)).copy()
+        r_aligned = np.repeat(r[:, None], dphi.shape[1], axis=1)  # (m, n, 2, 2), one copy
         r_aligned[..., 0, 1] *= sign
         r_aligned[..., 1, 0] *= sign
         return v, r_aligned
@@ -70,6 +70,14 @@ class LineModel:
         negate = np.zeros(out.shape, dtype=bool)
         negate[:, 0] = flip
         return out, negate
+
+    def canonicalize(self, features: FloatArray) -> np.ndarray | None:
+        # Without a ρ < 0, canonical only wraps φ (the identity where φ is already wrapped).
+        if not (features[:, 0] < 0.0).any():
+            features[:, 1] = wrap_angle(features[:, 1])
+            return None
+        features[:], negate = self.canonical(features)
+        return negate
 
     def off_canonical(self, features: FloatArray) -> np.ndarray:
         # wrap_angle is not the identity on every in-range φ (e.g. tiny |φ|), so compare with

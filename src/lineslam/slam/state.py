@@ -6,15 +6,17 @@ to which feature (open_vins' StateHelper idea). Layout of x (N = 3 + 2n):
 
     x = [x_r (3) | f_0 (2) | f_1 (2) | ... | f_{n−1} (2)]
 
-Costs: predict O(N) (only the robot rows and columns change), augment O(k·N) for k new
+Costs: predict O(N) (only the robot block and columns change), augment O(k·N) for k new
 features (P is kept in a buffer with spare capacity, so growing does not copy N² entries),
 update O(m·N²) for m observations, never building a dense N×N Jacobian.
 
 Storage of P. The buffer is Fortran-ordered and the update is a BLAS ``dsyrk`` downdate of its
 lower triangle in place (no N×N temporary, half the arithmetic and half the memory traffic of a
-full update): the lower triangle (i ≥ j) and the robot rows and columns are always current; the
-rest of the upper triangle is brought up to date only when the whole P is asked for (``P``).
-Every reader inside this class takes what it needs from the lower triangle.
+full update): the lower triangle (i ≥ j) and the robot block are always current; the upper
+triangle, the robot rows included, is brought up to date only when the whole P is asked for
+(``P``). Every reader inside this class takes what it needs from the lower triangle, so the
+prediction writes only the robot columns (contiguous in the buffer) and no step writes or reads
+the robot rows (one cache line per column of P: 2,000 lines at n = 1,000, each a miss).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +32,7 @@ from scipy.linalg.lapack import dpotrf, dtrtri
 
 from lineslam.arrays import FloatArray
 from lineslam.features import FEATURE_DIM, FeatureKind, model_for
-from lineslam.geometry import compound, wrap_angle
+from lineslam.geometry import compound, wrap_scalar
 from lineslam.slam.blas import syrk_lower_inplace
 
 POSE_DIM = 3
@@ -100,7 +103,8 @@ class JointState:
         cap = POSE_DIM + FEATURE_DIM * max(capacity, 1)
         self._x = np.zeros(cap)
         self._P = np.zeros((cap, cap), order="F")
-        self._upper_stale = False  # the upper triangle (beyond the robot rows) lags the lower
+        self._upper_stale = False  # the upper triangle (robot rows included) lags the lower
+        self._robot_rows_stale = False  # only the robot rows of the upper triangle lag
         self._dim = POSE_DIM
         self._x[:POSE_DIM] = np.asarray(pose, dtype=float)
         if covariance is not None:
@@ -138,10 +142,13 @@ class JointState:
     @property
     def P(self) -> FloatArray:
         """The covariance (a view: do not keep it across augment, update or remove)."""
+        n = self._dim
         if self._upper_stale:
-            _mirror_lower(self._P, self._dim)
-            self._upper_stale = False
-        return self._P[: self._dim, : self._dim]
+            _mirror_lower(self._P, n)
+        elif self._robot_rows_stale:
+            self._P[:POSE_DIM, POSE_DIM:n] = self._P[POSE_DIM:n, :POSE_DIM].T
+        self._upper_stale = self._robot_rows_stale = False
+        return self._P[:n, :n]
 
     def _lower_take(self, rows: NDArray[np.integer], cols: NDArray[np.integer]) -> FloatArray:
         """P[rows, cols] (broadcast index arrays) read from the lower triangle only."""
@@ -154,9 +161,12 @@ class JointState:
 
     def _columns(self, cols: NDArray[np.integer]) -> FloatArray:
         """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
-        if not self._upper_stale:
-            return np.ascontiguousarray(self._P[: self._dim, cols])
-        return _columns_from_lower(self._P, self._dim, cols)
+        if self._upper_stale:
+            return _columns_from_lower(self._P, self._dim, cols)
+        out = np.ascontiguousarray(self._P[: self._dim, cols])
+        if self._robot_rows_stale:  # their top rows from the robot columns
+            out[:POSE_DIM] = self._P[cols, :POSE_DIM].T
+        return out
 
     @property
     def pose(self) -> FloatArray:
@@ -190,7 +200,7 @@ class JointState:
         """Cross covariances (k, 3, 2) between the robot pose and features."""
         idx = np.asarray(indices, dtype=int)
         cols = self.offset(0) + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)  # (k, 2)
-        return np.moveaxis(self._P[:POSE_DIM][:, cols], 1, 0)
+        return np.ascontiguousarray(self._P[cols, :POSE_DIM].transpose(0, 2, 1))
 
     def robot_feature_blocks(self, indices: Indices) -> FloatArray:
         """Joint covariances (k, 5, 5) of the robot pose and each feature at ``indices``."""
@@ -217,7 +227,9 @@ class JointState:
     def predict(self, u: FloatArray, q: FloatArray) -> None:
         """x_r ← x_r ⊕ u;  P ← F P Fᵀ + G Q Gᵀ with F = blockdiag(J1⊕, I), G = [J2⊕; 0].
 
-        Only the robot block and the robot–map cross blocks change: O(N).
+        Only the robot block and the robot–map cross blocks change: O(N), and of the cross
+        blocks only the lower triangle's robot columns are written (the upper triangle's robot
+        rows are mirrored when the whole P is asked for).
         """
         n = self._dim
         new_pose, j1, j2 = compound(self._x[:POSE_DIM], u)
@@ -227,9 +239,8 @@ class JointState:
         self._P[:POSE_DIM, :POSE_DIM] = 0.5 * (p_rr + p_rr.T)
         if n > POSE_DIM:
             # From the robot columns (contiguous in the Fortran buffer), not the strided rows.
-            cross_t = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
-            self._P[POSE_DIM:n, :POSE_DIM] = cross_t
-            self._P[:POSE_DIM, POSE_DIM:n] = cross_t.T
+            self._P[POSE_DIM:n, :POSE_DIM] = self._P[POSE_DIM:n, :POSE_DIM] @ j1.T
+            self._robot_rows_stale = True
 
     # -- augmentation -----------------------------------------------------------------------
 
@@ -265,7 +276,9 @@ class JointState:
         n = self._dim
         self._reserve(n + FEATURE_DIM * k)
         new = slice(n, n + FEATURE_DIM * k)
-        cross = g_r @ self._P[:POSE_DIM, :n]  # (2k, N): G_x P with G_x touching only x_r
+        # (2k, N): G_x P with G_x touching only x_r. P's robot rows, from its robot columns
+        # (lower triangle) laid out as the rows are in the buffer (the same BLAS call, bits).
+        cross = g_r @ np.asfortranarray(self._P[:n, :POSE_DIM].T)
         self._x[new] = values.ravel()
         self._P[new, :n] = cross
         self._P[:n, new] = cross.T
@@ -334,7 +347,7 @@ class JointState:
 
     def _canonicalize(self) -> None:
         """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
-        self._x[2] = wrap_angle(self._x[2])
+        self._x[2] = wrap_scalar(float(self._x[2]))
         if self.features:
             _canonicalize_features(self._x, self._P, self._dim, self._indices_by_kind())
 
@@ -446,24 +459,27 @@ def _apply_update(
     return UpdateReport(nis, int(s.shape[0]))
 
 
+_COMPONENTS = np.arange(FEATURE_DIM)
+
+
 def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
     """State rows (2m,) of features ``idx``."""
-    return (POSE_DIM + FEATURE_DIM * idx[:, None] + np.arange(FEATURE_DIM)).ravel()
+    return (FEATURE_DIM * idx[:, None] + (POSE_DIM + _COMPONENTS)).ravel()
 
 
 def _kalman_downdate(
     x: FloatArray, p_buf: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
 ) -> float:
     """x ← x + W L⁻¹ v, P ← P − W Wᵀ (lower triangle, dsyrk) for S = L Lᵀ and W = P Hᵀ L⁻ᵀ;
-    the robot rows and block are kept whole. Returns the NIS vᵀ S⁻¹ v."""
+    the robot block is kept whole. Returns the NIS vᵀ S⁻¹ v."""
     p = p_buf[:n, :n]
     l_inv = _inverse_cholesky(s)
-    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ, Fortran-ordered as dsyrk takes it
+    w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ (Fortran-ordered)
     white = l_inv @ np.ravel(innov)
     x[:n] += w @ white
-    syrk_lower_inplace(p_buf, n, w, -1.0)
-    # Keep the robot rows and the robot block whole (predict and augment read them).
-    p[:POSE_DIM, POSE_DIM:] = p[POSE_DIM:, :POSE_DIM].T
+    # dsyrk is faster on W with each state row's 2m entries contiguous (one small copy).
+    syrk_lower_inplace(p_buf, n, np.ascontiguousarray(w), -1.0)
+    # Keep the robot block whole (predict reads it so).
     p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
     return float(white @ white)
 
@@ -506,21 +522,19 @@ def _canonicalize_features(
     every component whose sign flips.
 
     An update moves every feature (through the correlations), so any of them may leave its
-    canonical form, but few do: one vectorized test finds them and only those are redone
-    (the rest are already what ``canonical`` would return, bit for bit)."""
+    canonical form: each kind's model puts them back in place in one vectorized pass (lines:
+    one wrap of every φ unless some ρ < 0), with the bits of ``canonical``."""
     values = x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
     for kind, of_kind in kind_indices.items():
         model = model_for(kind)
-        if of_kind.shape[0] == values.shape[0]:  # one kind only: no gather
-            moved = np.flatnonzero(model.off_canonical(values))
+        if of_kind.shape[0] == values.shape[0]:  # one kind only: in place, no gather
+            negate = model.canonicalize(values)
         else:
-            moved = of_kind[model.off_canonical(values[of_kind])]
-        if moved.size == 0:
-            continue
-        canon, negate = model.canonical(values[moved])
-        values[moved] = canon
-        if negate.any():
-            rows = (POSE_DIM + FEATURE_DIM * moved[:, None] + np.arange(FEATURE_DIM))[negate]
+            subset = values[of_kind]
+            negate = model.canonicalize(subset)
+            values[of_kind] = subset
+        if negate is not None and negate.any():
+            rows = (POSE_DIM + FEATURE_DIM * of_kind[:, None] + _COMPONENTS)[negate]
             p[rows, :n] *= -1.0
             p[:n, rows] *= -1.0
 
@@ -536,11 +550,11 @@ def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
 
 
 def _columns_from_lower(p: FloatArray, n: int, cols: NDArray[np.integer]) -> FloatArray:
-    """Whole symmetric columns of p[:n, :n] (N, len(cols)) read from its lower triangle."""
-    out = np.empty((n, cols.shape[0]))
-    for i, c in enumerate(cols.tolist()):
-        out[:c, i] = p[c, :c]  # the part above the diagonal, from row c
-        out[c:, i] = p[c:n, c]
+    """Whole symmetric columns of p[:n, :n] (N, len(cols), C-ordered) read from its lower
+    triangle: column c below the diagonal, and above it row c (three numpy calls, not two
+    per column)."""
+    out = np.ascontiguousarray(p[:n, cols])
+    np.copyto(out, p[cols, :n].T, where=np.arange(n)[:, None] < cols)
     return out
 
 
@@ -580,7 +594,15 @@ def _inverse_cholesky(s: FloatArray) -> FloatArray:
     l_inv, info = dtrtri(chol, lower=1, overwrite_c=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
-    return np.asarray(np.tril(l_inv))
+    out = np.ascontiguousarray(l_inv)  # C-ordered, as np.tril would return it
+    out[_strict_upper(out.shape[0])] = 0.0
+    return out
+
+
+@lru_cache(maxsize=64)
+def _strict_upper(k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Indices of the strict upper triangle of a k × k matrix."""
+    return np.triu_indices(k, 1)
 
 
 def _grown(x: FloatArray, p: FloatArray, dim: int, cap: int) -> tuple[FloatArray, FloatArray]:
