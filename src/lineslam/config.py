@@ -95,6 +95,11 @@ class AssociationConfig(_Section):
     #: or about the line's foot point ("foot", the ρ, φ axes: as before issue 11's second
     #: session; it inflates far segments' offsets by their distance along the line).
     line_model_error_about: Literal["segment", "foot"] = "segment"
+    #: Lines: correlation ρ of the wall model error between consecutive sightings of one line
+    #: (the same stretch of wall seen again). A sighting of a line also updated at the
+    #: previous step has its model-error covariance scaled by (1 + ρ) / (1 − ρ) in the update
+    #: (the AR(1) effective-sample-size rule; slam/repeats.py). 0: off (independent sightings).
+    line_repeat_correlation: float = Field(0.0, ge=0.0, lt=1.0)
     #: Lines: at a revisit, search the scan's unmatched lines again among the old lines near
     #: the robot (last seen ≥ ``revisit_after_steps`` ago) with the pose covariance inflated by
     #: these σ, accepting a jointly compatible set of ≥ ``revisit_min_pairs`` pairings whose

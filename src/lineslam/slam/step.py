@@ -41,6 +41,7 @@ from lineslam.slam.fuse import fuse_duplicates
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
 from lineslam.slam.point_association import PointGates, SightingWindow, associate_points
+from lineslam.slam.repeats import inflate_repeated_sightings
 from lineslam.slam.revisit import close_loops
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
@@ -322,6 +323,7 @@ class Slam:
         t0 = time.perf_counter()
         landmarks, gates = self.mapper.landmark_feature, self._point_gates
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
+        line_assoc = _inflate_repeats(state, line_assoc, lines, self._step, self.config)
         point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -457,6 +459,22 @@ def _associate(
         return associate_points(compat, state, gates, groups)
 
     return associate_observations(state, obs, config, landmark_feature, decide_points)
+
+
+def _inflate_repeats(
+    state: JointState,
+    item: AssociationItem | None,
+    lines: LineObservations | None,
+    step: int,
+    config: Config,
+) -> AssociationItem | None:
+    """The line pairs with repeated sightings' wall model error inflated (slam/repeats.py;
+    off: ``item`` itself)."""
+    cfg = config.association
+    if cfg.line_repeat_correlation == 0.0 or lines is None or item is None:
+        return item
+    error = segment_model_error(lines, cfg, cfg.line_model_error_about == "segment")
+    return inflate_repeated_sightings(state, item, lines, error, step, config)
 
 
 def _points_to_decide(

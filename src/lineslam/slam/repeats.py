@@ -1,0 +1,84 @@
+"""Repeated sightings of a wall: the wall model error is correlated from one scan to the next.
+
+A line re-observed at consecutive steps is seen on nearly the same stretch of the same wall,
+so the part of its error that is the wall's (``association.line_sigma_*``, the
+:func:`~lineslam.slam.step.segment_model_error`: bumps, a slight curve, a door frame) comes
+back at the next scan instead of being drawn afresh; only the fit's own (beam) noise is new.
+Fed as independent sightings, a corridor's walls seen step after step make the filter
+overconfident in them and in the pose (issue 11: the Infinite Corridor holds its heading at
+σθ ≈ 1° while 7° off). Measured against the reference poses, one line's φ errors at
+consecutive sightings correlate by ρ ≈ 0.25–0.45 (IC) and 0.4–0.6 (CSAIL) on segments ≥ 1 m,
+whose error is mostly the model's; the reference's own heading error shared by all lines of a
+scan accounts for only 0–0.18 of it (/work/coord/s3/corr/corr2.txt), and at two steps the
+correlation is about ρ² (an AR(1) process).
+
+For N sightings of one quantity whose errors form an AR(1) sequence of correlation ρ, the
+information is (2 + (N − 2)(1 − ρ)) / ((1 + ρ) σ²). Giving the first sighting of a run its
+variance σ² and every following one σ² (1 + ρ) / (1 − ρ) adds up to exactly that, so a
+sighting of a line that was also updated at the previous step gets its model-error
+covariance scaled by (1 + ρ) / (1 − ρ) (``association.line_repeat_correlation`` ρ; 0: off);
+a sighting after a gap, or a new line's, keeps it. The inflation is for the update only:
+the gate still judges each sighting by its own (marginal) error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from lineslam.arrays import FloatArray
+from lineslam.config import Config
+from lineslam.records import LineObservations
+from lineslam.slam.associate import Association, Compatibility
+from lineslam.slam.state import JointState
+
+AssociationItem = tuple[Association, Compatibility]
+
+
+def repeat_inflation(correlation: float) -> float:
+    """(1 + ρ) / (1 − ρ): the variance scale of a sighting that follows a correlated one."""
+    return (1.0 + correlation) / (1.0 - correlation)
+
+
+def repeated_pairs(
+    state: JointState, assoc: Association, compat: Compatibility, step: int
+) -> list[int]:
+    """Positions in ``assoc.pairs`` of the pairs whose line was updated at the previous step."""
+    return [
+        k
+        for k, (_, c) in enumerate(assoc.pairs)
+        if state.features[int(compat.feature_indices[c])].last_seen_step == step - 1
+    ]
+
+
+def inflate_repeated_sightings(
+    state: JointState,
+    item: AssociationItem | None,
+    lines: LineObservations | None,
+    model_error: FloatArray | None,
+    step: int,
+    config: Config,
+) -> AssociationItem | None:
+    """``item`` with the observation covariance of each pair whose line was updated at the
+    previous step raised by ((1 + ρ) / (1 − ρ) − 1) × its wall model error ``model_error``
+    ((k, 2, 2), in the observation's own sign; aligned here like the covariance). Unchanged
+    (the same object) when ρ is 0 or no pair repeats."""
+    rho = config.association.line_repeat_correlation
+    if rho == 0.0 or item is None or lines is None or model_error is None:
+        return item
+    assoc, compat = item
+    which = repeated_pairs(state, assoc, compat, step)
+    if not which:
+        return item
+    rows = np.array([assoc.pairs[k][0] for k in which], dtype=np.intp)
+    cols = np.array([assoc.pairs[k][1] for k in which], dtype=np.intp)
+    extra = (repeat_inflation(rho) - 1.0) * model_error[rows]
+    # The aligned covariance is D R D, D = diag(±1, 1): the sign of its cross term says D.
+    aligned = compat.observation_covariances[rows, cols]
+    flipped = aligned[:, 0, 1] * lines.covariances[rows, 0, 1] < 0.0
+    extra[flipped, 0, 1] *= -1.0
+    extra[flipped, 1, 0] *= -1.0
+    r = compat.observation_covariances.copy()
+    r[rows, cols] = aligned + extra
+    return assoc, replace(compat, observation_covariances=r)
