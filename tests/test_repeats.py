@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -100,3 +102,26 @@ def test_the_rule_gives_the_information_of_an_ar1_sequence(rho: float, n: int) -
     lags = np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
     exact = np.ones(n) @ np.linalg.solve(rho**lags, np.ones(n))
     assert 1.0 + (n - 1) / repeat_inflation(rho) == pytest.approx(exact)
+
+
+def test_the_correlation_decays_with_the_distance_moved() -> None:
+    from lineslam.slam.repeats import repeat_correlation
+
+    fixed = _config(0.5)
+    assert repeat_correlation(fixed, 0.0) == repeat_correlation(fixed, 3.0) == 0.5
+    decaying = fixed.model_copy(
+        update={"association": fixed.association.model_copy(update={"line_repeat_length_m": 1.5})}
+    )
+    values = [repeat_correlation(decaying, d) for d in (0.0, 0.5, 1.5, 6.0)]
+    assert values[0] == 0.5 and values[2] == pytest.approx(0.5 / np.e)
+    assert all(a > b for a, b in itertools.pairwise(values)) and values[-1] < 0.01
+    # A stretch of wall far behind: the sighting is nearly independent, so nearly no inflation.
+    state, lines, error, idx = _scene(decaying)
+    compat = compatibility(state, FeatureKind.LINE, lines.lines, lines.covariances, idx)
+    item = (Association(pairs=[(1, 1)]), compat)
+    near = inflate_repeated_sightings(state, item, lines, error, STEP, decaying, 0.1)
+    far = inflate_repeated_sightings(state, item, lines, error, STEP, decaying, 6.0)
+    assert near is not None and far is not None
+    gain_near = near[1].observation_covariances[1, 1] - compat.observation_covariances[1, 1]
+    gain_far = far[1].observation_covariances[1, 1] - compat.observation_covariances[1, 1]
+    assert gain_near[1, 1] > 50 * gain_far[1, 1] > 0

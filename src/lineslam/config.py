@@ -100,6 +100,9 @@ class AssociationConfig(_Section):
     #: previous step has its model-error covariance scaled by (1 + ρ) / (1 − ρ) in the update
     #: (the AR(1) effective-sample-size rule; slam/repeats.py). 0: off (independent sightings).
     line_repeat_correlation: float = Field(0.0, ge=0.0, lt=1.0)
+    #: Lines: with it set, that correlation decays as exp(−d / this length) with the distance
+    #: d (m) the robot moved since the previous step (None: the same at every step).
+    line_repeat_length_m: float | None = Field(None, gt=0.0)
     #: Lines: at a revisit, search the scan's unmatched lines again among the old lines near
     #: the robot (last seen ≥ ``revisit_after_steps`` ago) with the pose covariance inflated by
     #: these σ, accepting a jointly compatible set of ≥ ``revisit_min_pairs`` pairings whose

@@ -41,6 +41,16 @@ def repeat_inflation(correlation: float) -> float:
     return (1.0 + correlation) / (1.0 - correlation)
 
 
+def repeat_correlation(config: Config, moved: float) -> float:
+    """ρ between this sighting and the previous step's, after the robot moved ``moved`` m:
+    ``line_repeat_correlation``, decaying as exp(−moved / ``line_repeat_length_m``) when that
+    length is set (the robot sees another stretch of the wall)."""
+    cfg = config.association
+    if cfg.line_repeat_length_m is None:
+        return cfg.line_repeat_correlation
+    return cfg.line_repeat_correlation * float(np.exp(-moved / cfg.line_repeat_length_m))
+
+
 def repeated_pairs(
     state: JointState, assoc: Association, compat: Compatibility, step: int
 ) -> list[int]:
@@ -59,12 +69,13 @@ def inflate_repeated_sightings(
     model_error: FloatArray | None,
     step: int,
     config: Config,
+    moved: float = 0.0,
 ) -> AssociationItem | None:
     """``item`` with the observation covariance of each pair whose line was updated at the
     previous step raised by ((1 + ρ) / (1 − ρ) − 1) × its wall model error ``model_error``
     ((k, 2, 2), in the observation's own sign; aligned here like the covariance). Unchanged
     (the same object) when ρ is 0 or no pair repeats."""
-    rho = config.association.line_repeat_correlation
+    rho = repeat_correlation(config, moved)
     if rho == 0.0 or item is None or lines is None or model_error is None:
         return item
     assoc, compat = item

@@ -323,7 +323,9 @@ class Slam:
         t0 = time.perf_counter()
         landmarks, gates = self.mapper.landmark_feature, self._point_gates
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
-        line_assoc = _inflate_repeats(state, line_assoc, lines, self._step, self.config)
+        line_assoc = _inflate_repeats(
+            state, line_assoc, lines, self._step, self.config, self.latest
+        )
         point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -467,14 +469,16 @@ def _inflate_repeats(
     lines: LineObservations | None,
     step: int,
     config: Config,
+    previous: StepOutput | None,
 ) -> AssociationItem | None:
     """The line pairs with repeated sightings' wall model error inflated (slam/repeats.py;
-    off: ``item`` itself)."""
+    off: ``item`` itself). ``previous``: the last step's output (how far the robot moved)."""
     cfg = config.association
     if cfg.line_repeat_correlation == 0.0 or lines is None or item is None:
         return item
     error = segment_model_error(lines, cfg, cfg.line_model_error_about == "segment")
-    return inflate_repeated_sightings(state, item, lines, error, step, config)
+    moved = 0.0 if previous is None else float(np.hypot(*(state.pose[:2] - previous.pose[:2])))
+    return inflate_repeated_sightings(state, item, lines, error, step, config, moved)
 
 
 def _points_to_decide(
