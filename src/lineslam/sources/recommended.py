@@ -116,6 +116,18 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # same in every variant: the corridor's gain is a closure that happens to succeed. The
         # sightings against the reference poses do not show a δ/L error either (the fit's own
         # covariance covers short segments).
+        # Repeated sightings' correlated wall error (association.line_repeat_correlation ρ: a
+        # line also updated at the previous step gets its model error × (1+ρ)/(1−ρ), the AR(1)
+        # effective sample size; slam/repeats.py) was measured and not taken. Against the
+        # reference poses one line's φ errors at consecutive sightings (segments ≥ 1 m)
+        # correlate by 0.24–0.40 in the Infinite Corridor, 0.40–0.59 in CSAIL, 0.07–0.35 in
+        # Belgioioso once the part shared by all lines of a scan (the reference's own pose
+        # error, 0–0.18) is taken out, and fall to ~0 beyond 2.5 m of travel. ρ 0.3 (0.4):
+        # Infinite Corridor 5.95 → 6.04 (5.65) m, Belgioioso 0.118 → 0.290 (0.291), CSAIL 0.279
+        # → 0.267 (0.266), Örebro 0.224 → 0.216 (0.265), Freiburg campus 1.56 → 1.24 (0.673),
+        # Intel relation error 0.0315 → 0.0266 (0.0284) m, Freiburg 079 0.362 → 0.302 (1.92).
+        # Only ρ ≥ 0.8, more than measured, closes the corridor (2.87 m, duplicates 9%), and
+        # decaying ρ with the distance moved (line_repeat_length_m 1.5 m) does not (6.69 m).
         "revisit": True,
         # Duplicate walls fused (slam/fuse.py): every 10 steps and after a revisit closure, two
         # confirmed lines whose difference is jointly compatible at 99% under the full
