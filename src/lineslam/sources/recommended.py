@@ -76,6 +76,14 @@ _REAL_ODOMETRY: dict[str, Any] = {
             # 0.118 → 0.100, Intel relation error 0.0315 → 0.0277 m, Infinite Corridor 5.95 →
             # 5.74, but Freiburg 079 0.36 → 1.77 and fewer steps inside the 99% bound
             # (Belgioioso 0.61 → 0.28, Örebro 0.43 → 0.26): not taken, the calibrated value stays.
+            # The 39 was fitted on scan-to-scan ICP; the same held-out fit on the local-map
+            # matcher's own recordings gives 15–19, because its errors do not add up like
+            # independent steps (lag-1 correlation of increment errors −0.22…−0.34; over 64 steps
+            # the accumulated heading error is 0.24–0.41× the modelled σ), while per step 39
+            # matches the error (σθ ratio 0.85–1.10). Over windows the filter therefore trusts
+            # ICP less than it could. Scale 17 is not taken either (Intel's relation error 0.0557 m,
+            # NEES shares down: Belgioioso 0.61 → 0.22); 28 gives Freiburg campus 0.81 m and
+            # Intel 0.0309 m but the Infinite Corridor 6.80 m (issue 11, s3 turns).
             "covariance_scale": 39.0,
             "correspondence_exponent": 1.0,
             "min_sigma_xy_m": 0.0,
