@@ -1,7 +1,7 @@
 """Calibrate the line observation noise against the reference poses (lineslam.line_calibration).
 
     python benchmarks/line_calibration.py --out DIR [--buildings orebro,csail] [--max-scans N]
-        [--reference-error /work/coord/s2/calib/reference-error.json] [--set key=value ...]
+        [--reference-error reference-error.json] [--set key=value ...]
 
 For each development building: the scans' lines (the default laser extraction config, or
 ``--set extraction.*``), each scan placed at its reference pose; keyframes every 0.5 m or 15°;

@@ -9,8 +9,8 @@ overconfident in them and in the pose (issue 11: the Infinite Corridor holds its
 σθ ≈ 1° while 7° off). Measured against the reference poses, one line's φ errors at
 consecutive sightings correlate by ρ ≈ 0.25–0.45 (IC) and 0.4–0.6 (CSAIL) on segments ≥ 1 m,
 whose error is mostly the model's; the reference's own heading error shared by all lines of a
-scan accounts for only 0–0.18 of it (/work/coord/s3/corr/corr2.txt), and at two steps the
-correlation is about ρ² (an AR(1) process).
+scan (its correlation with another line of the next scan) accounts for only 0–0.18 of it, and
+at two steps the correlation is about ρ² (an AR(1) process).
 
 For N sightings of one quantity whose errors form an AR(1) sequence of correlation ρ, the
 information is (2 + (N − 2)(1 − ρ)) / ((1 + ρ) σ²). Giving the first sighting of a run its

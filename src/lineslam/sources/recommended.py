@@ -81,9 +81,10 @@ _REAL_ODOMETRY: dict[str, Any] = {
             # independent steps (lag-1 correlation of increment errors −0.22…−0.34; over 64 steps
             # the accumulated heading error is 0.24–0.41× the modelled σ), while per step 39
             # matches the error (σθ ratio 0.85–1.10). Over windows the filter therefore trusts
-            # ICP less than it could. Scale 17 is not taken either (Intel's relation error 0.0557 m,
-            # NEES shares down: Belgioioso 0.61 → 0.22); 28 gives Freiburg campus 0.81 m and
-            # Intel 0.0309 m but the Infinite Corridor 6.80 m (issue 11, s3 turns).
+            # ICP less than it could. Scale 17 is not taken either (Intel's relation error
+            # 0.0557 m, NEES shares down: Belgioioso 0.61 → 0.22); 28 gives Freiburg campus
+            # 0.81 m and Intel 0.0309 m but the Infinite Corridor 6.80 m (issue 11,
+            # benchmarks/motion_calibration.py on the local-map matcher's recordings).
             "covariance_scale": 39.0,
             "correspondence_exponent": 1.0,
             "min_sigma_xy_m": 0.0,
