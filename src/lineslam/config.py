@@ -195,6 +195,21 @@ class PointsConfig(_Section):
     #: A scan's only pairing is not made when another confirmed point is inside this χ²(2)
     #: gate (confidence) of the sighting: alone, a sighting cannot tell neighbours apart.
     lone_pairing_rival_confidence: float | None = Field(None, gt=0.0, lt=1.0)
+    #: Two sightings of one scan inside the pairing gate of one confirmed point and of no other
+    #: point (a point standing between two landmarks): the point leaves the map and both
+    #: sightings become confirmed points (both members of the cluster, from the scan that sees
+    #: them together).
+    split_contested: bool = False
+    #: Re-localization after a gap: while the robot's heading σ exceeds this (degrees), point
+    #: scans are held (up to ``relocalize_window_scans``) and decided together, and the window's
+    #: JCBB hypothesis is applied only when it is unique: it pairs at least two landmarks and
+    #: no hypothesis disjoint from it has more than its pairings − ``relocalize_margin``.
+    relocalize_heading_sigma_deg: float | None = Field(None, gt=0.0)
+    relocalize_window_scans: int = Field(6, ge=1)
+    relocalize_margin: int = Field(2, ge=1)
+    relocalize_min_landmarks: int = Field(1, ge=1)
+    #: ... nor when it would turn the robot by more than this (degrees).
+    relocalize_max_turn_deg: float | None = Field(None, gt=0.0)
 
 
 class EkfConfig(_Section):

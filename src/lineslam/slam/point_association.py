@@ -30,12 +30,12 @@ of a landmark already mapped. What this module adds, for points only (lines keep
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lineslam.features.base import FloatArray
+from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import compound
 from lineslam.records import PointObservations
 from lineslam.slam.associate import (
@@ -65,6 +65,11 @@ class PointGates:
     refine_tentatives: bool = False
     lone_max_bearing_sigma: float | None = None  # radians
     lone_rival_confidence: float | None = None
+    split_contested: bool = False
+    relocalize_heading_sigma: float | None = None  # radians
+    relocalize_margin: int = 2
+    relocalize_min_landmarks: int = 1
+    relocalize_max_turn: float | None = None  # radians
 
     @property
     def pair(self) -> float:
@@ -98,7 +103,25 @@ class PointGates:
                 else float(np.radians(p.lone_pairing_max_bearing_sigma_deg))
             ),
             lone_rival_confidence=p.lone_pairing_rival_confidence,
+            split_contested=p.split_contested,
+            relocalize_heading_sigma=(
+                None
+                if p.relocalize_heading_sigma_deg is None
+                else float(np.radians(p.relocalize_heading_sigma_deg))
+            ),
+            relocalize_margin=p.relocalize_margin,
+            relocalize_min_landmarks=p.relocalize_min_landmarks,
+            relocalize_max_turn=(
+                None
+                if p.relocalize_max_turn_deg is None
+                else float(np.radians(p.relocalize_max_turn_deg))
+            ),
         )
+
+    def relocalizing(self, state: JointState) -> bool:
+        """Whether the robot's heading is too uncertain to decide scan by scan."""
+        limit = self.relocalize_heading_sigma
+        return limit is not None and float(state.pose_covariance[2, 2]) > limit**2
 
 
 def associate_points(
@@ -124,6 +147,8 @@ def associate_points(
     m, n = compat.shape
     if m == 0 or n == 0:
         return nearest_neighbour(compat, gates.pair, gates.new)
+    if gates.relocalizing(state):
+        return _relocalization(compat, state, gates, groups)
     if gates.method == "jcbb":
         # With ties explored, of hypotheses with equally many pairings the one with the
         # smallest joint D² wins, not the first found (which pairs the first sighting listed).
@@ -152,6 +177,55 @@ def associate_points(
         pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
     pairs = _without_lone_wide_pairing(compat, pairs, gates)
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def _relocalization(
+    compat: Compatibility, state: JointState, gates: PointGates, groups: np.ndarray | None
+) -> Association:
+    """A held window's sightings under a large heading σ (after a gap): the JCBB hypothesis
+    is applied only when it pairs at least two landmarks and is unique, i.e. the best
+    hypothesis disjoint from it (none of its pairings allowed) has at most its pairings −
+    ``gates.relocalize_margin``. A hypothesis shifted by a whole cluster of tubes explains the
+    sightings as well as the true one; then nothing is decided: every sighting is ambiguous
+    (neither paired nor added), as is a search that ran out of nodes."""
+    held = _with_new_and_ambiguous(compat, [], gates.new, groups, gates.same_scan_exclusion)
+    search = jcbb_search(compat, state, gates.confidence, gates.max_nodes, groups=groups)
+    pairs = list(search.pairs)
+    if search.exhausted or not pairs:
+        return held
+    masked = replace(compat, d2=compat.d2.copy())
+    for i, c in pairs:
+        masked.d2[i, c] = np.inf
+    rival = jcbb_search(masked, state, gates.confidence, gates.max_nodes, groups=groups)
+    if rival.exhausted or len(rival.pairs) > len(pairs) - gates.relocalize_margin:
+        return held
+    if len({c for _, c in pairs}) < gates.relocalize_min_landmarks:
+        # Few landmarks fit many poses under this heading σ: only a small turn is believed.
+        turn = gates.relocalize_max_turn
+        if turn is None or abs(implied_pose_correction(compat, state, pairs)[2]) > turn:
+            return held
+    return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def implied_pose_correction(
+    compat: Compatibility, state: JointState, pairs: list[tuple[int, int]]
+) -> FloatArray:
+    """The robot-pose part of the EKF correction K ν that these pairings would apply (3,):
+    (B Hᵀ S⁻¹ ν) over the robot and the paired features, S = H B Hᵀ + R."""
+    cols = sorted({c for _, c in pairs})
+    where = {c: k for k, c in enumerate(cols)}
+    block = state.robot_and_features_covariance([int(compat.feature_indices[c]) for c in cols])
+    h = np.zeros((2 * len(pairs), block.shape[0]))
+    nu = np.empty(2 * len(pairs))
+    r = np.zeros((2 * len(pairs), 2 * len(pairs)))
+    for k, (i, c) in enumerate(pairs):
+        rows = slice(2 * k, 2 * k + 2)
+        h[rows, :3] = compat.h_r[c]
+        h[rows, 3 + 2 * where[c] : 5 + 2 * where[c]] = compat.h_f[c]
+        nu[rows] = compat.innovations[i, c]
+        r[rows, rows] = compat.observation_covariances[i, c]
+    gain_t = np.linalg.solve(h @ block @ h.T + r, h @ block[:, :3])
+    return np.asarray(gain_t.T @ nu)
 
 
 def _without_lone_wide_pairing(
@@ -232,6 +306,65 @@ def _rows(compat: Compatibility, rows: np.ndarray) -> Compatibility:
         compat.h_r,
         compat.h_f,
     )
+
+
+# -- contested points ---------------------------------------------------------------------------
+
+
+def contested_points(
+    compat: Compatibility, assoc: Association, groups: np.ndarray | None, gates: PointGates
+) -> list[tuple[int, list[int]]]:
+    """(column, [sighting, sighting]) for each confirmed point that exactly two unpaired
+    sightings of one scan fit, each inside its pairing gate and no other point's, while no
+    sighting paired with it: one scan sees a landmark once, so the point stands between two
+    landmarks (the mates of a cluster seen one at a time, then together)."""
+    labels = np.zeros(compat.shape[0], dtype=int) if groups is None else np.asarray(groups)
+    inside = compat.d2 < gates.pair
+    paired = {c for _, c in assoc.pairs}
+    fits: dict[tuple[int, int], list[int]] = {}
+    for i in assoc.ambiguous:
+        cols = np.flatnonzero(inside[i])
+        if cols.size == 1 and int(cols[0]) not in paired:
+            fits.setdefault((int(labels[i]), int(cols[0])), []).append(i)
+    found: dict[int, list[int]] = {}
+    for (_, c), rows in fits.items():
+        if len(rows) == 2 and c not in found:
+            found[c] = rows
+    return sorted(found.items())
+
+
+def split_contested(
+    state: JointState,
+    points: PointObservations | None,
+    item: tuple[Association, Compatibility] | None,
+    groups: np.ndarray | None,
+    step: int,
+    gates: PointGates,
+) -> tuple[list[int], list[int]]:
+    """With ``gates.split_contested`` (not while re-localizing): the two sightings of each
+    contested point become confirmed points (initialized from the scan that sees both members
+    of the cluster). Returns (new ids, ids of the contested points), the latter to be removed
+    once nothing in the step refers to state indices any more."""
+    if not gates.split_contested or points is None or item is None or gates.relocalizing(state):
+        return [], []
+    assoc, compat = item
+    found = contested_points(compat, assoc, groups, gates)
+    if not found:
+        return [], []
+    rows = [i for _, pair in found for i in pair]
+    ids = None if points.ids is None else [int(points.ids[i]) for i in rows]
+    new = state.augment(
+        points.measurements[rows], points.covariances[rows], FeatureKind.POINT, step, None, ids
+    )
+    return new, [state.features[int(compat.feature_indices[c])].id for c, _ in found]
+
+
+def remove_features(state: JointState, feature_ids: list[int]) -> None:
+    """Remove the features with these ids that are still in the state."""
+    present = {f.id: i for i, f in enumerate(state.features)}
+    drop = [present[f] for f in feature_ids if f in present]
+    if drop:
+        state.remove(drop)
 
 
 # -- sightings of tentative points ---------------------------------------------------------------
@@ -358,9 +491,15 @@ class SightingWindow:
             held.delta, j1, j2 = compound(held.delta, u)
             held.covariance = j1 @ held.covariance @ j1.T + j2 @ q @ j2.T
 
-    def offer(self, obs: PointObservations) -> ReleasedSightings | None:
-        """Add this scan; the sightings to decide now, or None while they are held."""
+    def offer(
+        self, obs: PointObservations, hold_scans: int | None = None
+    ) -> ReleasedSightings | None:
+        """Add this scan; the sightings to decide now, or None while they are held.
+        ``hold_scans``: hold exactly that many scans, however many sightings they have (the
+        re-localization window)."""
         self._held.append(_Held(obs))
+        if hold_scans is not None:
+            return self.release() if len(self._held) >= hold_scans else None
         total = sum(len(h.observations) for h in self._held)
         if self.scans > 1 and len(self._held) < self.scans and total < self.min_sightings:
             return None
@@ -395,3 +534,25 @@ class SightingWindow:
             ids=np.concatenate(ids).astype(np.int64) if has_ids else None,
         )
         return ReleasedSightings(merged, np.concatenate(groups).astype(int))
+
+
+def sightings_to_decide(
+    points: PointObservations | None,
+    config: Config,
+    window: SightingWindow,
+    relocalizing: bool,
+) -> tuple[PointObservations | None, np.ndarray | None]:
+    """The sightings to associate at this step: this scan's, or (``points.window_scans`` > 1,
+    or ``relocalizing``: association by geometry under a large heading σ) the held window's
+    once it is released; None while held."""
+    if points is None or (config.association.known and points.ids is not None):
+        return points, None
+    if relocalizing:
+        released = window.offer(points, config.points.relocalize_window_scans)
+    elif config.points.window_scans > 1 or len(window):
+        released = window.offer(points)
+    else:
+        return points, None
+    if released is None:
+        return None, None
+    return released.observations, released.groups

@@ -40,7 +40,14 @@ from lineslam.slam.associate import Association, Compatibility, associate_observ
 from lineslam.slam.fuse import fuse_duplicates
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
 from lineslam.slam.motion import MotionInput
-from lineslam.slam.point_association import PointGates, SightingWindow, associate_points
+from lineslam.slam.point_association import (
+    PointGates,
+    SightingWindow,
+    associate_points,
+    remove_features,
+    sightings_to_decide,
+    split_contested,
+)
 from lineslam.slam.revisit import close_loops
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
@@ -291,9 +298,11 @@ class Slam:
         """associate → one batched update → new features → deletion."""
         assert self.state is not None
         state, lines = self.state, with_model_error(event.lines, self.config)
-        points, point_groups = _points_to_decide(event.points, self.config, self.point_window)
-        t0 = time.perf_counter()
         landmarks, gates = self.mapper.landmark_feature, self._point_gates
+        points, point_groups = sightings_to_decide(
+            event.points, self.config, self.point_window, gates.relocalizing(state)
+        )
+        t0 = time.perf_counter()
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
         point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
         timings["associate"] = time.perf_counter() - t0
@@ -319,12 +328,15 @@ class Slam:
                 out.new_ids += self.mapper.new_points(
                     state, points, point_assoc[0].new, self._step, point_groups
                 )
+        split = split_contested(state, points, point_assoc, point_groups, self._step, gates)
+        out.new_ids += split[0]
         timings["augment"] = time.perf_counter() - t0
         if self.config.map.max_misses is not None:
             out.deleted = self.mapper.delete_unseen(
                 state, self._step, event.scan, line_assoc, point_assoc
             )
         self.mapper.drop_stale_tentatives(state, self._step)
+        remove_features(state, split[1])
         out.fused = fuse_duplicates(state, self._step, self.config, bool(closed))
         return out
 
@@ -430,21 +442,6 @@ def _associate(
         return associate_points(compat, state, gates, groups)
 
     return associate_observations(state, obs, config, landmark_feature, decide_points)
-
-
-def _points_to_decide(
-    points: PointObservations | None, config: Config, window: SightingWindow
-) -> tuple[PointObservations | None, np.ndarray | None]:
-    """The sightings to associate at this step: this scan's, or (``points.window_scans`` > 1,
-    association by geometry) the held window's once it is released; None while held."""
-    if points is None or config.points.window_scans <= 1:
-        return points, None
-    if config.association.known and points.ids is not None:
-        return points, None
-    released = window.offer(points)
-    if released is None:
-        return None, None
-    return released.observations, released.groups
 
 
 def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> FloatArray:
