@@ -377,3 +377,114 @@ def test_pairings_are_judged_against_the_creating_label_and_by_majority() -> Non
         )
     assert (counts.correct, counts.wrong) == (3, 3)
     assert counts.wrong_by_majority == 1
+
+
+# -- contested points and re-localization --------------------------------------------------------
+
+
+def _between_two_tubes(second_mapped: bool) -> tuple[JointState, Any]:
+    """One point mapped between two tubes 0.2 m apart, 3 m ahead (optionally a second point
+    beside one tube), and one scan that sees both tubes."""
+    tubes = np.array([[3.0, 0.1], [3.0, -0.1]])
+    mapped = np.array([[3.0, 0.0]] + ([[3.0, 0.25]] if second_mapped else []))
+    state = _mapped(mapped, np.diag([1e-4, 1e-4, np.deg2rad(1.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), tubes)[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
+    return state, (z, compat)
+
+
+def test_a_point_between_two_tubes_seen_together_is_split_into_both() -> None:
+    from lineslam.slam.point_association import remove_features, split_contested
+
+    gates = _gates("jcbb", unique_pairings=True, break_ties=True, split_contested=True)
+    state, (z, compat) = _between_two_tubes(second_mapped=False)
+    assert (compat.d2[:, 0] < gates.pair).all()  # both sightings fit the point
+    assoc = associate_points(compat, state, gates)
+    assert assoc.pairs == [] and assoc.ambiguous == [0, 1]
+    obs = PointObservations(0.0, z, np.tile(R_POINT, (2, 1, 1)))
+    new, contested = split_contested(state, obs, (assoc, compat), None, 1, gates)
+    assert len(new) == 2 and contested == [state.features[0].id]
+    remove_features(state, contested)
+    assert [f.id for f in state.features] == new
+    np.testing.assert_allclose(state.feature_values([0, 1]), [[3.0, 0.1], [3.0, -0.1]], atol=1e-6)
+    # Off: nothing is split.
+    off = _gates("jcbb", unique_pairings=True, break_ties=True)
+    assert split_contested(state, obs, (assoc, compat), None, 1, off) == ([], [])
+
+
+def test_a_sighting_that_also_fits_another_point_does_not_split() -> None:
+    from lineslam.slam.point_association import contested_points
+
+    gates = _gates("jcbb", unique_pairings=True, break_ties=True, split_contested=True)
+    state, (_, compat) = _between_two_tubes(second_mapped=True)
+    assert compat.d2[0, 1] < gates.pair  # the first tube is inside the second point's gate too
+    assoc = associate_points(compat, state, gates)
+    assert contested_points(compat, assoc, None, gates) == []
+
+
+def _two_alike_clusters(extra: bool) -> tuple[JointState, Any, np.ndarray]:
+    """Two mapped clusters of two tubes at the same range, one 40° round from the other, a
+    robot heading σ of 30° (after a gap), and sightings of the first cluster (plus, with
+    ``extra``, of two landmarks that no turn of 40° maps onto another)."""
+
+    def at(r: float, deg: float) -> list[float]:
+        return [r * np.cos(np.radians(deg)), r * np.sin(np.radians(deg))]
+
+    cluster_a = [at(3.0, -3.0), at(3.0, 3.0)]
+    cluster_b = [at(3.0, 37.0), at(3.0, 43.0)]
+    others = [at(5.0, -60.0), at(2.0, 100.0)]
+    pts = np.array(cluster_a + cluster_b + others)
+    state = _mapped(pts, np.diag([1e-4, 1e-4, np.deg2rad(30.0) ** 2]))
+    seen = [0, 1, 4, 5] if extra else [0, 1]
+    z = POINT_MODEL.predict(np.zeros(3), pts[seen])[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (len(z), 1, 1)))
+    return state, compat, np.array(seen)
+
+
+def test_an_ambiguous_window_hypothesis_is_held_and_a_unique_one_applied() -> None:
+    gates = _gates(
+        "jcbb", relocalize_heading_sigma_deg=10.0, relocalize_min_landmarks=3, break_ties=True
+    )
+    state, compat, seen = _two_alike_clusters(extra=False)
+    assert gates.relocalizing(state)
+    # Scan by scan the cluster pairs (either copy fits); the re-localization rule holds it.
+    assert len(associate_points(compat, state, _gates("jcbb")).pairs) == 2
+    held = associate_points(compat, state, gates)
+    assert held.pairs == [] and held.new == []
+    state, compat, seen = _two_alike_clusters(extra=True)
+    applied = associate_points(compat, state, gates)
+    assert [int(compat.feature_indices[c]) for _, c in applied.pairs] == seen.tolist()
+
+
+def test_few_landmarks_under_a_large_heading_sigma_are_applied_only_for_a_small_turn() -> None:
+    from lineslam.slam.point_association import implied_pose_correction
+    from lineslam.slam.update import update_with_pairs
+
+    pts = np.array([[3.0, 0.0], [4.0, 2.0]])
+    state = _mapped(pts, np.diag([1e-4, 1e-4, np.deg2rad(20.0) ** 2]))
+    for turn_deg, applied in ((3.0, True), (15.0, False)):
+        z = POINT_MODEL.predict(np.array([0.0, 0.0, np.radians(turn_deg)]), pts)[0]
+        compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
+        pairs = [(0, 0), (1, 1)]
+        correction = implied_pose_correction(compat, state, pairs)
+        updated = state.copy()
+        update_with_pairs(updated, [(compat, pairs)])
+        np.testing.assert_allclose(correction, updated.pose - state.pose, atol=1e-9)
+        assert correction[2] == pytest.approx(np.radians(turn_deg), abs=np.radians(0.5))
+        gates = _gates(
+            "jcbb",
+            relocalize_heading_sigma_deg=10.0,
+            relocalize_min_landmarks=3,
+            relocalize_max_turn_deg=10.0,
+        )
+        assert (associate_points(compat, state, gates).pairs == pairs) is applied
+
+
+def test_the_relocalization_window_holds_a_fixed_number_of_scans() -> None:
+    window = SightingWindow(1, 3)
+    z = np.array([[3.0, 0.0], [3.0, 0.1], [3.0, -0.1]])
+    scan = PointObservations(0.0, z, np.tile(R_POINT, (3, 1, 1)))
+    assert window.offer(scan) is not None  # three sightings: released at once
+    assert window.offer(scan, 3) is None and window.offer(scan, 3) is None
+    released = window.offer(scan, 3)
+    assert released is not None and released.groups.tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2]
