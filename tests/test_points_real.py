@@ -131,7 +131,9 @@ def test_icp_odometry_beats_raw_odometry_on_intel(data_dir: Path) -> None:
 def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Path) -> None:
     """The source's profile for runs without ids (sources/recommended.py): on robot 2, where
     one lone pairing after a 48 s gap used to turn the filter by 120° (6 m ATE, 17× the known
-    run's), the lone pairings it holds back keep the path within 3× the known run's ATE."""
+    run's), the lone pairings it holds back, the split of contested points and the
+    re-localization window keep the path within 1.5× the known run's ATE and the pairings
+    mostly right (0.39 m, 1.1×; 18% wrong, 13% by majority, when written)."""
     from lineslam.configure import layered_config
 
     robot = {"source": {"robot": 2}}
@@ -144,8 +146,10 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     )
     config = layered_config("mrclam", overrides=robot)
     assert config.points.lone_pairing_rival_confidence is not None  # the profile applies
+    assert config.points.split_contested and config.points.relocalize_heading_sigma_deg
     result = run_source(mrclam, "mrclam", config)
     m = run_metrics(result)
-    assert m["ate_rmse_m"] < 3.0 * known["ate_rmse_m"]
+    assert m["ate_rmse_m"] < 1.5 * known["ate_rmse_m"]
     counts = result.associations
-    assert counts.wrong_by_majority < 0.35 * (counts.correct + counts.wrong)
+    assert counts.wrong < 0.25 * (counts.correct + counts.wrong)
+    assert counts.wrong_by_majority < 0.2 * (counts.correct + counts.wrong)

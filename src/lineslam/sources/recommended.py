@@ -161,6 +161,16 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # this: 0.21 → 0.45, 6.07 → 0.96, 1.01 → 0.83, 2.18 → 0.56, 0.95 → 0.39 m; 56 → 38, 58 → 59,
 # 45 → 35, 61 → 32, 56 → 45%. Points settings only: runs with ids are unchanged. The issue's
 # targets (≤ 10% wrong, ≤ 1.2× the known run's ATE) are not met.
+# Then (session 3, helper points2): a point that two sightings of one scan fit, and no other
+# point, stands between two tubes and is split into both (28–37% of scans see two tubes of one
+# cluster together); and after a gap (heading σ > 10°) scans are held six at a time and decided
+# jointly, the hypothesis applied only when no hypothesis disjoint from it comes within two
+# pairings and, with fewer than three landmarks, only when it turns the robot by ≤ 10° (two
+# tubes of a cluster fit another cluster under a 47° heading σ). ATE / wrong pairings (by
+# majority), the row above → this: 0.45 → 0.46, 0.96 → 0.39, 0.83 → 0.42, 0.56 → 1.29,
+# 0.39 → 0.19 m; 38 → 27, 59 → 18, 35 → 18, 32 → 28, 45 → 28% (27/25/26/26/26 → 12/13/9/4/9%).
+# Fragile: a heading σ of 8° or 12°, a 15° turn, a margin of one pairing or windows of four
+# scans each take one or two robots to 1.3–3× the ATE (/work/coord/s3/points2/).
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
@@ -171,6 +181,12 @@ _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
         "refine_tentatives": True,
         "lone_pairing_max_bearing_sigma_deg": 6.0,
         "lone_pairing_rival_confidence": 0.99,
+        "split_contested": True,
+        "relocalize_heading_sigma_deg": 10.0,
+        "relocalize_window_scans": 6,
+        "relocalize_margin": 2,
+        "relocalize_min_landmarks": 3,
+        "relocalize_max_turn_deg": 10.0,
     },
 }
 
