@@ -26,6 +26,16 @@ of a landmark already mapped. What this module adds, for points only (lines keep
   slam/state.py), so later sightings are gated against the fitted point rather than its first
   sighting, and only sightings that fit one tentative point alone count (a delayed, batch
   initialization in the spirit of Bailey's and of Lemaire et al.'s delayed initialization).
+- **Contested points** (``points.split_contested``): a confirmed point that two sightings of
+  one scan fit, each inside its pairing gate and no other point's, stands between two
+  landmarks (the mates of a cluster seen one at a time): it leaves the map and both sightings
+  become confirmed points, initialized from the scan that sees the cluster's members together.
+- **Re-localization after a gap** (``points.relocalize_*``): while the heading σ is large,
+  scans are held a fixed number at a time and decided jointly (multi-scan JCBB); the
+  hypothesis is applied only when unique (the best hypothesis disjoint from it has clearly
+  fewer pairings) and, with few landmarks, only when the pose correction it implies turns the
+  robot little; otherwise nothing is paired (cf. Neira & Tardós 2001 on the risk of one
+  scan's hypothesis when the robot is lost, Bailey 2002 on batch validation).
 """
 
 from __future__ import annotations
