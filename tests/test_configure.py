@@ -31,7 +31,18 @@ def test_an_option_still_wins_over_the_without_ids_recommendation(tmp_path: Path
     assert from_file.points.min_observations == 1  # and its own setting stays
 
 
-def test_other_sources_are_not_affected_by_association_mode() -> None:
+def test_mrclam_without_ids_changes_only_the_point_settings() -> None:
     known = layered_config("mrclam", overrides={"association": {"known": True}})
     unknown = layered_config("mrclam", overrides={"association": {"known": False}})
-    assert known.model_dump(exclude={"association"}) == unknown.model_dump(exclude={"association"})
+    assert unknown.points.method == "jcbb"
+    assert unknown.points != known.points
+    exclude = {"association", "points"}
+    assert known.model_dump(exclude=exclude) == unknown.model_dump(exclude=exclude)
+
+
+def test_other_sources_are_not_affected_by_association_mode() -> None:
+    for kind in ("carmen", "sim"):
+        known = layered_config(kind, overrides={"association": {"known": True}})
+        unknown = layered_config(kind, overrides={"association": {"known": False}})
+        exclude = {"association"}
+        assert known.model_dump(exclude=exclude) == unknown.model_dump(exclude=exclude), kind
