@@ -227,6 +227,9 @@ class PointsConfig(_Section):
     relocalize_min_landmarks: int = Field(1, ge=1)
     #: ... nor when it would turn the robot by more than this (degrees).
     relocalize_max_turn_deg: float | None = Field(None, gt=0.0)
+    #: ... or, when larger, this fraction of the heading σ (a lost robot's true correction
+    #: grows with its σ; a fixed bound would refuse it for good).
+    relocalize_max_turn_sigma_fraction: float | None = Field(None, gt=0.0)
 
 
 class EkfConfig(_Section):

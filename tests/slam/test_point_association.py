@@ -480,6 +480,37 @@ def test_few_landmarks_under_a_large_heading_sigma_are_applied_only_for_a_small_
         assert (associate_points(compat, state, gates).pairs == pairs) is applied
 
 
+def test_the_turn_bound_grows_with_the_heading_sigma_when_asked() -> None:
+    """A lost robot (heading σ 50°) needs a correction larger than a fixed 10° bound: with
+    ``relocalize_max_turn_sigma_fraction`` 0.4 the bound is 20° there, a 15° turn applies and
+    a 30° one is still held; without it, both are held."""
+    pts = np.array([[3.0, 0.0], [4.0, 2.0]])
+    state = _mapped(pts, np.diag([1e-4, 1e-4, np.deg2rad(50.0) ** 2]))
+    fixed = {"relocalize_heading_sigma_deg": 10.0, "relocalize_min_landmarks": 3}
+    fixed["relocalize_max_turn_deg"] = 10.0
+    for turn_deg, scaled_applies in ((15.0, True), (30.0, False)):
+        z = POINT_MODEL.predict(np.array([0.0, 0.0, np.radians(turn_deg)]), pts)[0]
+        compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (2, 1, 1)))
+        assert associate_points(compat, state, _gates("jcbb", **fixed)).pairs == []
+        scaled = _gates("jcbb", relocalize_max_turn_sigma_fraction=0.4, **fixed)
+        assert (associate_points(compat, state, scaled).pairs == [(0, 0), (1, 1)]) is (
+            scaled_applies
+        )
+
+
+def test_a_window_never_pairs_two_sightings_of_one_scan_with_one_landmark() -> None:
+    """Under a re-localization window, two sightings of one scan that both fit one landmark
+    pair at most one of them; the same two sightings from two scans both pair."""
+    state = _mapped(np.array([[4.0, 0.0], [4.0, 2.0]]), np.diag([1e-4, 1e-4, 1e-6]))
+    z = POINT_MODEL.predict(np.zeros(3), np.array([[4.0, 0.0], [4.0, 0.02], [4.0, 2.0]]))[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (3, 1, 1)))
+    for groups, first_two in (([0, 0, 0], 1), ([0, 1, 1], 2)):
+        search = jcbb_search(compat, state, 0.95, groups=np.array(groups), keep_ties=True)
+        for hypothesis in [search.pairs, *search.ties]:
+            assert sum(1 for i, c in hypothesis if i < 2 and c == 0) <= first_two
+        assert sum(1 for i, c in search.pairs if i < 2 and c == 0) == first_two
+
+
 def test_the_relocalization_window_holds_a_fixed_number_of_scans() -> None:
     window = SightingWindow(1, 3)
     z = np.array([[3.0, 0.0], [3.0, 0.1], [3.0, -0.1]])

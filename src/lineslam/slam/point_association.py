@@ -80,6 +80,7 @@ class PointGates:
     relocalize_margin: int = 2
     relocalize_min_landmarks: int = 1
     relocalize_max_turn: float | None = None  # radians
+    relocalize_turn_sigma_fraction: float | None = None
 
     @property
     def pair(self) -> float:
@@ -126,6 +127,7 @@ class PointGates:
                 if p.relocalize_max_turn_deg is None
                 else float(np.radians(p.relocalize_max_turn_deg))
             ),
+            relocalize_turn_sigma_fraction=p.relocalize_max_turn_sigma_fraction,
         )
 
     def relocalizing(self, state: JointState) -> bool:
@@ -211,10 +213,19 @@ def _relocalization(
         return held
     if len({c for _, c in pairs}) < gates.relocalize_min_landmarks:
         # Few landmarks fit many poses under this heading σ: only a small turn is believed.
-        turn = gates.relocalize_max_turn
+        turn = _turn_limit(state, gates)
         if turn is None or abs(implied_pose_correction(compat, state, pairs)[2]) > turn:
             return held
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def _turn_limit(state: JointState, gates: PointGates) -> float | None:
+    """The largest turn a window with few landmarks may apply (radians), None: none."""
+    turn, fraction = gates.relocalize_max_turn, gates.relocalize_turn_sigma_fraction
+    if fraction is None:
+        return turn
+    scaled = fraction * float(np.sqrt(state.pose_covariance[2, 2]))
+    return scaled if turn is None else max(turn, scaled)
 
 
 def implied_pose_correction(

@@ -228,6 +228,10 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # 0.39 → 0.19 m; 38 → 27, 59 → 18, 35 → 18, 32 → 28, 45 → 28% (27/25/26/26/26 → 12/13/9/4/9%).
 # Fragile: a heading σ of 8° or 12°, a 15° turn, a margin of one pairing or windows of four
 # scans each take one or two robots to 1.3–3× the ATE (/work/coord/s3/points2/).
+# Then (helper points3): the turn bound grows to 0.4 × the heading σ when that is larger (robot
+# 4 lost at σ 48–124° with a true heading error of 26–81°: a fixed 10° bound refused every
+# correction for ~400 s). Robot 4 1.29 → 0.69 m, the others unchanged; 0.35 is the old
+# result, 0.4–0.45 the same, 0.5 takes robot 3 to 0.81 m, 0.7 robot 1 to 3.9 m.
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
@@ -244,6 +248,7 @@ _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
         "relocalize_margin": 2,
         "relocalize_min_landmarks": 3,
         "relocalize_max_turn_deg": 10.0,
+        "relocalize_max_turn_sigma_fraction": 0.4,
     },
 }
 
