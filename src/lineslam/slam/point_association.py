@@ -34,8 +34,10 @@ of a landmark already mapped. What this module adds, for points only (lines keep
   scans are held a fixed number at a time and decided jointly (multi-scan JCBB); the
   hypothesis is applied only when unique (the best hypothesis disjoint from it has clearly
   fewer pairings) and, with few landmarks, only when the pose correction it implies turns the
-  robot little; otherwise nothing is paired (cf. Neira & Tardós 2001 on the risk of one
-  scan's hypothesis when the robot is lost, Bailey 2002 on batch validation).
+  robot little (``relocalize_max_turn_deg``, or a fraction of the heading σ when larger: a lost
+  robot's true correction grows with its σ); otherwise nothing is paired (cf. Neira &
+  Tardós 2001 on the risk of one scan's hypothesis when the robot is lost, Bailey 2002 on
+  batch validation).
 """
 
 from __future__ import annotations
