@@ -159,6 +159,10 @@ class MapConfig(_Section):
     min_observations: int = Field(1, ge=1)
     tentative_timeout_steps: int = Field(10, ge=1)
     max_misses: int | None = Field(None, ge=1)
+    #: A feature unseen for this many steps or more is not counted as missed (None: always
+    #: judged): on return to a place mapped long ago, the old walls fall outside their gates
+    #: because of the robot's own pose error, and they are what closes the loop.
+    keep_unseen_after_steps: int | None = Field(None, ge=1)
     view_range_m: float = Field(8.0, gt=0.0)
     #: Points: field of view (centred ahead) inside which a point counts as in view.
     view_fov_deg: float = Field(360.0, gt=0.0, le=360.0)

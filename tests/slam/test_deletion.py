@@ -148,3 +148,15 @@ def test_deletion_is_off_by_default() -> None:
     )
     assert deletions == []
     assert PARTITION_HIGH in result.map.truth_ids
+
+
+def test_features_unseen_for_long_are_not_judged() -> None:
+    """``map.keep_unseen_after_steps``: a wall that vanished is deleted when its misses come
+    soon after its last sighting; once it has been unseen for that many steps it is no longer
+    judged, so with fewer such steps than ``max_misses`` it is never deleted."""
+    world = {"vanish_walls": (PARTITION_HIGH,), "vanish_step": VANISH}
+    _, deletions, _ = _run(world, max_misses=5, keep_unseen_after_steps=100)
+    assert [(kind, tid) for _, kind, tid in deletions] == [(FeatureKind.LINE, PARTITION_HIGH)]
+    result, deletions, _ = _run(world, max_misses=5, keep_unseen_after_steps=4)
+    assert deletions == []
+    assert PARTITION_HIGH in result.map.truth_ids

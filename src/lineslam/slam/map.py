@@ -8,7 +8,9 @@
   lines) only count, and the k-th confirms it with its first update. A tentative line unseen
   for ``map.tentative_timeout_steps`` steps is removed.
 - Deletion (``map.max_misses``): a confirmed feature predicted in view but not observed that
-  many steps in a row leaves x and P.
+  many steps in a row leaves x and P. With ``map.keep_unseen_after_steps`` a feature unseen for
+  that long is no longer judged: on return after a long loop the pose error puts the old walls
+  outside their gates, and deleting them would remove what closes the loop.
 - Extents: each line keeps the world endpoints of its observed part (for the extent gate,
   visibility and drawing).
 """
@@ -349,6 +351,8 @@ class MapKeeper:
         max_misses = self.config.map.max_misses
         assert max_misses is not None
         wide = chi2_threshold(self.config.association.new_feature_confidence, 2)
+        keep_after = self.config.map.keep_unseen_after_steps
+        judged_since = -1 if keep_after is None else step - keep_after
         drop: list[int] = []
         for item, kind in ((line_assoc, FeatureKind.LINE), (point_assoc, FeatureKind.POINT)):
             if item is None:
@@ -362,7 +366,10 @@ class MapKeeper:
             candidates = [
                 j
                 for c, j in enumerate(compat.feature_indices.tolist())
-                if j not in paired and not near_list[c] and features[j].created_step < step
+                if j not in paired
+                and not near_list[c]
+                and features[j].created_step < step
+                and features[j].last_seen_step > judged_since
             ]
             if not candidates:
                 continue
