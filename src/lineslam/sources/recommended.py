@@ -120,6 +120,14 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # Real scans hold clutter (people, chairs, glass): a line must be seen three times before it
     # enters the map, and lines predicted in view but missed three times in a row are deleted.
     # On Intel this takes the map from 811 to 254 features at the same relation error.
+    # Not deleting walls unseen for 50 steps (map.keep_unseen_after_steps, issue 11) was measured
+    # and not taken: on Freiburg campus the return at step ~710 (2.3 m along-track error at σ
+    # 0.25 m) deletes 22 walls mapped at steps 0–48, the ones that would close the loop, but
+    # keeping them alone gives SLAM ATE Freiburg campus 1.05 → 1.30 m, Infinite Corridor 5.95 →
+    # 6.31, Freiburg 079 0.362 → 0.319, Intel relation error 0.0315 → 0.0301 m, the others equal.
+    # With the revisit search's pose σ 1.0 m (0.75 m) on top, Freiburg campus closes its loop
+    # (0.77 m, NEES inside 99% 0.21 → 0.48; 0.90 m) but Freiburg 079 gets false closures (8.3 m;
+    # 1.88 m) and the Infinite Corridor 9.5 m (6.31 m).
     "map": {"min_observations": 3, "max_misses": 3},
     # Walls are not perfect planes and SICK ranges are quantized: 4 cm per beam, not 2 cm,
     # makes the fitted line covariances match the innovations (median NIS/dof ≈ 1).
