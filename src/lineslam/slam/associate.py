@@ -22,7 +22,7 @@ from lineslam.features import FeatureKind, model_for
 from lineslam.geometry import segment_gaps as line_segment_gaps
 from lineslam.geometry import stacked_segments, wrap_angle
 from lineslam.records import LineObservations, PointObservations
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, feature_trace_bounds
 
 if TYPE_CHECKING:
     from lineslam.config import AssociationConfig, Config
@@ -83,6 +83,7 @@ def compatibility(
     r: FloatArray,
     feature_indices: IntArray | None = None,
     linearization: Literal["current", "first"] = "current",
+    judged_below: float | None = None,
 ) -> Compatibility:
     """Individual compatibility of observations z (m, 2) of one kind with that kind's features.
 
@@ -90,6 +91,10 @@ def compatibility(
     estimates, or (``"first"``, the first-estimates Jacobian EKF) at each feature's first
     estimate, with the robot at its current estimate. Predictions and innovations always use
     the current estimate; S and everything downstream (gating, JCBB, the update) use these H.
+
+    ``judged_below``: a caller whose every gate on D² is at most this may let features that
+    provably have D² ≥ it for every observation skip S (their D² is ∞, their S NaN): the
+    gather of P's blocks and the products are then made only for the rest (same bits).
     """
     if feature_indices is None:
         feature_indices = state.indices_of_kind(kind)
@@ -113,8 +118,51 @@ def compatibility(
         first = np.array([state.features[j].first_estimate for j in idx], dtype=float)
         _, h_r, h_f = model.predict(state.pose, _in_chart_of(kind, first, current))
     v, r_aligned = model.innovations(z, np.asarray(r, dtype=float), predicted)
-    s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
-    return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+    cols = (
+        None
+        if judged_below is None
+        else _possible_columns(state, idx, v, r_aligned, h_r, h_f, judged_below)
+    )
+    if cols is None or cols.size == idx.size:
+        s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
+        return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+    s = np.full(r_aligned.shape, np.nan)
+    d2 = np.full((m, idx.size), np.inf)
+    if cols.size:
+        s_some = predicted_covariances(state, idx[cols], h_r[cols], h_f[cols])[None]
+        s_some = s_some + r_aligned[:, cols]
+        s[:, cols] = s_some
+        d2[:, cols] = mahalanobis2(v[:, cols], s_some)
+    return Compatibility(idx, v, s, r_aligned, d2, h_r, h_f)
+
+
+#: Slack on the exclusion bound, far above the rounding of its few operations.
+_BOUND_SLACK = 2.0
+
+
+def _possible_columns(
+    state: JointState,
+    idx: IntArray,
+    v: FloatArray,
+    r_aligned: FloatArray,
+    h_r: FloatArray,
+    h_f: FloatArray,
+    judged_below: float,
+) -> IntArray:
+    """Columns whose D² may lie under ``judged_below`` for some observation.
+
+    D² = vᵀ S⁻¹ v ≥ |v|² / λ_max(S), and λ_max(S) ≤ tr S ≤ ‖H_j‖²_F λ_max(P_j) + tr R_i ≤
+    ‖H_j‖²_F (tr P_rr + tr P_jj) + tr R_i (P_j the 5 × 5 joint covariance of the robot and
+    feature j; tr P_jj from the state's bounds, so no block of P is read). A column is
+    excluded only when |v|² > slack · judged_below · that bound for every observation (NaN
+    never excludes)."""
+    h2 = np.einsum("nab,nab->n", h_r, h_r) + np.einsum("nab,nab->n", h_f, h_f)
+    robot_trace = float(np.trace(state.pose_covariance))
+    tr_s = h2 * (robot_trace + feature_trace_bounds(state, idx))  # (n,)
+    tr_s = r_aligned[..., 0, 0] + r_aligned[..., 1, 1] + tr_s  # (m, n)
+    v2 = np.einsum("mnk,mnk->mn", v, v)
+    excluded = (v2 > (_BOUND_SLACK * judged_below) * tr_s).all(axis=0)
+    return np.flatnonzero(~excluded)
 
 
 def _in_chart_of(kind: FeatureKind, values: FloatArray, reference: FloatArray) -> FloatArray:
@@ -174,11 +222,11 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near = d2 < new_threshold
+    near = (d2 < new_threshold).any(axis=1).tolist()  # one call, not one per observation
     for i in range(m):
         if i in taken_obs:
             continue
-        (result.ambiguous if near[i].any() else result.new).append(i)
+        (result.ambiguous if near[i] else result.new).append(i)
     return result
 
 
@@ -465,10 +513,10 @@ def joint_compatibility_branch_and_bound(
         return nearest_neighbour(compat, threshold, new_threshold)
     result = Association(pairs=list(search.pairs))
     paired = {i for i, _ in search.pairs}
-    near = compat.d2 < new_threshold
+    near = (compat.d2 < new_threshold).any(axis=1).tolist()
     for i in range(m):
         if i not in paired:
-            (result.ambiguous if near[i].any() else result.new).append(i)
+            (result.ambiguous if near[i] else result.new).append(i)
     return result
 
 
@@ -602,6 +650,13 @@ def associate_observations(
     kind = FeatureKind.LINE if is_lines else FeatureKind.POINT
     z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
     fej = config.ekf.jacobians == "fej"
+    # Every later gate on the D² of lines (association, new features, deletion's "near") is
+    # one of these two: only features that may lie under one of them need S or their gap.
+    # (Points are decided with other gates too: slam/point_association.py.)
+    widest = max(
+        chi2_threshold(config.association.confidence, 2),
+        chi2_threshold(config.association.new_feature_confidence, 2),
+    )
     compat = compatibility(
         state,
         kind,
@@ -609,15 +664,10 @@ def associate_observations(
         obs.covariances,
         feature_indices=state.indices_of_kind(kind, confirmed=True),
         linearization="first" if fej else "current",
+        judged_below=widest if is_lines else None,
     )
     max_gap = config.association.max_segment_gap_m
     if isinstance(obs, LineObservations) and max_gap is not None:
-        # Every later gate on these D² (association, new features, deletion's "near") is one
-        # of these two: only features under one of them need their gap measured.
-        widest = max(
-            chi2_threshold(config.association.confidence, 2),
-            chi2_threshold(config.association.new_feature_confidence, 2),
-        )
         compat = gate_by_extent(compat, state, obs.endpoints, max_gap, judged_below=widest)
     if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
         assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)

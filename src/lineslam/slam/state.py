@@ -111,6 +111,7 @@ class JointState:
             self._P[:POSE_DIM, :POSE_DIM] = covariance
         self.features: list[FeatureInfo] = []
         self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
+        self._trace_bound = np.zeros(0)  # per feature: see feature_trace_bounds
         #: The feature indices of each kind, kept up to date by augment (remove resets it).
         self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = {}
         self._index_of_id: dict[int, int] = {}
@@ -125,6 +126,7 @@ class JointState:
         out._P = self._P.copy(order="F")
         out.features = [_copy.copy(f) for f in self.features]
         out._kinds = self._kinds.copy()
+        out._trace_bound = self._trace_bound.copy()
         out._index_of_id = dict(self._index_of_id)
         return out
 
@@ -283,7 +285,9 @@ class JointState:
         self._P[new, :n] = cross
         self._P[:n, new] = cross.T
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
-        self._P[new, new] = 0.5 * (p_new + p_new.T)
+        self._P[new, new] = p_new = 0.5 * (p_new + p_new.T)
+        traces = np.diagonal(p_new).reshape(k, FEATURE_DIM).sum(axis=1)
+        self._trace_bound = np.concatenate([self._trace_bound, traces])
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
         self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
@@ -383,6 +387,7 @@ class JointState:
         keep_features = np.setdiff1d(np.arange(self.n_features), drop).tolist()
         self.features = [self.features[i] for i in keep_features]
         self._kinds = self._kinds[keep_features]
+        self._trace_bound = self._trace_bound[keep_features]
         self._kind_indices = None
         self._index_of_id = {f.id: i for i, f in enumerate(self.features)}
 
@@ -440,6 +445,13 @@ def constrain_features(
     pht = state._columns(cols[0]) @ h[0].T + state._columns(cols[1]) @ h[1].T  # (N, 2m)
     s = h[0] @ pht[cols[0]] + h[1] @ pht[cols[1]] + _block_diagonal(np.asarray(r))
     return _apply_update(state, pht, s, innovations)
+
+
+def feature_trace_bounds(state: JointState, indices: Indices) -> FloatArray:
+    """Upper bounds (k,) on tr P_ff of features ``indices``: each is the trace at augment;
+    updates (P − W Wᵀ, consider and fusion updates) only lower a feature's variances and
+    predict leaves them, so no block of P need be read for it."""
+    return state._trace_bound[np.asarray(indices, dtype=int)]
 
 
 def feature_cross_covariances(state: JointState, first: Indices, second: Indices) -> FloatArray:
@@ -501,18 +513,28 @@ def pose_variance_added(state: JointState, extra: Sequence[float]) -> Iterator[N
 
 
 def _robot_feature_blocks(p: FloatArray, n: int, idx: NDArray[np.integer]) -> FloatArray:
-    """Joint covariances (k, 5, 5) of the robot and features ``idx`` from p's lower triangle:
-    the robot block once, each feature's robot rows and its 2 × 2 block as strided reads."""
-    out = np.empty((idx.shape[0], POSE_DIM + FEATURE_DIM, POSE_DIM + FEATURE_DIM))
-    out[:, :POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
-    cross = p[POSE_DIM:n, :POSE_DIM].reshape(-1, FEATURE_DIM, POSE_DIM)[idx]
-    out[:, POSE_DIM:, :POSE_DIM] = cross
-    out[:, :POSE_DIM, POSE_DIM:] = cross.transpose(0, 2, 1)
+    """Joint covariances (k, 5, 5) of the robot and features ``idx`` from p's lower triangle,
+    in one ``take`` from the Fortran-ordered buffer: entry (a, b) of feature j's block is
+    p[max, min] of the state rows (0, 1, 2, f, f + 1), f = 3 + 2j, whose flat offset is
+    C[a, b] + f·M[a, b] (M: 0 robot–robot, 1 robot–feature, cap + 1 feature–feature)."""
+    offsets, steps = _block_offsets(p.shape[0])
     first = POSE_DIM + FEATURE_DIM * idx
-    out[:, POSE_DIM, POSE_DIM] = p[first, first]
-    out[:, POSE_DIM + 1, POSE_DIM] = out[:, POSE_DIM, POSE_DIM + 1] = p[first + 1, first]
-    out[:, POSE_DIM + 1, POSE_DIM + 1] = p[first + 1, first + 1]
-    return out
+    flat = np.ravel(p, order="F")  # a view of the Fortran-ordered buffer
+    return np.take(flat, offsets + first[:, None, None] * steps)
+
+
+@lru_cache(maxsize=8)
+def _block_offsets(cap: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """C and M of :func:`_robot_feature_blocks` for a buffer of ``cap`` rows (read-only)."""
+    rows = np.arange(POSE_DIM + FEATURE_DIM)
+    is_feature = (rows >= POSE_DIM).astype(np.intp)
+    base = rows - POSE_DIM * is_feature  # the state row, less f for the feature's rows
+    hi, lo = np.maximum.outer(rows, rows), np.minimum.outer(rows, rows)
+    offsets = (base[lo] * cap + base[hi]).astype(np.intp)
+    steps = (is_feature[hi] + is_feature[lo] * cap).astype(np.intp)
+    offsets.setflags(write=False)
+    steps.setflags(write=False)
+    return offsets, steps
 
 
 def _canonicalize_features(
