@@ -99,7 +99,6 @@ def compatibility(
     if feature_indices is None:
         feature_indices = state.indices_of_kind(kind)
     idx = np.asarray(feature_indices, dtype=int)
-    model = model_for(kind)
     m = np.asarray(z).reshape(-1, 2).shape[0]
     if idx.size == 0 or m == 0:
         n = int(idx.size)
@@ -113,55 +112,98 @@ def compatibility(
             np.zeros((n, 2, 2)),
         )
     current = state.feature_values(idx)
+    r = np.asarray(r, dtype=float)
+    if judged_below is not None and kind == FeatureKind.LINE:
+        cols = _possible_lines(state, idx, z, r, current, judged_below)
+        if cols.size < idx.size:
+            return _some_columns(state, kind, idx, z, r, current, linearization, cols)
+    return _all_columns(state, kind, idx, z, r, current, linearization)
+
+
+def _all_columns(
+    state: JointState,
+    kind: FeatureKind,
+    idx: IntArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
+    linearization: Literal["current", "first"],
+) -> Compatibility:
+    """:func:`compatibility` of features ``idx`` (current values ``current``), all computed."""
+    model = model_for(kind)
     predicted, h_r, h_f = model.predict(state.pose, current)
     if linearization == "first":
         first = np.array([state.features[j].first_estimate for j in idx], dtype=float)
         _, h_r, h_f = model.predict(state.pose, _in_chart_of(kind, first, current))
-    v, r_aligned = model.innovations(z, np.asarray(r, dtype=float), predicted)
-    cols = (
-        None
-        if judged_below is None
-        else _possible_columns(state, idx, v, r_aligned, h_r, h_f, judged_below)
+    v, r_aligned = model.innovations(z, r, predicted)
+    s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
+    return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+
+
+def _some_columns(
+    state: JointState,
+    kind: FeatureKind,
+    idx: IntArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
+    linearization: Literal["current", "first"],
+    cols: IntArray,
+) -> Compatibility:
+    """:func:`compatibility` computed for columns ``cols`` only (elementwise and per-feature
+    work: the same bits as all columns); the others hold NaN and D² = ∞."""
+    m, n = int(np.asarray(z).reshape(-1, 2).shape[0]), int(idx.size)
+    out = Compatibility(
+        idx,
+        np.full((m, n, 2), np.nan),
+        np.full((m, n, 2, 2), np.nan),
+        np.full((m, n, 2, 2), np.nan),
+        np.full((m, n), np.inf),
+        np.full((n, 2, 3), np.nan),
+        np.full((n, 2, 2), np.nan),
     )
-    if cols is None or cols.size == idx.size:
-        s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
-        return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
-    s = np.full(r_aligned.shape, np.nan)
-    d2 = np.full((m, idx.size), np.inf)
     if cols.size:
-        s_some = predicted_covariances(state, idx[cols], h_r[cols], h_f[cols])[None]
-        s_some = s_some + r_aligned[:, cols]
-        s[:, cols] = s_some
-        d2[:, cols] = mahalanobis2(v[:, cols], s_some)
-    return Compatibility(idx, v, s, r_aligned, d2, h_r, h_f)
+        some = _all_columns(state, kind, idx[cols], z, r, current[cols], linearization)
+        out.innovations[:, cols] = some.innovations
+        out.covariances[:, cols] = some.covariances
+        out.observation_covariances[:, cols] = some.observation_covariances
+        out.d2[:, cols] = some.d2
+        out.h_r[cols] = some.h_r
+        out.h_f[cols] = some.h_f
+    return out
 
 
 #: Slack on the exclusion bound, far above the rounding of its few operations.
 _BOUND_SLACK = 2.0
 
 
-def _possible_columns(
+def _possible_lines(
     state: JointState,
     idx: IntArray,
-    v: FloatArray,
-    r_aligned: FloatArray,
-    h_r: FloatArray,
-    h_f: FloatArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
     judged_below: float,
 ) -> IntArray:
-    """Columns whose D² may lie under ``judged_below`` for some observation.
+    """Columns of lines whose D² may lie under ``judged_below`` for some observation.
 
-    D² = vᵀ S⁻¹ v ≥ |v|² / λ_max(S), and λ_max(S) ≤ tr S ≤ ‖H_j‖²_F λ_max(P_j) + tr R_i ≤
-    ‖H_j‖²_F (tr P_rr + tr P_jj) + tr R_i (P_j the 5 × 5 joint covariance of the robot and
-    feature j; tr P_jj from the state's bounds, so no block of P is read). A column is
-    excluded only when |v|² > slack · judged_below · that bound for every observation (NaN
-    never excludes)."""
-    h2 = np.einsum("nab,nab->n", h_r, h_r) + np.einsum("nab,nab->n", h_f, h_f)
-    robot_trace = float(np.trace(state.pose_covariance))
-    tr_s = h2 * (robot_trace + feature_trace_bounds(state, idx))  # (n,)
-    tr_s = r_aligned[..., 0, 0] + r_aligned[..., 1, 1] + tr_s  # (m, n)
-    v2 = np.einsum("mnk,mnk->mn", v, v)
-    excluded = (v2 > (_BOUND_SLACK * judged_below) * tr_s).all(axis=0)
+    D² = vᵀ S⁻¹ v ≥ v_ρ² / λ_max(S), with |v_ρ| = |±ρ_z − ρ̂| ≥ | |ρ_z| − |ρ̂| | whatever the
+    alignment, and λ_max(S) ≤ tr S ≤ ‖H_j‖²_F λ_max(P_j) + tr R_i ≤ ‖H_j‖²_F (tr P_rr + tr
+    P_jj) + tr R_i, P_j the 5 × 5 joint covariance of the robot and feature j. For a line
+    ‖H_j‖²_F = 4 + (x sin φ − y cos φ)² ≤ 4 + x² + y² (at any linearization point), the
+    aligned R_i keeps R_i's diagonal, and tr P_jj comes from the state's bounds: neither a
+    block of P, a Jacobian nor an innovation is computed for the bound. A column is excluded
+    only when v_ρ²'s bound exceeds slack × ``judged_below`` × tr S's for every observation
+    (NaN never excludes)."""
+    x, y, _ = state.pose.tolist()
+    rho_hat = current[:, 0] - x * np.cos(current[:, 1]) - y * np.sin(current[:, 1])
+    tr_s = (4.0 + x * x + y * y) * (
+        np.trace(state.pose_covariance) + feature_trace_bounds(state, idx)
+    )
+    tr_s = np.add.outer(np.trace(r, axis1=1, axis2=2), tr_s)  # (m, n)
+    rho_z = np.abs(np.asarray(z, dtype=float).reshape(-1, 2)[:, 0])
+    gap = np.subtract.outer(rho_z, np.abs(rho_hat))
+    excluded = (np.square(gap) > (_BOUND_SLACK * judged_below) * tr_s).all(axis=0)
     return np.flatnonzero(~excluded)
 
 
