@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -16,7 +18,8 @@ from lineslam.slam.associate import (
     nearest_neighbour,
     segment_gaps,
 )
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, feature_trace_bounds
+from lineslam.slam.update import update_with_pairs
 
 
 def test_chi2_threshold_is_the_quantile() -> None:
@@ -129,3 +132,68 @@ def test_extent_gate_judging_only_features_under_a_bound_decides_the_same() -> N
     assert unjudged.any()
     np.testing.assert_array_equal(judged.d2[:, unjudged], compat.d2[:, unjudged])
     assert np.isinf(full.d2[under]).any()  # the gate did reject some pairs under the bound
+
+
+def _random_line_state(rng: np.random.Generator, n: int) -> JointState:
+    """A correlated map of n lines, a robot away from the origin, after a few updates."""
+    state = JointState([1.5, -2.0, 0.4], covariance=np.diag([1e-2, 2e-2, 1e-3]), capacity=n)
+    z = np.column_stack([rng.uniform(0.2, 20.0, n), rng.uniform(-np.pi, np.pi, n)])
+    r = np.tile(np.diag([1e-3, 1e-4]), (n, 1, 1)) * rng.uniform(0.5, 30.0, (n, 1, 1))
+    state.augment(z, r, FeatureKind.LINE)
+    for _ in range(3):
+        state.predict(np.array([0.3, 0.1, 0.2]), np.diag([1e-2, 1e-2, 1e-3]))
+        seen = rng.choice(n, size=min(n, 4), replace=False)
+        c = compatibility(state, FeatureKind.LINE, z[seen], r[seen], feature_indices=seen)
+        update_with_pairs(state, [(c, [(i, i) for i in range(seen.size)])])
+    return state
+
+
+@pytest.mark.parametrize("linearization", ["current", "first"])
+def test_judged_compatibility_has_the_bits_of_the_full_one_where_it_matters(
+    linearization: str,
+) -> None:
+    """Columns left out by the bound have a true D² ≥ the gate for every observation; the
+    others carry exactly the full computation's values (innovations, S, R, D², H)."""
+    rng = np.random.default_rng(7)
+    gate = chi2_threshold(0.99)
+    excluded_total = 0
+    for n in (1, 7, 60, 250):
+        state = _random_line_state(rng, n)
+        seen = rng.choice(n, size=min(n, 5), replace=False)
+        z = np.array([[abs(rho), phi] for rho, phi in state.feature_values(seen)])
+        z = np.vstack([z + rng.normal(size=z.shape) * [0.3, 0.05], [[35.0, 1.0]]])
+        r = np.tile(np.diag([2e-3, 3e-4]), (z.shape[0], 1, 1))
+        lin: Literal["current", "first"] = "first" if linearization == "first" else "current"
+        full = compatibility(state, FeatureKind.LINE, z, r, linearization=lin)
+        judged = compatibility(state, FeatureKind.LINE, z, r, linearization=lin, judged_below=gate)
+        kept = ~np.isnan(judged.h_r[:, 0, 0])
+        excluded_total += int((~kept).sum())
+        assert np.all(np.isinf(judged.d2[:, ~kept]))
+        assert np.all(full.d2[:, ~kept] >= gate)
+        for name in ("innovations", "covariances", "observation_covariances", "d2"):
+            assert np.array_equal(getattr(full, name)[:, kept], getattr(judged, name)[:, kept])
+        assert np.array_equal(full.h_r[kept], judged.h_r[kept])
+        assert np.array_equal(full.h_f[kept], judged.h_f[kept])
+        assert nearest_neighbour(full, gate).pairs == nearest_neighbour(judged, gate).pairs
+    assert excluded_total > 0  # the bound did leave columns out
+
+
+def test_trace_bounds_stay_above_each_features_variance() -> None:
+    rng = np.random.default_rng(3)
+    state = _random_line_state(rng, 30)
+    state.remove([0, 7, 8])
+    idx = np.arange(state.n_features)
+    traces = np.trace(state.feature_covariances(idx), axis1=1, axis2=2)
+    bounds = feature_trace_bounds(state, idx)
+    assert bounds.shape == traces.shape and np.all(bounds >= traces) and np.all(traces > 0)
+
+
+def test_robot_feature_blocks_are_the_blocks_of_p() -> None:
+    rng = np.random.default_rng(4)
+    state = _random_line_state(rng, 40)
+    idx = rng.integers(0, 40, size=25)
+    p = state.P
+    expected = np.array(
+        [p[np.ix_(rows, rows)] for rows in (np.r_[0:3, 3 + 2 * j, 4 + 2 * j] for j in idx)]
+    )
+    assert np.array_equal(state.robot_feature_blocks(idx), expected)
