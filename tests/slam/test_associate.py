@@ -157,7 +157,7 @@ def test_judged_compatibility_has_the_bits_of_the_full_one_where_it_matters(
     rng = np.random.default_rng(7)
     gate = chi2_threshold(0.99)
     excluded_total = 0
-    for n in (1, 7, 60, 250):
+    for n in (1, 7, 60, 400, 700):
         state = _random_line_state(rng, n)
         seen = rng.choice(n, size=min(n, 5), replace=False)
         z = np.array([[abs(rho), phi] for rho, phi in state.feature_values(seen)])
