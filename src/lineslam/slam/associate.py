@@ -269,7 +269,7 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near = (d2 < new_threshold).any(axis=1).tolist()  # one call, not one per observation
+    near: list[bool] = np.any(d2 < new_threshold, axis=1).tolist()  # one call, not m
     for i in range(m):
         if i in taken_obs:
             continue
@@ -560,7 +560,7 @@ def joint_compatibility_branch_and_bound(
         return nearest_neighbour(compat, threshold, new_threshold)
     result = Association(pairs=list(search.pairs))
     paired = {i for i, _ in search.pairs}
-    near = (compat.d2 < new_threshold).any(axis=1).tolist()
+    near: list[bool] = np.any(compat.d2 < new_threshold, axis=1).tolist()
     for i in range(m):
         if i not in paired:
             (result.ambiguous if near[i] else result.new).append(i)
