@@ -22,7 +22,7 @@ from lineslam.features import FeatureKind, model_for
 from lineslam.geometry import segment_gaps as line_segment_gaps
 from lineslam.geometry import stacked_segments, wrap_angle
 from lineslam.records import LineObservations, PointObservations
-from lineslam.slam.state import JointState
+from lineslam.slam.state import JointState, feature_trace_bounds
 
 if TYPE_CHECKING:
     from lineslam.config import AssociationConfig, Config
@@ -83,6 +83,7 @@ def compatibility(
     r: FloatArray,
     feature_indices: IntArray | None = None,
     linearization: Literal["current", "first"] = "current",
+    judged_below: float | None = None,
 ) -> Compatibility:
     """Individual compatibility of observations z (m, 2) of one kind with that kind's features.
 
@@ -90,11 +91,14 @@ def compatibility(
     estimates, or (``"first"``, the first-estimates Jacobian EKF) at each feature's first
     estimate, with the robot at its current estimate. Predictions and innovations always use
     the current estimate; S and everything downstream (gating, JCBB, the update) use these H.
+
+    ``judged_below``: a caller whose every gate on D² is at most this may let features that
+    provably have D² ≥ it for every observation skip S (their D² is ∞, their S NaN): the
+    gather of P's blocks and the products are then made only for the rest (same bits).
     """
     if feature_indices is None:
         feature_indices = state.indices_of_kind(kind)
     idx = np.asarray(feature_indices, dtype=int)
-    model = model_for(kind)
     m = np.asarray(z).reshape(-1, 2).shape[0]
     if idx.size == 0 or m == 0:
         n = int(idx.size)
@@ -108,13 +112,104 @@ def compatibility(
             np.zeros((n, 2, 2)),
         )
     current = state.feature_values(idx)
+    r = np.asarray(r, dtype=float)
+    if judged_below is not None and kind == FeatureKind.LINE and idx.size >= _JUDGED_FROM:
+        cols = _possible_lines(state, idx, z, r, current, judged_below)
+        if cols.size < idx.size:
+            return _some_columns(state, kind, idx, z, r, current, linearization, cols)
+    return _all_columns(state, kind, idx, z, r, current, linearization)
+
+
+def _all_columns(
+    state: JointState,
+    kind: FeatureKind,
+    idx: IntArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
+    linearization: Literal["current", "first"],
+) -> Compatibility:
+    """:func:`compatibility` of features ``idx`` (current values ``current``), all computed."""
+    model = model_for(kind)
     predicted, h_r, h_f = model.predict(state.pose, current)
     if linearization == "first":
         first = np.array([state.features[j].first_estimate for j in idx], dtype=float)
         _, h_r, h_f = model.predict(state.pose, _in_chart_of(kind, first, current))
-    v, r_aligned = model.innovations(z, np.asarray(r, dtype=float), predicted)
+    v, r_aligned = model.innovations(z, r, predicted)
     s = predicted_covariances(state, idx, h_r, h_f)[None] + r_aligned
     return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+
+
+def _some_columns(
+    state: JointState,
+    kind: FeatureKind,
+    idx: IntArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
+    linearization: Literal["current", "first"],
+    cols: IntArray,
+) -> Compatibility:
+    """:func:`compatibility` computed for columns ``cols`` only (elementwise and per-feature
+    work: the same bits as all columns); the others hold NaN and D² = ∞."""
+    m, n = int(np.asarray(z).reshape(-1, 2).shape[0]), int(idx.size)
+    out = Compatibility(
+        idx,
+        np.full((m, n, 2), np.nan),
+        np.full((m, n, 2, 2), np.nan),
+        np.full((m, n, 2, 2), np.nan),
+        np.full((m, n), np.inf),
+        np.full((n, 2, 3), np.nan),
+        np.full((n, 2, 2), np.nan),
+    )
+    if cols.size:
+        some = _all_columns(state, kind, idx[cols], z, r, current[cols], linearization)
+        out.innovations[:, cols] = some.innovations
+        out.covariances[:, cols] = some.covariances
+        out.observation_covariances[:, cols] = some.observation_covariances
+        out.d2[:, cols] = some.d2
+        out.h_r[cols] = some.h_r
+        out.h_f[cols] = some.h_f
+    return out
+
+
+#: Slack on the exclusion bound, far above the rounding of its few operations.
+_BOUND_SLACK = 2.0
+#: Below this many candidate features (P within a few MB, caches warm) the bound costs more
+#: than the work it saves (measured: 7 % slower at 300 features warm, 13 % faster at 400 cold).
+_JUDGED_FROM = 384
+
+
+def _possible_lines(
+    state: JointState,
+    idx: IntArray,
+    z: FloatArray,
+    r: FloatArray,
+    current: FloatArray,
+    judged_below: float,
+) -> IntArray:
+    """Columns of lines whose D² may lie under ``judged_below`` for some observation.
+
+    D² = vᵀ S⁻¹ v ≥ |v|² / λ_max(S). Whatever the alignment, |v_ρ| = |±ρ_z − ρ̂| ≥
+    | |ρ_z| − |ρ̂| | and |v_φ| = min(d, π − d) with d = (φ_z − φ + θ) mod π. And λ_max(S) ≤
+    tr S ≤ ‖H_j‖²_F λ_max(P_j) + tr R_i ≤ ‖H_j‖²_F (tr P_rr + tr P_jj) + tr R_i, P_j the
+    5 × 5 joint covariance of the robot and feature j. For a line ‖H_j‖²_F = 4 + (x sin φ −
+    y cos φ)² ≤ 4 + x² + y² (at any linearization point), the aligned R_i keeps R_i's
+    diagonal, and tr P_jj comes from the state's bounds: neither a block of P, a Jacobian
+    nor an innovation is computed for the bound. A column is excluded only when |v|²'s bound
+    exceeds slack × ``judged_below`` × tr S's for every observation (NaN never excludes)."""
+    x, y, theta = state.pose.tolist()
+    rho_hat = current[:, 0] - x * np.cos(current[:, 1]) - y * np.sin(current[:, 1])
+    tr_s = (4.0 + x * x + y * y) * (
+        np.trace(state.pose_covariance) + feature_trace_bounds(state, idx)
+    )
+    tr_s = np.add.outer(np.trace(r, axis1=1, axis2=2), tr_s)  # (m, n)
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    gap = np.square(np.subtract.outer(np.abs(z[:, 0]), np.abs(rho_hat)))
+    turn = np.mod(np.subtract.outer(z[:, 1], current[:, 1] - theta), np.pi)
+    gap += np.square(np.minimum(turn, np.pi - turn))
+    excluded = (gap > (_BOUND_SLACK * judged_below) * tr_s).all(axis=0)
+    return np.flatnonzero(~excluded)
 
 
 def _in_chart_of(kind: FeatureKind, values: FloatArray, reference: FloatArray) -> FloatArray:
@@ -174,11 +269,11 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near = d2 < new_threshold
+    near: list[bool] = np.any(d2 < new_threshold, axis=1).tolist()  # one call, not m
     for i in range(m):
         if i in taken_obs:
             continue
-        (result.ambiguous if near[i].any() else result.new).append(i)
+        (result.ambiguous if near[i] else result.new).append(i)
     return result
 
 
@@ -465,10 +560,10 @@ def joint_compatibility_branch_and_bound(
         return nearest_neighbour(compat, threshold, new_threshold)
     result = Association(pairs=list(search.pairs))
     paired = {i for i, _ in search.pairs}
-    near = compat.d2 < new_threshold
+    near: list[bool] = np.any(compat.d2 < new_threshold, axis=1).tolist()
     for i in range(m):
         if i not in paired:
-            (result.ambiguous if near[i].any() else result.new).append(i)
+            (result.ambiguous if near[i] else result.new).append(i)
     return result
 
 
@@ -602,6 +697,13 @@ def associate_observations(
     kind = FeatureKind.LINE if is_lines else FeatureKind.POINT
     z = obs.lines if isinstance(obs, LineObservations) else obs.measurements
     fej = config.ekf.jacobians == "fej"
+    # Every later gate on the D² of lines (association, new features, deletion's "near") is
+    # one of these two: only features that may lie under one of them need S or their gap.
+    # (Points are decided with other gates too: slam/point_association.py.)
+    widest = max(
+        chi2_threshold(config.association.confidence, 2),
+        chi2_threshold(config.association.new_feature_confidence, 2),
+    )
     compat = compatibility(
         state,
         kind,
@@ -609,15 +711,10 @@ def associate_observations(
         obs.covariances,
         feature_indices=state.indices_of_kind(kind, confirmed=True),
         linearization="first" if fej else "current",
+        judged_below=widest if is_lines else None,
     )
     max_gap = config.association.max_segment_gap_m
     if isinstance(obs, LineObservations) and max_gap is not None:
-        # Every later gate on these D² (association, new features, deletion's "near") is one
-        # of these two: only features under one of them need their gap measured.
-        widest = max(
-            chi2_threshold(config.association.confidence, 2),
-            chi2_threshold(config.association.new_feature_confidence, 2),
-        )
         compat = gate_by_extent(compat, state, obs.endpoints, max_gap, judged_below=widest)
     if isinstance(obs, PointObservations) and config.association.known and obs.ids is not None:
         assoc = known_association(compat, obs.ids, state, landmark_feature, config.association)
