@@ -22,6 +22,7 @@ runner = CliRunner()
 INTEL = "intel-lab/intel-raw.clf"
 INTEL_REF = "intel-lab/intel-reference.tum"
 INTEL_REL = "intel-lab/intel.relations"
+LONG_LOG = "radish/infinite-corridor-drift.clf"
 SENA = "mrpt-sena/sena.bag"
 
 
@@ -141,11 +142,16 @@ def test_unwritable_out_is_found_before_the_run(tmp_path: Path) -> None:
 
 
 def test_sigterm_keeps_the_steps_done_so_far(data_dir: Path, tmp_path: Path) -> None:
-    """`timeout -s TERM 4 lineslam run intel-raw.clf --out X` used to leave no X at all."""
+    """`timeout -s TERM 4 lineslam run intel-raw.clf --out X` used to leave no X at all.
+
+    Intel now runs whole in under 4 s, so the run is a longer log of the same kind (CARMEN,
+    laser default): the Infinite Corridor, about 15 s of work."""
+    log = dataset(data_dir, LONG_LOG)
+    scans = sum(1 for line in log.read_bytes().splitlines() if line.startswith(b"FLASER"))
     out = tmp_path / "X"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "lineslam.cli", "run", str(dataset(data_dir, INTEL)),
+        [sys.executable, "-m", "lineslam.cli", "run", str(log),
          "--out", str(out), "--quiet", "--no-plots"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
@@ -160,7 +166,7 @@ def test_sigterm_keeps_the_steps_done_so_far(data_dir: Path, tmp_path: Path) -> 
     assert proc.returncode == 143, err.decode()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True
-    assert 0 < metrics["steps"] < 910
+    assert 0 < metrics["steps"] < scans
     assert (out / "trajectory.tum").is_file()
 
 
