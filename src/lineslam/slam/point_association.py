@@ -63,6 +63,11 @@ if TYPE_CHECKING:
     from lineslam.config import Config
 
 
+def _radians_or_none(degrees: float | None) -> float | None:
+    """An optional setting in degrees, in radians (None stays None: the setting is off)."""
+    return None if degrees is None else float(np.radians(degrees))
+
+
 @dataclass(frozen=True)
 class PointGates:
     """The point path's association settings, resolved against the ``association`` section."""
@@ -110,25 +115,13 @@ class PointGates:
             break_ties=p.break_ties,
             same_scan_exclusion=p.same_scan_exclusion,
             refine_tentatives=p.refine_tentatives,
-            lone_max_bearing_sigma=(
-                None
-                if p.lone_pairing_max_bearing_sigma_deg is None
-                else float(np.radians(p.lone_pairing_max_bearing_sigma_deg))
-            ),
+            lone_max_bearing_sigma=_radians_or_none(p.lone_pairing_max_bearing_sigma_deg),
             lone_rival_confidence=p.lone_pairing_rival_confidence,
             split_contested=p.split_contested,
-            relocalize_heading_sigma=(
-                None
-                if p.relocalize_heading_sigma_deg is None
-                else float(np.radians(p.relocalize_heading_sigma_deg))
-            ),
+            relocalize_heading_sigma=_radians_or_none(p.relocalize_heading_sigma_deg),
             relocalize_margin=p.relocalize_margin,
             relocalize_min_landmarks=p.relocalize_min_landmarks,
-            relocalize_max_turn=(
-                None
-                if p.relocalize_max_turn_deg is None
-                else float(np.radians(p.relocalize_max_turn_deg))
-            ),
+            relocalize_max_turn=_radians_or_none(p.relocalize_max_turn_deg),
             relocalize_turn_sigma_fraction=p.relocalize_max_turn_sigma_fraction,
         )
 
