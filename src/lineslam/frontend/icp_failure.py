@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import replace
+from functools import cache
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -138,7 +139,7 @@ def _weak(
         return True
     if p.reseed_below_share > 0.0 and share() < p.reseed_below_share:
         return True
-    turned = abs(float(wrap_angle(float(result.delta[2]) - float(seed[2]))))
+    turned = _heading_gap(result.delta, seed)
     if p.reseed_turned_deg <= 0.0 or turned < math.radians(p.reseed_turned_deg):
         return False
     return p.reseed_turned_below_share >= 1.0 or share() < p.reseed_turned_below_share
@@ -147,8 +148,12 @@ def _weak(
 def _other_basin(result: IcpResult, first: IcpResult, p: IcpRecoveryParams) -> bool:
     if p.other_basin_deg <= 0.0 or not first.ok:
         return True
-    turned = abs(float(wrap_angle(float(result.delta[2]) - float(first.delta[2]))))
-    return turned >= math.radians(p.other_basin_deg)
+    return _heading_gap(result.delta, first.delta) >= math.radians(p.other_basin_deg)
+
+
+def _heading_gap(a: FloatArray, b: FloatArray) -> float:
+    """|θ_a − θ_b| wrapped (rad) between two increments."""
+    return abs(float(wrap_angle(float(a[2]) - float(b[2]))))
 
 
 def extra_seeds(
@@ -184,12 +189,10 @@ def match_with_reseeds(
     if not recovery.reseeding:
         return first, 0
     d = recovery.inlier_distance_m
-    shares: list[float] = []
 
+    @cache  # computed once, and only if a trigger or the comparison needs it
     def first_share() -> float:
-        if not shares:
-            shares.append(inlier_share(reference, points, first.delta, d) if first.ok else -1.0)
-        return shares[0]
+        return inlier_share(reference, points, first.delta, d) if first.ok else -1.0
 
     if not _weak(first, seed, first_share, recovery):
         return first, 0
