@@ -126,3 +126,49 @@ def test_first_per_voxel_keeps_negative_and_far_cells_apart() -> None:
     # cells beyond the key's range (here 10¹⁰): the row-wise path, same rule
     far = np.vstack([near, [[1e9 + 0.01, 0.01], [1e9 + 0.02, 0.02]]])
     np.testing.assert_array_equal(first_per_voxel(far, 0.1), far[[0, 1, 3, 5]])
+
+
+def _first_per_voxel_by_unique(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The definition: np.unique over the rows of voxel indices, first occurrences in order."""
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def test_first_per_voxel_picks_the_same_points_as_the_row_wise_unique() -> None:
+    from lineslam.frontend.local_map import first_per_voxel
+
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        n = int(rng.integers(1, 3000))
+        scale = float(10.0 ** rng.uniform(-1.0, 3.0))  # from a few voxels to a wide map
+        points = rng.uniform(-scale, scale, (n, 2)) + rng.normal(0.0, 50.0, 2)
+        if trial % 3 == 0:  # repeated points and points on voxel borders
+            points[rng.integers(0, n, n // 2)] = points[rng.integers(0, n, n // 2)]
+            points[: n // 4] = np.round(points[: n // 4], 1)
+        voxel = float(rng.choice([0.05, 0.1, 0.3]))
+        got, want = first_per_voxel(points, voxel), _first_per_voxel_by_unique(points, voxel)
+        assert np.array_equal(got, want)
+
+
+def test_first_per_voxel_over_a_huge_span_takes_the_stable_path_with_the_same_rule() -> None:
+    from lineslam.frontend import local_map
+
+    # Cells 2³⁰ apart on both axes: voxel × n + position would not fit in 62 bits.
+    far = float(1 << 30) * 0.1
+    points = np.array([[0.01, 0.01], [far, far], [0.02, 0.02], [-far, far], [far, far + 0.01]])
+    got = local_map.first_per_voxel(points, 0.1)
+    np.testing.assert_array_equal(got, _first_per_voxel_by_unique(points, 0.1))
+    np.testing.assert_array_equal(got, points[[0, 1, 3]])
+
+
+def test_the_heading_outlier_median_is_numpys_bit_for_bit() -> None:
+    """IcpMotion's heading-outlier scale takes statistics.median of its recent |Δθ|/σθ (a
+    deque of ≤ 100): the value np.median gives, odd and even counts alike."""
+    import statistics
+    from collections import deque
+
+    rng = np.random.default_rng(12)
+    for n in range(10, 101):
+        z = deque((rng.exponential(1.0, n) * 10.0 ** rng.uniform(-6, 3)).tolist(), maxlen=100)
+        assert statistics.median(z) == float(np.median(z))

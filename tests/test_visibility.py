@@ -27,3 +27,36 @@ def test_distinct_values_in_runs_match_numpy_unique() -> None:
         got = _distinct_in_runs(values, begin, count)
         want = [np.unique(values[b : b + c]).size for b, c in zip(begin, count, strict=True)]
         assert got.tolist() == want
+
+
+def test_lines_in_view_of_a_map_match_each_line_alone() -> None:
+    """Judging many lines at once (with its early answer when too few samples are visible in
+    all) gives each line the verdict it gets alone."""
+    from lineslam.config import MapConfig
+    from lineslam.records import ScanRecord
+    from lineslam.visibility import lines_in_view
+
+    rng = np.random.default_rng(5)
+    config = MapConfig()
+    verdicts: list[bool] = []
+    for trial in range(150):
+        beams = int(rng.choice([90, 180, 361]))
+        fov = np.pi if beams < 361 else 2.0 * np.pi
+        ranges = rng.uniform(0.5, 12.0, beams)
+        ranges[rng.random(beams) < 0.2] = np.inf  # no return: nothing in the way
+        scan = ScanRecord(0.0, -0.5 * fov, fov / beams, ranges, 0.1, 10.0)
+        lines = int(rng.integers(1, 12))
+        centres = rng.uniform(-6.0, 6.0, (lines, 2))
+        half = rng.uniform(0.05, 2.0, lines)[:, None] * np.column_stack(
+            [np.cos(a := rng.uniform(0, np.pi, lines)), np.sin(a)]
+        )
+        extents = [np.array([c - h, c + h]) for c, h in zip(centres, half, strict=True)]
+        if trial % 5 == 0:
+            extents[0] = None  # never observed: no extent
+        pose = rng.normal(0.0, 0.5, 3)
+        kw = {"observer_min_length_m": 0.3, "observer_min_points": int(rng.choice([2, 6]))}
+        together = lines_in_view(pose, extents, scan, config, **kw)
+        alone = [lines_in_view(pose, [e], scan, config, **kw)[0] for e in extents]
+        assert together == alone
+        verdicts += together
+    assert any(verdicts) and not all(verdicts)  # both verdicts occur

@@ -131,6 +131,10 @@ def lines_in_view(
     seen = (np.isinf(reading) | (reading >= cap)) | (
         reading >= dist_in[facing] - config.occlusion_margin_m
     )
+    if np.count_nonzero(seen) < min_beams:
+        # Every line needs min_beams visible samples in its run: none can be in view (often
+        # so, and the runs below are most of the cost).
+        return out.tolist()
     unoccluded = np.zeros(seg.size, dtype=bool)
     unoccluded[near[facing]] = seen
     beam = np.zeros(seg.size, dtype=int)

@@ -99,13 +99,48 @@ _KEY_LIMIT = 1 << 31
 
 def first_per_voxel(points: FloatArray, voxel_m: float) -> FloatArray:
     """The first point (in the given order) of each voxel of size ``voxel_m``, in that order:
-    ``points[np.sort(np.unique(floor(points / voxel_m), axis=0, return_index=True)[1])]``."""
-    if points.shape[0] == 0:
+    ``points[np.sort(np.unique(floor(points / voxel_m), axis=0, return_index=True)[1])]``.
+
+    Each point's voxel becomes a small integer (cells counted from the map's lowest corner),
+    and voxel × n + position one int64 that a plain (SIMD) sort orders by voxel, then by
+    position: the first of each voxel is then the first of its run. A stable argsort of the
+    voxels alone picks the same points, 3–8× slower."""
+    n = points.shape[0]
+    if n == 0:
         return points
     cells = np.floor(points / voxel_m).astype(np.int64)
     if int(np.abs(cells).max()) >= _KEY_LIMIT:
         _, first = np.unique(cells, axis=0, return_index=True)
         return points[np.sort(first)]
+    # Columns apart: numpy reduces an (n, 2) array over axis 0 slowly.
+    kx, ky = cells[:, 0], cells[:, 1]
+    kx = kx - kx.min()
+    ky = ky - ky.min()
+    span_x, span_y = int(kx.max()) + 1, int(ky.max()) + 1
+    if span_x * span_y * n >= _COMPOSITE_LIMIT:
+        return _first_per_cell_stable(cells, points)
+    composite = kx * span_y
+    composite += ky
+    composite *= n
+    composite += np.arange(n)
+    composite.sort()
+    position = composite % n
+    composite -= position  # voxel × n
+    starts = np.empty(n, dtype=bool)
+    starts[0] = True
+    np.not_equal(composite[1:], composite[:-1], out=starts[1:])
+    keep = np.zeros(n, dtype=bool)
+    keep[position[starts]] = True
+    return points[keep]
+
+
+#: voxel × n + position stays below this (int64 holds it).
+_COMPOSITE_LIMIT = 1 << 62
+
+
+def _first_per_cell_stable(cells: np.ndarray, points: FloatArray) -> FloatArray:
+    """:func:`first_per_voxel` by one 64-bit key per cell and a stable argsort (|cells| below
+    2³¹ in each axis)."""
     key = cells[:, 0] << 32
     key += cells[:, 1]
     order = np.argsort(key, kind="stable")  # stable: a voxel's first point comes first
