@@ -292,8 +292,9 @@ def prepare_reference(
     normals = np.column_stack([-np.sin(alpha), np.cos(alpha)])
     # √(λmin / λmax) ≤ max_normal_spread, without the division.
     good = (count >= 3) & (lam_max > 0.0) & (lam_min <= params.max_normal_spread**2 * lam_max)
-    ref_pts = pts[good]
-    ref_normals = normals[good]
+    # compress: the rows pts[good] selects, without boolean indexing's per-row copies.
+    ref_pts = np.compress(good, pts, axis=0)
+    ref_normals = np.compress(good, normals, axis=0)
     lines = np.empty((ref_pts.shape[0], 3))
     lines[:, :2] = ref_normals
     lines[:, 2] = np.einsum("ij,ij->i", ref_normals, ref_pts)
