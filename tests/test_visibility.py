@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lineslam.visibility import _distinct_in_runs, _longest_runs, longest_run
 
@@ -60,3 +61,50 @@ def test_lines_in_view_of_a_map_match_each_line_alone() -> None:
         assert together == alone
         verdicts += together
     assert any(verdicts) and not all(verdicts)  # both verdicts occur
+
+
+def test_the_beam_bound_prunes_only_lines_that_are_not_in_view(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Lines outside the field of view, or under too small an arc, are left out before
+    sampling: the verdicts equal those of sampling every line, for fields of view of any
+    width and direction (also across ±π and with a negative increment) and full turns."""
+    from lineslam import visibility
+    from lineslam.config import MapConfig
+    from lineslam.records import ScanRecord
+
+    rng = np.random.default_rng(6)
+    config = MapConfig()
+    pruned = 0
+    verdicts: list[bool] = []
+    real_bound = visibility._may_span_beams
+    for _ in range(300):
+        beams = int(rng.choice([90, 180, 270, 361, 720]))
+        fov = float(rng.choice([np.pi, 1.5 * np.pi, 2.0 * np.pi, 0.5 * np.pi]))
+        increment = fov / beams * float(rng.choice([1.0, -1.0]))
+        angle_min = float(rng.uniform(-np.pi, np.pi))
+        ranges = rng.uniform(0.5, 12.0, beams)
+        ranges[rng.random(beams) < 0.3] = np.inf
+        laser_pose = np.array([*rng.normal(0.0, 0.2, 2), rng.uniform(-np.pi, np.pi)])
+        scan = ScanRecord(0.0, angle_min, increment, ranges, 0.1, 10.0, laser_pose)
+        lines = int(rng.integers(1, 15))
+        centres = rng.uniform(-7.0, 7.0, (lines, 2))
+        angle = rng.uniform(0, np.pi, lines)
+        half = rng.uniform(0.05, 3.0, lines)[:, None] * np.column_stack(
+            [np.cos(angle), np.sin(angle)]
+        )
+        extents = [np.array([c - h, c + h]) for c, h in zip(centres, half, strict=True)]
+        pose = rng.normal(0.0, 0.5, 3)
+        kw = {"observer_min_length_m": 0.3, "observer_min_points": int(rng.choice([4, 6, 10]))}
+        bounded = visibility.lines_in_view(pose, extents, scan, config, **kw)
+        monkeypatch.setattr(
+            visibility, "_may_span_beams", lambda laser, segs, *_: np.ones(len(segs), bool)
+        )
+        sampled = visibility.lines_in_view(pose, extents, scan, config, **kw)
+        monkeypatch.setattr(visibility, "_may_span_beams", real_bound)
+        assert bounded == sampled
+        verdicts += bounded
+        laser = visibility.compose(pose, laser_pose)
+        segs = visibility.stacked_segments(extents)
+        pruned += int(np.count_nonzero(~real_bound(laser, segs, scan, 9)))
+    assert pruned > 100 and any(verdicts) and not all(verdicts)

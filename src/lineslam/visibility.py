@@ -101,6 +101,10 @@ def lines_in_view(
     length = np.hypot(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
     judged = np.flatnonzero(_segments_within(laser[:2], segs, max_range) & (length >= min_len))
     out = np.zeros(len(extents), dtype=bool)
+    if judged.size and min_beams > _BEAM_BOUND_SLACK_BEAMS:
+        # Most lines in range lie outside the field of view or subtend too few beams: no
+        # sampling needed to know that they are not in view (each line is judged alone).
+        judged = judged[_may_span_beams(laser, segs[judged], scan, min_beams)]
     if judged.size == 0:
         return out.tolist()
     # Sample all judged lines at once: sample s belongs to line seg[s], at t = i / (k − 1).
@@ -145,6 +149,44 @@ def lines_in_view(
     beams = _distinct_in_runs(beam, s0, stop - start)
     out[judged] = (span >= min_len) & (beams >= min_beams)
     return out.tolist()
+
+
+#: The beams an arc of bearings may show beyond its width in beam steps: rint takes at most
+#: L + 2 values over an interval of length L, and the arc may meet the scan in two pieces.
+_BEAM_BOUND_SLACK_BEAMS = 4
+#: Slack on that bound (rad): far above the rounding of the bearings.
+_BEARING_SLACK = 1e-9
+
+
+def _may_span_beams(
+    laser: FloatArray, segs: FloatArray, scan: ScanRecord, min_beams: int
+) -> np.ndarray:
+    """A necessary condition for :func:`lines_in_view`'s beam count, per segment (k, 2, 2):
+    the arc of bearings under which the laser sees the segment, cut to the scan's field of
+    view, spans at least min_beams − 4 beam steps. Every sample of the segment lies on that
+    arc, and the samples of a visible run show at most (its part inside the field of view) /
+    step + 4 distinct beams."""
+    step = abs(float(scan.angle_increment))
+    n_beams = int(np.asarray(scan.ranges).shape[0])
+    ax, ay = segs[:, 0, 0] - laser[0], segs[:, 0, 1] - laser[1]
+    bx, by = segs[:, 1, 0] - laser[0], segs[:, 1, 1] - laser[1]
+    arc = np.arctan2(np.abs(ax * by - ay * bx), ax * bx + ay * by)  # [0, π]
+    fov = n_beams * step
+    if fov >= 2.0 * np.pi:
+        cover = arc
+    else:
+        # Bearings from the field of view's first edge, in [0, 2π); the field is [0, fov).
+        first = min(scan.angle_min, scan.angle_min + (n_beams - 1) * scan.angle_increment)
+        edge = float(laser[2]) + first - 0.5 * step
+        ga = np.mod(np.arctan2(ay, ax) - edge, 2.0 * np.pi)
+        gb = np.mod(np.arctan2(by, bx) - edge, 2.0 * np.pi)
+        lo, hi = np.minimum(ga, gb), np.maximum(ga, gb)
+        inside = np.maximum(np.minimum(hi, fov) - lo, 0.0)  # the arc [lo, hi]
+        # The arc through 0 instead: [hi, 2π) and [0, lo].
+        wrapped = np.minimum(lo, fov) + np.maximum(fov - hi, 0.0)
+        cover = np.where(hi - lo > np.pi, wrapped, inside)
+    need = (min_beams - _BEAM_BOUND_SLACK_BEAMS) * step - _BEARING_SLACK
+    return np.asarray((cover >= need) | (arc >= np.pi - _BEARING_SLACK))
 
 
 def _segment_array(extents: Sequence[FloatArray | None]) -> FloatArray:
