@@ -204,7 +204,7 @@ class IcpMotion:
             float(np.sqrt(q_odom[2, 2])), 1e-9
         )
         history = self._heading_z
-        # statistics.median: np.median's value ((a + b) / 2 of the middle pair), 20× cheaper here.
+        # statistics.median: np.median's value ((a + b) / 2 of the middle pair), 5× cheaper here.
         outlier = len(history) >= 10 and z > ratio * statistics.median(history)
         if not outlier:
             history.append(z)
