@@ -23,6 +23,14 @@ jitter of that σ, so the anchored reference's covariance is the pose's jitter p
 The development references' jitter measured by benchmarks/motion_calibration.py is about
 1.2 cm and 0.2–0.3° per pose (fitted jointly with the matcher's covariance over windows of
 1–64 steps; three-cornered hat with two matchers: 1–2.5 cm, 0.14–0.5° per increment).
+``--reference-sigma revisits`` takes each building's own value measured at loop scale by
+benchmarks/reference_revisits.py (:data:`REVISIT_SIGMA`): scans taken at the same place at
+different times (≥ 30 m of path apart) registered against each other from the reference's
+relative pose. Their robust σ / √2 bounds the per-pose error from above (it keeps the
+registration's own error): 1.0–2.6 cm and 0.10–0.46°, so the reference is about as good at
+loop scale as between neighbours, and 2 cm / 0.3° is within the measured range. On Intel,
+Kümmerle's 21 relations over more than 10 m of path agree: the reference is off by 4.2 cm /
+0.30° on them (mean), about √2 × 2 cm / 0.3°.
 """
 
 from __future__ import annotations
@@ -78,6 +86,18 @@ BUILDINGS = (
     ),
 )
 
+#: Each building's reference error per pose (σ_xy m, σ_θ deg), measured at loop scale by
+#: benchmarks/reference_revisits.py (revisit registration's robust σ / √2, an upper bound).
+REVISIT_SIGMA: dict[str, tuple[float, float]] = {
+    "belgioioso": (0.010, 0.32),
+    "csail": (0.022, 0.27),
+    "freiburg-campus": (0.016, 0.10),
+    "infinite-corridor": (0.025, 0.24),
+    "orebro": (0.026, 0.40),
+    "intel": (0.014, 0.24),
+    "freiburg-079": (0.019, 0.46),
+}
+
 WAY_OVERRIDES: dict[str, dict[str, Any]] = {
     "wheel": {"stage": "predict", "motion": {"model": "odometry"}},
     "motion": {"stage": "predict"},
@@ -103,9 +123,9 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-Task = tuple[
-    Building, str, Path, dict[str, Any], int | None, Path | None, tuple[float, float] | None
-]
+#: The reference's own error: (σ_xy m, σ_θ deg), "revisits" (:data:`REVISIT_SIGMA`) or None.
+ReferenceSigma = tuple[float, float] | str | None
+Task = tuple[Building, str, Path, dict[str, Any], int | None, Path | None, ReferenceSigma]
 
 
 def run_one(task: Task) -> dict:
@@ -130,7 +150,9 @@ def run_one(task: Task) -> dict:
     from lineslam.sources.recommended import recommended_config
     from lineslam.sources.tum import read_relations, read_tum
 
-    building, way, data, extra, max_scans, out_dir, reference_sigma = task
+    building, way, data, extra, max_scans, out_dir, sigma_option = task
+    reference_sigma = REVISIT_SIGMA[building.name] if sigma_option == "revisits" else sigma_option
+    assert not isinstance(reference_sigma, str)
     try:
         # Once per process: os.nice adds up, and a worker runs several tasks.
         if os.nice(0) < 5:
@@ -220,10 +242,14 @@ def _fmt(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
+def _fmt_sigma(sigma: list[float] | None) -> str:
+    return "—" if sigma is None else f"{100 * sigma[0]:.1f} / {sigma[1]:.2f}"
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     """One markdown table: a row per building and way."""
     with_ref = any("inside_fraction_ref" in r for r in rows)
-    ref_head = " NEES≤99% +ref | mean NEES +ref |" if with_ref else ""
+    ref_head = " NEES≤99% +ref | mean NEES +ref | ref σ cm / ° |" if with_ref else ""
     head = (
         "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES |"
         + ref_head
@@ -243,7 +269,11 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _fmt(r["inside_fraction"], 2),
                     _fmt(r["mean_nees"]),
                     *(
-                        [_fmt(r.get("inside_fraction_ref"), 2), _fmt(r.get("mean_nees_ref"))]
+                        [
+                            _fmt(r.get("inside_fraction_ref"), 2),
+                            _fmt(r.get("mean_nees_ref")),
+                            _fmt_sigma(r.get("reference_sigma")),
+                        ]
                         if with_ref
                         else []
                     ),
@@ -275,14 +305,15 @@ def main() -> None:
     parser.add_argument(
         "--reference-sigma",
         default=None,
-        help="XY_M,THETA_DEG: the reference's own per-pose error, added to the NEES (+ref columns)",
+        help="XY_M,THETA_DEG: the reference's own per-pose error, added to the NEES (+ref "
+        "columns); 'revisits': each building's measured value (REVISIT_SIGMA)",
     )
     args = parser.parse_args()
     chosen = [b for b in BUILDINGS if b.name in args.buildings.split(",")]
     ways = [w for w in WAYS if w in args.ways.split(",")]
     extra = _parse_set(args.set)
-    reference_sigma = None
-    if args.reference_sigma is not None:
+    reference_sigma: ReferenceSigma = args.reference_sigma
+    if args.reference_sigma not in (None, "revisits"):
         xy, theta = (float(v) for v in args.reference_sigma.split(","))
         reference_sigma = (xy, theta)
     tasks: list[Task] = [

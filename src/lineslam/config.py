@@ -51,6 +51,17 @@ class MotionConfig(_Section):
     #: ICP: use the odometry increment and its Q (above) as a prior, not only as the seed, so
     #: directions the scans leave unconstrained (corridors) follow the odometry.
     icp_prior: bool = True
+    #: The share of a matched step's covariance Q that is the match's own white error e_k
+    #: against its local map (0: off, every step's error independent). Local-map matching
+    #: undoes an error at the next match: u_k's error is e_k − e_{k−1} + w_k, so its lag-1
+    #: autocorrelation is −share/2 (measured −0.22…−0.34: share ≈ 0.45–0.7) and only w_k,
+    #: (1 − share)·Q, accumulates. The filter then predicts with (1 − share)·Q and every
+    #: observation of the instant sees the pose through the common e_k, Σ_e = share·Q/2
+    #: (slam/match_error.py; docs/theory.md §13). Matched steps only (ICP, scan to map).
+    match_error_share: float = Field(0.0, ge=0.0, lt=1.0)
+    #: With ``match_error_share``: gate with Σ_e in the pose's covariance too (the
+    #: observations' marginal innovation covariance), not only in the update.
+    match_error_in_gate: bool = True
 
     def covariance(self, u: np.ndarray) -> np.ndarray:
         """Q for one increment u = (dx, dy, dθ)."""

@@ -138,6 +138,8 @@ class JointState:
         self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = {}
         self._index_of_id: dict[int, int] = {}
         self._next_id = 0
+        #: Σ_e (3, 3, world): a pose noise the instant's observations share (match_error.py).
+        self.instant_pose_noise: FloatArray | None = None
 
     def copy(self) -> JointState:
         """An independent copy (used by benchmarks, Monte Carlo and JCBB-style look-ahead)."""
@@ -373,12 +375,14 @@ class JointState:
         k = FEATURE_DIM * m
         cols = _feature_rows(idx)  # (2m,)
         # P Hᵀ = P[:, robot] H_rᵀ + P[:, feature_i] H_f,iᵀ, block column by block column.
-        pht = self._P[: self._dim, :POSE_DIM] @ h_r.reshape(k, POSE_DIM).T
+        hr = h_r.reshape(k, POSE_DIM)
+        pht = self._P[: self._dim, :POSE_DIM] @ hr.T
         # The feature part as one (N × 2m)(2m × 2m) product with block-diagonal H_fᵀ: one
         # BLAS call instead of m tiny ones.
         pht += self._columns(cols) @ _block_diagonal(h_f.transpose(0, 2, 1))
-        # S = H (P Hᵀ) + R, again using only the robot rows and each feature's rows.
-        s = h_r.reshape(k, POSE_DIM) @ pht[:POSE_DIM]
+        # S = H (P Hᵀ) + R (+ H_r Σ_e H_rᵀ), using only the robot rows and each feature's rows.
+        noise = self.instant_pose_noise
+        s = hr @ (pht[:POSE_DIM] if noise is None else pht[:POSE_DIM] + noise @ hr.T)
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
         return _apply_update(self, pht, s + _block_diagonal(r), innovations)
 

@@ -39,8 +39,20 @@ from lineslam.records import (
 )
 from lineslam.slam.associate import Association, Compatibility, associate_observations
 from lineslam.slam.fuse import fuse_duplicates
-from lineslam.slam.hypotheses import hypotheses_for, hypothesis_step, predict_all, scored_counts
+from lineslam.slam.hypotheses import (
+    PointHypotheses,
+    hypotheses_for,
+    hypothesis_step,
+    predict_all,
+    scored_counts,
+)
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
+from lineslam.slam.match_error import (
+    match_error_in_gate,
+    match_error_in_world,
+    split_match_error,
+    true_pose_covariance,
+)
 from lineslam.slam.motion import MotionInput
 from lineslam.slam.point_association import (
     PointGates,
@@ -322,7 +334,7 @@ class Slam:
         elif event.stamp > self._last_stamp:
             t0 = time.perf_counter()
             u, q, motion_source = self.motion.increment(odom, event.scan)
-            predict_all(self.state, self.hypotheses, u, q)
+            q = _predict(self.state, self.hypotheses, u, q, motion_source, self.config)
             self.point_window.move(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
@@ -430,7 +442,7 @@ class Slam:
         assert self.state is not None and self._dead_reckoning is not None
         state = self.state
         truth = self._truth.at(event.stamp)
-        pose, cov = state.pose, state.pose_covariance
+        pose, cov = state.pose, true_pose_covariance(state)
         nees = pose_nees(pose, cov, truth) if truth is not None and self._step > 0 else np.nan
         self._last_stamp = event.stamp
         out = StepOutput(
@@ -475,6 +487,22 @@ class Slam:
         )
 
 
+def _predict(
+    state: JointState,
+    hypotheses: PointHypotheses | None,
+    u: FloatArray,
+    q: FloatArray,
+    source: str,
+    config: Config,
+) -> FloatArray:
+    """The prediction with the Q it used: a matched step's (1 − share)·Q, its match error
+    kept as the instant's common pose noise (``motion.match_error_share``, match_error.py)."""
+    q, match_error = split_match_error(q, source, config.motion.match_error_share)
+    predict_all(state, hypotheses, u, q)
+    state.instant_pose_noise = match_error_in_world(state.pose, match_error)
+    return q
+
+
 def _associate(
     state: JointState,
     obs: LineObservations | PointObservations | None,
@@ -492,7 +520,8 @@ def _associate(
     def decide_points(compat: Compatibility) -> Association:
         return associate_points(compat, state, gates, groups)
 
-    return associate_observations(state, obs, config, landmark_feature, decide_points)
+    with match_error_in_gate(state, config.motion.match_error_in_gate):
+        return associate_observations(state, obs, config, landmark_feature, decide_points)
 
 
 def _update(
