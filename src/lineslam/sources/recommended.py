@@ -85,6 +85,11 @@ _REAL_ODOMETRY: dict[str, Any] = {
             # 0.0557 m, NEES shares down: Belgioioso 0.61 → 0.22); 28 gives Freiburg campus
             # 0.81 m and Intel 0.0309 m but the Infinite Corridor 6.80 m (issue 11,
             # benchmarks/motion_calibration.py on the local-map matcher's recordings).
+            # Modelling that correlation instead (motion.match_error_share: a share of Q is the
+            # match's white error, common to the instant's observations; docs/theory.md §13)
+            # keeps the motion input consistent but not SLAM: at 0.3 / 0.5 the NEES shares
+            # stay or fall, the Infinite Corridor goes to 3.67 / 5.44 m and Freiburg 079 loses
+            # its loop (1.60 / 1.18 m), though Freiburg campus gains (0.77 / 0.80 m). Left off.
             "covariance_scale": 39.0,
             "correspondence_exponent": 1.0,
             "min_sigma_xy_m": 0.0,
