@@ -242,3 +242,25 @@ def test_command_delay_and_range_dependent_noise(folder: Path) -> None:
     bearing = np.concatenate([o.covariances[:, 1, 1] for o in late_o])
     np.testing.assert_allclose(bearing, math.radians(1.0) ** 2)
     assert [o.stamp for o in plain_o] == [o.stamp for o in late_o]
+
+
+def test_turn_and_speed_calibration_scale_the_integrated_commands(folder: Path) -> None:
+    def motions(options: SourceOptions) -> list[MotionRecord]:
+        with MrclamSource(folder, options) as source:
+            return [r for r in source if isinstance(r, MotionRecord)][:400]
+
+    plain = motions(SourceOptions())
+    options = SourceOptions(
+        mrclam_turn_scale=0.9, mrclam_turn_bias_deg_s=-0.2, mrclam_speed_scale=0.95
+    )
+    calibrated = motions(options)
+    dt = np.diff([m.stamp for m in plain])
+    turn = np.array([m.delta[2] for m in plain[1:]])
+    turn_cal = np.array([m.delta[2] for m in calibrated[1:]])
+    np.testing.assert_allclose(turn_cal, 0.9 * turn + math.radians(-0.2) * dt, atol=1e-12)
+    # The path length per increment scales by 0.95 (its chord too, up to the changed turn).
+    chord = np.hypot(*np.array([m.delta[:2] for m in plain]).T)
+    chord_cal = np.hypot(*np.array([m.delta[:2] for m in calibrated]).T)
+    moving = chord > 1e-4
+    assert moving.sum() > 50
+    np.testing.assert_allclose(chord_cal[moving], 0.95 * chord[moving], rtol=1e-3)

@@ -33,6 +33,13 @@ class MotionConfig(_Section):
 
     σ_xy = sigma_xy_m + xy_per_m · d,   σ_θ = sigma_theta_deg + theta_per_rad_deg · |Δθ|
                                           + theta_per_m_deg · d      (d: distance of the step)
+
+    plus random-walk variances that add up over the step's travel, so that they do not depend
+    on how often the filter steps (σ linear in the step's travel does: the same path in two
+    steps gives half the variance of one step):
+
+    σ_xy² += xy_variance_per_m · d,   σ_θ² += theta_variance_per_rad_deg2 · |Δθ|
+                                              + theta_variance_per_m_deg2 · d
     """
 
     sigma_xy_m: float = Field(0.025, ge=0.0)
@@ -40,6 +47,10 @@ class MotionConfig(_Section):
     xy_per_m: float = Field(0.0, ge=0.0)
     theta_per_rad_deg: float = Field(0.0, ge=0.0)
     theta_per_m_deg: float = Field(0.0, ge=0.0)
+    #: Random-walk terms (m² per m, °² per rad, °² per m of travel); 0: off.
+    xy_variance_per_m: float = Field(0.0, ge=0.0)
+    theta_variance_per_rad_deg2: float = Field(0.0, ge=0.0)
+    theta_variance_per_m_deg2: float = Field(0.0, ge=0.0)
     model: Literal["odometry", "icp", "scan_to_map"] = "odometry"
     #: Scan matching when ``model`` is "icp" (see lineslam.frontend.icp).
     icp: IcpParams = IcpParams()
@@ -52,8 +63,9 @@ class MotionConfig(_Section):
     #: directions the scans leave unconstrained (corridors) follow the odometry.
     icp_prior: bool = True
 
-    def covariance(self, u: np.ndarray) -> np.ndarray:
-        """Q for one increment u = (dx, dy, dθ)."""
+    def covariance(self, u: np.ndarray, random_walk: bool = True) -> np.ndarray:
+        """Q for one increment u = (dx, dy, dθ); ``random_walk`` False: without the
+        random-walk terms (a caller that propagates them along the path itself)."""
         d = float(np.hypot(u[0], u[1]))
         s_xy = self.sigma_xy_m + self.xy_per_m * d
         s_th = np.deg2rad(
@@ -61,7 +73,25 @@ class MotionConfig(_Section):
             + self.theta_per_rad_deg * abs(float(u[2]))
             + self.theta_per_m_deg * d
         )
-        return np.diag([s_xy**2, s_xy**2, s_th**2])
+        q = np.diag([s_xy**2, s_xy**2, s_th**2])
+        return q + self.random_walk_covariance(u) if random_walk else q
+
+    @property
+    def has_random_walk(self) -> bool:
+        return (
+            self.xy_variance_per_m > 0.0
+            or self.theta_variance_per_rad_deg2 > 0.0
+            or self.theta_variance_per_m_deg2 > 0.0
+        )
+
+    def random_walk_covariance(self, u: np.ndarray) -> np.ndarray:
+        """The random-walk part of Q for increment u: additive over the path."""
+        d = float(np.hypot(u[0], u[1]))
+        var_xy = self.xy_variance_per_m * d
+        var_th = np.deg2rad(1.0) ** 2 * (
+            self.theta_variance_per_rad_deg2 * abs(float(u[2])) + self.theta_variance_per_m_deg2 * d
+        )
+        return np.diag([var_xy, var_xy, var_th])
 
 
 class AssociationConfig(_Section):
@@ -234,6 +264,16 @@ class PointsConfig(_Section):
     #: ... or, when larger, this fraction of the heading σ (a lost robot's true correction
     #: grows with its σ; a fixed bound would refuse it for good).
     relocalize_max_turn_sigma_fraction: float | None = Field(None, gt=0.0)
+    #: Repeated sightings of one point have correlated errors (MRCLAM against Vicon: a
+    #: landmark's range residuals at consecutive sightings correlate by 0.97 at 0.15 s, 0.74 at
+    #: 1.8 s, 0.5 at 15 s; bearing by 0.6–0.67 up to 5 s). A pairing of a point that took a
+    #: sighting Δt s before has the range (bearing) variance of its R scaled by (1 + ρ)/(1 − ρ),
+    #: ρ = ``repeat_*_correlation`` · exp(−Δt / ``repeat_*_time_s``): the AR(1) effective
+    #: sample size (slam/repeats.py). Also with ids (the update, not the gate). 0: off.
+    repeat_range_correlation: float = Field(0.0, ge=0.0, lt=1.0)
+    repeat_range_time_s: float = Field(10.0, gt=0.0)
+    repeat_bearing_correlation: float = Field(0.0, ge=0.0, lt=1.0)
+    repeat_bearing_time_s: float = Field(10.0, gt=0.0)
     #: Multiple-hypothesis association (slam/hypotheses.py): keep up to this many branches
     #: (full filter copies), each scan's joint pairings scored by their innovation likelihood;
     #: None: off (the single-hypothesis path above).

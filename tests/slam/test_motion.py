@@ -95,3 +95,47 @@ def test_odometry_increment_is_the_relative_pose_between_steps() -> None:
     np.testing.assert_allclose(u, between(first, second), atol=1e-12)
     np.testing.assert_allclose(q, MotionConfig().covariance(u))
     assert source == "odometry"
+
+
+def _arcs(n: int, step_m: float, turn_rad: float) -> list[np.ndarray]:
+    return [np.array([step_m, 0.0, turn_rad]) for _ in range(n)]
+
+
+def test_random_walk_noise_is_the_same_however_the_path_is_split_into_steps() -> None:
+    motion = MotionConfig(
+        sigma_xy_m=0.0,
+        sigma_theta_deg=0.0,
+        xy_variance_per_m=1e-3,
+        theta_variance_per_rad_deg2=30.0,
+        theta_variance_per_m_deg2=2.0,
+    )
+    path = _arcs(40, 0.02, 0.01)
+    whole = MotionAccumulator(motion)
+    for k, delta in enumerate(path):
+        whole.add(MotionRecord(0.01 * k, delta, None))
+    u, q = whole.take(motion)
+    halves = MotionAccumulator(motion)
+    taken = []
+    for part in (path[:13], path[13:]):
+        for delta in part:
+            halves.add(MotionRecord(0.0, delta, None))
+        taken.append(halves.take(motion))
+    (u1, q1), (u2, q2) = taken
+    total, j1, j2 = compound(u1, u2)
+    np.testing.assert_allclose(u, total, atol=1e-12)
+    np.testing.assert_allclose(q, j1 @ q1 @ j1.T + j2 @ q2 @ j2.T, rtol=1e-9, atol=1e-15)
+    # The heading's variance adds up along the path: 30 °²/rad · 0.4 rad + 2 °²/m · 0.8 m.
+    assert q[2, 2] == pytest.approx(np.deg2rad(1.0) ** 2 * (30.0 * 0.4 + 2.0 * 0.8))
+    # ... and its heading error along the path reaches the position (the cross-track y): more
+    # than the xy term alone, which is all a single Q at the end of the step would give.
+    single = motion.covariance(np.array([0.8, 0.0, 0.4]))
+    assert q[1, 1] > 1.5 * single[1, 1]
+
+
+def test_without_random_walk_terms_the_step_noise_is_unchanged() -> None:
+    motion = MotionConfig(sigma_xy_m=0.01, sigma_theta_deg=0.5, theta_per_rad_deg=8.0)
+    acc = MotionAccumulator(motion)
+    for delta in _arcs(10, 0.02, 0.01):
+        acc.add(MotionRecord(0.0, delta, None))
+    _, q = acc.take(motion)
+    np.testing.assert_allclose(q, motion.covariance(np.array([0.2, 0.0, 0.1])))

@@ -519,3 +519,31 @@ def test_the_relocalization_window_holds_a_fixed_number_of_scans() -> None:
     assert window.offer(scan, 3) is None and window.offer(scan, 3) is None
     released = window.offer(scan, 3)
     assert released is not None and released.groups.tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+
+
+def _static_sightings(stamps: list[float], **points: Any) -> float:
+    """Variance along the range of a landmark 4 m ahead, seen with the same sighting at each
+    stamp by a robot that stands still (known ids)."""
+    config = load_config(None, {"association": {"known": True}, "points": points})
+    slam = Slam(config)
+    z = np.array([[4.0, 0.0]])
+    for stamp in stamps:
+        slam.process(MotionRecord(stamp, np.zeros(3), np.diag([1e-12, 1e-12, 1e-14])))
+        slam.process(PointObservations(stamp, z, R_POINT[None], ids=np.array([7])))
+    assert slam.state is not None and slam.state.n_features == 1
+    return float(slam.state.feature_covariances([0])[0, 0, 0])
+
+
+def test_repeated_sightings_count_by_their_effective_sample_size() -> None:
+    """With a correlation ρ(Δt) = ρ0 exp(−Δt/τ) between a point's sightings, N sightings Δt
+    apart carry 1 + (N − 1)(1 − ρ)/(1 + ρ) sightings' information (AR(1)); independent ones N."""
+    stamps = [1.0 + 0.1 * k for k in range(20)]
+    var_r = R_POINT[0, 0]
+    independent = _static_sightings(stamps)
+    assert independent == pytest.approx(var_r / 20, rel=0.02)
+    rho = 0.9 * np.exp(-0.1 / 5.0)
+    correlated = _static_sightings(stamps, repeat_range_correlation=0.9, repeat_range_time_s=5.0)
+    assert correlated == pytest.approx(var_r / (1 + 19 * (1 - rho) / (1 + rho)), rel=0.02)
+    # Long after (Δt ≫ τ) a sighting is nearly independent again: two of them ≈ two sightings.
+    apart = _static_sightings([1.0, 101.0], repeat_range_correlation=0.9, repeat_range_time_s=5.0)
+    assert apart == pytest.approx(var_r / 2, rel=0.02)

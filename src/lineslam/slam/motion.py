@@ -81,7 +81,11 @@ class MotionAccumulator:
     and forth has a small net rotation).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, random_walk: MotionConfig | None = None) -> None:
+        #: Without their own covariance, increments add this config's random-walk noise one
+        #: by one, so a heading error along a long step reaches its position (a single Q at
+        #: the end of the step would put none there).
+        self.random_walk = random_walk if random_walk and random_walk.has_random_walk else None
         self.saw_motion = False
         self.delta = np.zeros(3)
         self.covariance = np.zeros((3, 3))
@@ -97,6 +101,9 @@ class MotionAccumulator:
         if q is not None:
             self.has_covariance = True
             self.covariance = j1 @ self.covariance @ j1.T + j2 @ np.asarray(q) @ j2.T
+        elif self.random_walk is not None:
+            q_rw = self.random_walk.random_walk_covariance(delta)
+            self.covariance = j1 @ self.covariance @ j1.T + j2 @ q_rw @ j2.T
         else:
             self.covariance = j1 @ self.covariance @ j1.T
         self.delta = new
@@ -114,7 +121,10 @@ class MotionAccumulator:
             q = self.covariance
         else:
             travel = np.array([self.travel[0], 0.0, self.travel[1]])
-            q = motion.covariance(travel)
+            if self.random_walk is None:
+                q = motion.covariance(travel)
+            else:  # its random walk was propagated increment by increment
+                q = motion.covariance(travel, random_walk=False) + self.covariance
         self.travel = np.zeros(2)
         self.delta = np.zeros(3)
         self.covariance = np.zeros((3, 3))
@@ -311,7 +321,7 @@ class MotionInput:
     def __init__(self, motion: MotionConfig, extraction: LineExtractionParams) -> None:
         self.config = motion
         self.odometry = OdometryBuffer()
-        self.accumulated = MotionAccumulator()
+        self.accumulated = MotionAccumulator(motion)
         self.icp = IcpMotion(motion, extraction)
         self.scan_to_map = ScanToMapMotion(motion, extraction)
         #: The odometry pose at the last step (None until a step had odometry).

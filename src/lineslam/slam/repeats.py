@@ -19,6 +19,11 @@ sighting of a line that was also updated at the previous step gets its model-err
 covariance scaled by (1 + ρ) / (1 − ρ) (``association.line_repeat_correlation`` ρ; 0: off);
 a sighting after a gap, or a new line's, keeps it. The inflation is for the update only:
 the gate still judges each sighting by its own (marginal) error.
+
+Point landmarks (:class:`PointRepeats`, ``points.repeat_*``): a sighting's range and bearing
+errors persist for seconds (MRCLAM's camera), so the correlation with the point's previous
+sighting decays with the time between them, ρ = ρ₀ exp(−Δt / τ) (a continuous AR(1)), one ρ
+for the range and one for the bearing; the R of the pairing is scaled component-wise.
 """
 
 from __future__ import annotations
@@ -28,7 +33,8 @@ from dataclasses import replace
 import numpy as np
 
 from lineslam.arrays import FloatArray
-from lineslam.config import Config
+from lineslam.config import Config, PointsConfig
+from lineslam.features.base import FeatureKind
 from lineslam.records import LineObservations
 from lineslam.slam.associate import Association, Compatibility
 from lineslam.slam.state import JointState
@@ -93,3 +99,71 @@ def inflate_repeated_sightings(
     r = compat.observation_covariances.copy()
     r[rows, cols] = aligned + extra
     return assoc, replace(compat, observation_covariances=r)
+
+
+class PointRepeats:
+    """When each point last took a sighting into the state, and the inflation of the next.
+
+    The clock learns lazily: each call first stamps the points seen at the previous call's
+    step (``last_seen_step``: updated, initialized, or sighted while tentative), so the Slam
+    needs one call per step."""
+
+    def __init__(self, points: PointsConfig) -> None:
+        self.range = (points.repeat_range_correlation, points.repeat_range_time_s)
+        self.bearing = (points.repeat_bearing_correlation, points.repeat_bearing_time_s)
+        self.enabled = self.range[0] > 0.0 or self.bearing[0] > 0.0
+        self._last: dict[int, float] = {}
+        self._previous: tuple[int, float] | None = None
+
+    def variance_scales(self, elapsed: FloatArray) -> FloatArray:
+        """(k, 2) variance scales of range and bearing for sightings ``elapsed`` s after the
+        point's previous one."""
+        out = np.ones((len(elapsed), 2))
+        for column, (rho0, tau) in enumerate((self.range, self.bearing)):
+            rho = rho0 * np.exp(-np.asarray(elapsed, dtype=float) / tau)
+            out[:, column] = repeat_inflation_array(rho)
+        return out
+
+    def _learn(self, state: JointState) -> None:
+        if self._previous is None:
+            return
+        step, stamp = self._previous
+        for f in state.features:
+            if f.kind == FeatureKind.POINT and f.last_seen_step == step:
+                self._last[f.id] = stamp
+        if len(self._last) > 2 * len(state.features) + 16:
+            alive = {f.id for f in state.features}
+            self._last = {k: v for k, v in self._last.items() if k in alive}
+
+    def inflate(
+        self, state: JointState, item: AssociationItem | None, step: int, stamp: float
+    ) -> AssociationItem | None:
+        """``item`` with each pair's R scaled for its point's previous sighting (unchanged, the
+        same object, when off or when no pair's point was seen before)."""
+        if not self.enabled:
+            return item
+        self._learn(state)
+        self._previous = (step, stamp)
+        if item is None:
+            return item
+        assoc, compat = item
+        which, elapsed = [], []
+        for k, (_, c) in enumerate(assoc.pairs):
+            last = self._last.get(state.features[int(compat.feature_indices[c])].id)
+            if last is not None and stamp > last:
+                which.append(k)
+                elapsed.append(stamp - last)
+        if not which:
+            return item
+        rows = np.array([assoc.pairs[k][0] for k in which], dtype=np.intp)
+        cols = np.array([assoc.pairs[k][1] for k in which], dtype=np.intp)
+        d = np.sqrt(self.variance_scales(np.array(elapsed)))
+        r = compat.observation_covariances.copy()
+        r[rows, cols] *= d[:, :, None] * d[:, None, :]  # D R D: the correlation is kept
+        return assoc, replace(compat, observation_covariances=r)
+
+
+def repeat_inflation_array(correlation: FloatArray) -> FloatArray:
+    """:func:`repeat_inflation` element-wise."""
+    rho = np.asarray(correlation, dtype=float)
+    return (1.0 + rho) / (1.0 - rho)

@@ -50,7 +50,7 @@ from lineslam.slam.point_association import (
     sightings_to_decide,
     split_contested,
 )
-from lineslam.slam.repeats import inflate_repeated_sightings
+from lineslam.slam.repeats import PointRepeats, inflate_repeated_sightings
 from lineslam.slam.revisit import close_loops
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
@@ -218,6 +218,7 @@ class Slam:
         )
         #: The multiple-hypothesis branches for points (slam/hypotheses.py), None: off.
         self.hypotheses = hypotheses_for(config)
+        self.point_repeats = PointRepeats(config.points)  # slam/repeats.py: correlated sightings
         self.latest: StepOutput | None = None
         self._dead_reckoning: FloatArray | None = None
         self._pending: deque[_Event] = deque()
@@ -369,10 +370,9 @@ class Slam:
         )
         t0 = time.perf_counter()
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
-        line_assoc = _inflate_repeats(
-            state, line_assoc, lines, self._step, self.config, self.latest
-        )
+        line_assoc = _line_repeats(state, line_assoc, lines, self._step, self.config, self.latest)
         point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
+        point_assoc = self.point_repeats.inflate(state, point_assoc, self._step, event.stamp)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = _update(
@@ -516,7 +516,7 @@ def _update(
     return _StepResult(pairs, [], [], report.nis, report.dof)
 
 
-def _inflate_repeats(
+def _line_repeats(
     state: JointState,
     item: AssociationItem | None,
     lines: LineObservations | None,

@@ -116,6 +116,14 @@ class SourceOptions(BaseModel):
     #: stamp. The Vicon motion of all five robots of dataset 6 follows the commands by
     #: 0.20–0.25 s in ω (0.3–0.4 s in v): the RMS difference of the rates is smallest there.
     mrclam_command_delay_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.0
+    #: MRCLAM turn calibration: the robot turns ``mrclam_turn_scale`` × the commanded ω plus
+    #: ``mrclam_turn_bias_deg_s`` (°/s). Against Vicon all five robots of dataset 6 turn
+    #: 3–9% less than commanded and drift by −0.04…−0.21 °/s (benchmarks/mrclam_odometry.py).
+    mrclam_turn_scale: Annotated[float, Field(gt=0.5, lt=1.5)] = 1.0
+    #: MRCLAM speed calibration: the robot moves ``mrclam_speed_scale`` × the commanded v
+    #: (dataset 6: 0.91–0.95 of the commanded displacement over 2 s windows).
+    mrclam_speed_scale: Annotated[float, Field(gt=0.5, lt=1.5)] = 1.0
+    mrclam_turn_bias_deg_s: Annotated[float, Field(ge=-10.0, le=10.0)] = 0.0
     #: Victoria Park: scale of the σ of the odometry covariance the file gives (1 reads it as
     #: it is; the recommended profile sets its own value, see sources/recommended.py).
     victoria_odometry_sigma_scale: Annotated[float, Field(gt=0.0)] = 1.0

@@ -20,6 +20,9 @@ Records, merged in time order (ties: motion, truth, observations):
   ``options.mrclam_range_sigma_m`` (0.15 m) and ``mrclam_bearing_sigma_deg`` (1°), the scale of
   the residuals against the Vicon truth; ``mrclam_range_sigma_per_m`` > 0 makes σ_r grow with
   the range, σ_r = σ₀ + k·r (the residuals do: benchmarks/mrclam_calibration.py).
+- ``mrclam_speed_scale``, ``mrclam_turn_scale`` / ``mrclam_turn_bias_deg_s``: the integrated
+  speed is speed_scale · v and the turn rate turn_scale · ω + bias (the robots move and turn
+  less than commanded, and drift; off by default).
 - ``mrclam_command_delay_s`` stamps each motion that much later: the commands lead the Vicon
   motion by 0.20–0.25 s on all five robots of dataset 6 (off by default, see the option).
 - TruthRecord per ground-truth line, at its own rate (robot 1 of dataset 6: 772 of 888 s).
@@ -201,11 +204,14 @@ class MrclamSource(FileSource):
     def _motions(self) -> Iterator[tuple[float, int, Record]]:
         previous: FloatArray | None = None
         delay = self.options.mrclam_command_delay_s
+        scale = self.options.mrclam_turn_scale
+        speed = self.options.mrclam_speed_scale
+        bias = math.radians(self.options.mrclam_turn_bias_deg_s)
         for _, values in _timed(self.odometry_file, 3, "t v ω"):
             if previous is not None:
                 t0, v, omega = previous
                 dt = float(values[0] - t0)
-                delta = arc_increment(float(v), float(omega), dt)
+                delta = arc_increment(speed * float(v), scale * float(omega) + bias, dt)
                 stamp = float(values[0]) + delay
                 yield stamp, 0, MotionRecord(stamp, delta)
             previous = values
