@@ -39,7 +39,7 @@ def test_mrclam_known_association_maps_every_landmark(mrclam: Path) -> None:
     assert m["features"] == 15
     assert sorted(result.map.truth_ids.tolist()) == list(range(6, 21))
     assert m["associations"]["wrong"] == 0 and m["associations"]["duplicates"] == 0
-    assert m["odometry_ate_rmse_m"] > 2.0
+    assert m["odometry_ate_rmse_m"] > 1.5  # 1.8 m with the calibrated commands (over 2 before)
     assert m["ate_rmse_m"] < 0.5
     assert m["ate_rmse_m"] < m["odometry_ate_rmse_m"] / 5.0
     assert m["map_rmse_m"] < 0.3
@@ -132,8 +132,9 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     """The source's profile for runs without ids (sources/recommended.py): on robot 2, where
     one lone pairing after a 48 s gap used to turn the filter by 120° (6 m ATE, 17× the known
     run's), the lone pairings it holds back, the split of contested points and the
-    re-localization window keep the path within 1.5× the known run's ATE and the pairings
-    mostly right (0.39 m, 1.1×; 18% wrong, 13% by majority, when written)."""
+    re-localization window keep the path within 2× the known run's ATE and the pairings
+    mostly right (0.39 m, 1.1× the known run before its calibrated noise, 1.6× the 0.24 m it
+    now reaches; 18% wrong, 15% by majority, when written)."""
     from lineslam.configure import layered_config
 
     robot = {"source": {"robot": 2}}
@@ -149,7 +150,22 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     assert config.points.split_contested and config.points.relocalize_heading_sigma_deg
     result = run_source(mrclam, "mrclam", config)
     m = run_metrics(result)
-    assert m["ate_rmse_m"] < 1.5 * known["ate_rmse_m"]
+    assert m["ate_rmse_m"] < 2.0 * known["ate_rmse_m"]
     counts = result.associations
     assert counts.wrong < 0.25 * (counts.correct + counts.wrong)
     assert counts.wrong_by_majority < 0.2 * (counts.correct + counts.wrong)
+
+
+def test_mrclam_known_association_is_consistent_on_a_robot_left_out_of_the_calibration(
+    mrclam: Path,
+) -> None:
+    """The noise model was calibrated on robots 1–3 (sources/recommended.py); on robot 4 the
+    run with ids has a pose ANEES near 3 (3 dof), and without the sightings' time correlation
+    (a burst of sightings counted as independent) it is overconfident."""
+    robot = {"robot": 4}
+    _, m = _run(mrclam, "mrclam", association={"known": True}, source=robot)
+    assert 1.5 < m["anees"] < 6.0
+    assert m["ate_rmse_m"] < 0.25
+    independent = {"repeat_range_correlation": 0.0, "repeat_bearing_correlation": 0.0}
+    _, naive = _run(mrclam, "mrclam", association={"known": True}, source=robot, points=independent)
+    assert naive["anees"] > 1.5 * m["anees"]

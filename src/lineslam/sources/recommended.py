@@ -9,12 +9,15 @@ the revisit search; the measurements that chose them over the
 development buildings are next to each value (benchmarks/buildings.py prints the whole table).
 The ROS node's ``rosbag`` profile is this same entry.
 
-MRCLAM (UTIAS, dataset 6, robot 1, against Vicon): the odometry is the commanded (v, ω) at
-≈ 67 Hz, accumulated between the measurement instants (median 0.24 s, 1.7 cm, 0.4° apart), and
-the pipeline scales the noise of an accumulated motion with the path length and total rotation
-travelled. Per-interval errors against Vicon grow like a random walk (θ σ: 1.6° per interval,
-12° over 64); the values below give an odometry-only ANEES of 3.3 (3 dof, ideal 3). The
-commands lead the Vicon motion by ≈ 0.2 s, which no noise setting can remove. Association is
+MRCLAM (UTIAS, dataset 6, against Vicon): the odometry is the commanded (v, ω) at ≈ 67 Hz,
+accumulated between the measurement instants (median 0.24 s, 1.7 cm, 0.4° apart). The noise
+model (_MRCLAM_NOISE below, issue 14) was calibrated on robots 1–3 and checked on robots 4–5:
+the commands delayed 0.25 s and scaled (the robots move and turn ~6% less than commanded),
+a random-walk heading noise per radian turned, propagated increment by increment, the range σ
+growing with the range, and the sightings' errors correlated in time (a burst of sightings of
+one landmark is worth a few, not dozens). With ids the pose ANEES goes from 9–52 to 2.7–10 and
+the ATE drops on all five robots. Runs without ids keep the earlier noise (the association
+settings were chosen on it; the new one does not improve them as a whole). Association is
 unknown by default (``--known-association`` uses the barcodes, rejecting gross outliers).
 
 Victoria Park (GTSAM's preprocessed file): association is known in that file (the landmark ids
@@ -204,14 +207,60 @@ _REAL_ODOMETRY: dict[str, Any] = {
     "ekf": {"jacobians": "fej", "first_estimate_sigma_deg": 0.5},
 }
 
-_MRCLAM: dict[str, Any] = {
+# MRCLAM noise (issue 14, session 5): the model whose errors match the data, calibrated against
+# Vicon on robots 1–3 of dataset 6 and checked on robots 4–5 (benchmarks/mrclam_odometry.py,
+# mrclam_calibration.py). With ids, robots 1–5, ATE (m) / ANEES (3 dof, 3 is consistent),
+# the motion noise above (earlier) → this: 0.292 / 10.7 → 0.179 / 3.7, 0.345 / 15.2 → 0.238 /
+# 5.6, 0.371 / 14.0 → 0.158 / 2.7, 0.247 / 8.8 → 0.188 / 3.5, 0.431 / 51.7 → 0.276 / 10.3.
+# Each piece alone does little or harm (with ids: the sensor σ alone takes robot 4 to 0.90 m,
+# the calibrated odometry alone leaves ANEES at 6–40); together they hold
+# (/work/coord/s5/points/known*.txt). Robot 5's remaining 10: its ranges are 3% short
+# (a per-robot range scale the model does not hold).
+_MRCLAM_NOISE: dict[str, Any] = {
+    "source": {
+        # The robots move and turn less than commanded, and drift: robots 1–3 (4–5) turn
+        # 0.943 (0.947) × the commanded ω, −0.165 (−0.064) °/s, and move 0.94 (0.92) × the
+        # commanded v, with the commands 0.25 s ahead of the Vicon motion.
+        "mrclam_command_delay_s": 0.25,
+        "mrclam_speed_scale": 0.941,
+        "mrclam_turn_scale": 0.943,
+        "mrclam_turn_bias_deg_s": -0.165,
+        # Range σ grows with the range (robust σ 0.05 m at 1 m … 0.2 m at 4–5 m), bearing
+        # 0.45–0.7° (68%); the median |z| of the residuals under these σ is 0.5–0.8.
+        "mrclam_range_sigma_m": 0.01,
+        "mrclam_range_sigma_per_m": 0.04,
+        "mrclam_bearing_sigma_deg": 0.6,
+    },
+    # The turn's residual against Vicon (after the calibration above) is a random walk in the
+    # rotation: 24.7 °²/rad and 4.1 °²/m by maximum likelihood on robots 1–3 (27.7 and 1.9 on
+    # robots 4–5), whose z-RMS grows from 1.0 (1–5 s windows) to 1.27–1.36 (20–40 s); 40 °²/rad
+    # covers the longer windows too. Position: 0.0025–0.0030 m² per m. Propagated increment by
+    # increment (slam/motion.py), so a heading error in a 48 s gap without sightings reaches
+    # the position (robot 2: 0.8 m off at σ 0.16 m when the whole gap was one Q).
     "motion": {
         "sigma_xy_m": 0.005,
-        "sigma_theta_deg": 0.5,
-        "xy_per_m": 0.1,
-        "theta_per_rad_deg": 8.0,
-        "theta_per_m_deg": 4.0,
+        "sigma_theta_deg": 0.0,
+        "xy_per_m": 0.0,
+        "theta_per_rad_deg": 0.0,
+        "theta_per_m_deg": 0.0,
+        "xy_variance_per_m": 0.003,
+        "theta_variance_per_rad_deg2": 40.0,
+        "theta_variance_per_m_deg2": 2.0,
     },
+    # A landmark's range residuals at consecutive sightings correlate by 0.97 at 0.15 s, 0.74
+    # at 1.8 s, 0.5 at 15 s (bearing 0.6–0.67 up to 5 s): fit ρ₀ exp(−Δt/τ) on robots 1–3,
+    # range 0.969 / 11 s, bearing 0.639 / 15.6 s (robots 4–5: 0.986 / 8 s, 0.643 / 16.6 s).
+    # This is what made the pose overconfident: a burst of 40 sightings counted as 40.
+    "points": {
+        "repeat_range_correlation": 0.97,
+        "repeat_range_time_s": 11.0,
+        "repeat_bearing_correlation": 0.64,
+        "repeat_bearing_time_s": 16.0,
+    },
+}
+
+_MRCLAM: dict[str, Any] = {
+    **_MRCLAM_NOISE,
     # With --known-association: drop the few sightings far outside their gate (misread
     # barcodes; 5 of robot 1's 1,519, 12 of robot 3's) — robot 3 diverges without this.
     "association": {"confidence": 0.95, "known_outlier_confidence": 0.9999},
@@ -263,8 +312,44 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # here; wrong pairings 27-59%. Under the filter's own model the wrong hypotheses score higher
 # than the barcodes' (robot 2: by 550 nats over the run), so more branches cannot find the true
 # one (/work/coord/s4/mht/).
+# Not adopted for runs without ids (session 5, helper points): the noise model above. Its
+# association settings here were chosen on the earlier noise; with the new one (and the
+# variants below) robots 1–5 do not improve as a whole, so runs without ids keep the earlier
+# noise (_EARLIER_NOISE) and their results are unchanged. ATE (m) / wrong (by majority), the
+# earlier noise → the new one with this section → … and new_landmark_confidence 0.999:
+# 0.455 → 0.644 → 0.641, 0.387 → 0.443 → 0.425, 0.419 → 0.400 → 0.470, 0.690 → 0.430 → 0.385,
+# 0.189 → 0.325 → 0.300; 27/18/18/27/28% (13/15/9/13/11) → 42/22/32/21/17% (20/6/3/9/11) →
+# 31/17/30/16/7% (16/11/6/7/4). Fewer wrong pairings by majority on robots 2–5 and robot 5
+# within both targets (1.09× its new known run, 7% wrong), but robots 1–3 lose ATE; the
+# re-localization threshold still swings single robots 2–5× (6°: robot 3 0.17 m, robot 1 0.76;
+# 12°: robot 5 1.44 m). Without the sighting correlation the new noise is worse everywhere
+# (0.44/1.10/0.65/0.87/1.07 m). Tables: /work/coord/s5/points/sweep*.txt.
+_EARLIER_NOISE: dict[str, Any] = {
+    "source": {
+        "mrclam_command_delay_s": 0.0,
+        "mrclam_speed_scale": 1.0,
+        "mrclam_turn_scale": 1.0,
+        "mrclam_turn_bias_deg_s": 0.0,
+        "mrclam_range_sigma_m": 0.15,
+        "mrclam_range_sigma_per_m": 0.0,
+        "mrclam_bearing_sigma_deg": 1.0,
+    },
+    "motion": {
+        "sigma_xy_m": 0.005,
+        "sigma_theta_deg": 0.5,
+        "xy_per_m": 0.1,
+        "theta_per_rad_deg": 8.0,
+        "theta_per_m_deg": 4.0,
+        "xy_variance_per_m": 0.0,
+        "theta_variance_per_rad_deg2": 0.0,
+        "theta_variance_per_m_deg2": 0.0,
+    },
+}
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
+    **_EARLIER_NOISE,
     "points": {
+        "repeat_range_correlation": 0.0,
+        "repeat_bearing_correlation": 0.0,
         "method": "jcbb",
         "break_ties": True,
         "unique_pairings": True,
