@@ -234,7 +234,8 @@ _MRCLAM_NOISE: dict[str, Any] = {
     # The turn's residual against Vicon (after the calibration above) is a random walk in the
     # rotation: 24.7 °²/rad and 4.1 °²/m by maximum likelihood on robots 1–3 (27.7 and 1.9 on
     # robots 4–5), whose z-RMS grows from 1.0 (1–5 s windows) to 1.27–1.36 (20–40 s); 40 °²/rad
-    # covers the longer windows too. Position: 0.0025–0.0030 m² per m. Propagated increment by
+    # covers the longer windows too (with ids, 25 / 60 °²/rad: ATE within 0.02 m, ANEES within
+    # 0.7 of these on every robot). Position: 0.0025–0.0030 m² per m. Propagated increment by
     # increment (slam/motion.py), so a heading error in a 48 s gap without sightings reaches
     # the position (robot 2: 0.8 m off at σ 0.16 m when the whole gap was one Q).
     "motion": {
