@@ -285,6 +285,21 @@ class PointsConfig(_Section):
     repeat_range_time_s: float = Field(10.0, gt=0.0)
     repeat_bearing_correlation: float = Field(0.0, ge=0.0, lt=1.0)
     repeat_bearing_time_s: float = Field(10.0, gt=0.0)
+    #: Short-term sighting tracks (slam/sighting_tracks.py): each sighting is linked to the
+    #: last sighting of a track (carried with the odometry) inside the ``track_confidence``
+    #: χ²(2) gate of their difference, whose variance is 2σ²(1 − ρ), ρ = ``track_*_correlation``
+    #: · exp(−Δt / ``track_correlation_time_s``); tracks unseen ``track_max_gap_s`` end.
+    #: Tentative points count only their own track's sightings; a sighting whose track is
+    #: bound to a confirmed point pairs only with it.
+    track_sightings: bool = False
+    track_confidence: float = Field(0.99, gt=0.0, lt=1.0)
+    track_max_gap_s: float = Field(2.0, gt=0.0)
+    track_range_correlation: float = Field(0.97, ge=0.0, lt=1.0)
+    track_bearing_correlation: float = Field(0.64, ge=0.0, lt=1.0)
+    track_correlation_time_s: float = Field(11.0, gt=0.0)
+    #: A sighting of a track not yet bound to a feature is not paired when another confirmed
+    #: point is inside this χ²(2) gate (confidence) of it: it cannot tell them apart. None: off.
+    track_unbound_rival_confidence: float | None = Field(None, gt=0.0, lt=1.0)
     #: Multiple-hypothesis association (slam/hypotheses.py): keep up to this many branches
     #: (full filter copies), each scan's joint pairings scored by their innovation likelihood;
     #: None: off (the single-hypothesis path above).

@@ -36,8 +36,10 @@ from lineslam.slam.associate import (
 from lineslam.slam.point_association import (
     PointGates,
     decide_tentative_sightings,
+    decide_tracked_tentatives,
     refine_tentative,
 )
+from lineslam.slam.sighting_tracks import SightingTracks
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import AssociationCounts, mapped_truth
 from lineslam.slam.update import confirm_with_pairs
@@ -261,6 +263,7 @@ class MapKeeper:
         new: list[int],
         step: int,
         groups: np.ndarray | None = None,
+        tracks: SightingTracks | None = None,
     ) -> list[int]:
         """Sightings outside every confirmed point's new-landmark gate: new points, tentative
         while ``points.min_observations`` > 1 (the counterpart of ``new_lines``).
@@ -270,7 +273,7 @@ class MapKeeper:
         only the new-landmark gate, it is ambiguous and dropped; otherwise it is augmented as a
         new tentative point. The scans of a released window go in order, so a landmark seen in
         several of them becomes one tentative point seen several times. Known ids: confirmed
-        at once, as before.
+        at once, as before. ``tracks``: sighting tracks (sight_tentative_points).
         """
         min_obs = self.config.points.min_observations
         if min_obs <= 1 or (self.config.association.known and points.ids is not None):
@@ -279,56 +282,8 @@ class MapKeeper:
         confirmed_now: list[int] = []
         for g in sorted({int(labels[i]) for i in new}):
             rows = [i for i in new if int(labels[i]) == g]
-            confirmed_now += self._sight_tentative_points(state, points, rows, step, min_obs)
-        return confirmed_now
-
-    def _sight_tentative_points(
-        self,
-        state: JointState,
-        points: PointObservations,
-        rows: list[int],
-        step: int,
-        min_obs: int,
-    ) -> list[int]:
-        gates = PointGates.from_config(self.config)
-        tentative = state.indices_of_kind(FeatureKind.POINT, confirmed=False)
-        fresh = list(rows)
-        confirmed_now: list[int] = []
-        if tentative.size:
-            sel = np.asarray(rows)
-            compat = compatibility(
-                state,
-                FeatureKind.POINT,
-                points.measurements[sel],
-                points.covariances[sel],
-                feature_indices=tentative,
-            )
-            assoc = decide_tentative_sightings(compat, gates)
-            confirming: list[tuple[int, int]] = []
-            for r, col in assoc.pairs:
-                info = state.features[int(compat.feature_indices[col])]
-                if info.sighted(step) < min_obs and gates.refine_tentatives:
-                    refine_tentative(state, compat, r, col)
-                if info.observed >= min_obs:
-                    # A duplicate when a confirmed point already stands for its landmark.
-                    self.counts.count_duplicates(
-                        [info.truth_id], mapped_truth(state, FeatureKind.POINT)
-                    )
-                    info.confirmed = True
-                    confirmed_now.append(info.id)
-                    confirming.append((r, col))
-            confirm_with_pairs(state, [(compat, confirming)], self.config)
-            fresh = [rows[r] for r in assoc.new]
-        if fresh:
-            ids = None if points.ids is None else [int(points.ids[i]) for i in fresh]
-            state.augment(
-                points.measurements[fresh],
-                points.covariances[fresh],
-                FeatureKind.POINT,
-                step,
-                None,
-                ids,
-                confirmed=False,
+            confirmed_now += sight_tentative_points(
+                state, points, rows, step, self.config, self.counts, tracks
             )
         return confirmed_now
 
@@ -402,3 +357,67 @@ class MapKeeper:
             observer_min_points=self.observer.min_points,
             max_valid_range_m=self.config.extraction.max_valid_range_m,
         )
+
+
+def sight_tentative_points(
+    state: JointState,
+    points: PointObservations,
+    rows: list[int],
+    step: int,
+    config: Config,
+    counts: AssociationCounts,
+    tracks: SightingTracks | None = None,
+) -> list[int]:
+    """Sightings ``rows`` against the tentative points (MapKeeper.new_points); the ids of the
+    points they confirm. With sighting tracks (``tracks.bound``: the feature each sighting's
+    track is bound to), a sighting counts only for its own track's point
+    (decide_tracked_tentatives) and the track is bound to the point it began."""
+    bound = None if tracks is None else tracks.bound
+    min_obs = config.points.min_observations
+    gates = PointGates.from_config(config)
+    tentative = state.indices_of_kind(FeatureKind.POINT, confirmed=False)
+    fresh = list(rows)
+    confirmed_now: list[int] = []
+    if tentative.size:
+        sel = np.asarray(rows)
+        compat = compatibility(
+            state,
+            FeatureKind.POINT,
+            points.measurements[sel],
+            points.covariances[sel],
+            feature_indices=tentative,
+        )
+        if bound is not None:
+            assert tracks is not None
+            live = tracks.live_features()
+            assoc = decide_tracked_tentatives(compat, gates, bound[sel], state, live)
+        else:
+            assoc = decide_tentative_sightings(compat, gates)
+        confirming: list[tuple[int, int]] = []
+        for r, col in assoc.pairs:
+            info = state.features[int(compat.feature_indices[col])]
+            if info.sighted(step) < min_obs and gates.refine_tentatives:
+                refine_tentative(state, compat, r, col)
+            if info.observed >= min_obs:
+                # A duplicate when a confirmed point already stands for its landmark.
+                counts.count_duplicates([info.truth_id], mapped_truth(state, FeatureKind.POINT))
+                info.confirmed = True
+                confirmed_now.append(info.id)
+                confirming.append((r, col))
+        confirm_with_pairs(state, [(compat, confirming)], config)
+        fresh = [rows[r] for r in assoc.new]
+    if fresh:
+        ids = None if points.ids is None else [int(points.ids[i]) for i in fresh]
+        added = state.augment(
+            points.measurements[fresh],
+            points.covariances[fresh],
+            FeatureKind.POINT,
+            step,
+            None,
+            ids,
+            confirmed=False,
+        )
+        if tracks is not None:
+            for row, feature_id in zip(fresh, added, strict=True):
+                tracks.bind(row, feature_id)
+    return confirmed_now

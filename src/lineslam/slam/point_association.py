@@ -88,6 +88,7 @@ class PointGates:
     relocalize_min_landmarks: int = 1
     relocalize_max_turn: float | None = None  # radians
     relocalize_turn_sigma_fraction: float | None = None
+    track_rival_confidence: float | None = None
 
     @property
     def pair(self) -> float:
@@ -123,6 +124,7 @@ class PointGates:
             relocalize_min_landmarks=p.relocalize_min_landmarks,
             relocalize_max_turn=_radians_or_none(p.relocalize_max_turn_deg),
             relocalize_turn_sigma_fraction=p.relocalize_max_turn_sigma_fraction,
+            track_rival_confidence=p.track_unbound_rival_confidence,
         )
 
     def relocalizing(self, state: JointState) -> bool:
@@ -136,6 +138,7 @@ def associate_points(
     state: JointState,
     gates: PointGates,
     groups: np.ndarray | None = None,
+    bound: np.ndarray | None = None,
 ) -> Association:
     """Pair sightings with confirmed points (NN or JCBB); the rest are new or ambiguous.
 
@@ -150,12 +153,26 @@ def associate_points(
     the pairing gate). A sighting that two landmarks explain equally well is ambiguous, not a
     coin toss: MRCLAM's tubes 0.18 m apart in rows of three, seen one or two at a time, are
     the case.
+
+    ``bound`` (m,): the feature id each sighting's track is bound to (slam/sighting_tracks.py),
+    −1 for none; a bound sighting may pair only with its feature (tentative: with none here,
+    it goes to the tentative points as new).
     """
     m, n = compat.shape
     if m == 0 or n == 0:
         return nearest_neighbour(compat, gates.pair, gates.new)
     if gates.relocalizing(state):
         return _relocalization(compat, state, gates, groups)
+    if bound is not None:
+        masked, to_tentative = track_masked(compat, state, bound)
+        assoc = associate_points(masked, state, gates, groups)
+        pairs = _without_unbound_rivals(compat, assoc.pairs, bound, gates)
+        result = _with_new_and_ambiguous(
+            compat, pairs, gates.new, groups, gates.same_scan_exclusion
+        )
+        result.ambiguous = [i for i in result.ambiguous if i not in to_tentative]
+        result.new = sorted(set(result.new) | (set(to_tentative) - {i for i, _ in pairs}))
+        return result
     if gates.method == "jcbb":
         # With ties explored, of hypotheses with equally many pairings the one with the
         # smallest joint D² wins, not the first found (which pairs the first sighting listed).
@@ -184,6 +201,41 @@ def associate_points(
         pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
     pairs = _without_lone_wide_pairing(compat, pairs, gates)
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def track_masked(
+    compat: Compatibility, state: JointState, bound: np.ndarray
+) -> tuple[Compatibility, list[int]]:
+    """The compatibility with each tracked sighting's pairings restricted to its track's
+    feature (slam/sighting_tracks.py), and the sightings whose track is bound to a tentative
+    point (they pair with no confirmed one)."""
+    d2 = compat.d2.copy()
+    column = {state.features[int(k)].id: c for c, k in enumerate(compat.feature_indices)}
+    present = {f.id for f in state.features}
+    to_tentative: list[int] = []
+    for i, feature in enumerate(np.asarray(bound).tolist()):
+        if feature < 0 or feature not in present:
+            continue
+        keep = d2[i, column[feature]] if feature in column else np.inf
+        d2[i] = np.inf
+        if feature in column:
+            d2[i, column[feature]] = keep
+        else:
+            to_tentative.append(i)
+    return replace(compat, d2=d2), to_tentative
+
+
+def _without_unbound_rivals(
+    compat: Compatibility, pairs: list[tuple[int, int]], bound: np.ndarray, gates: PointGates
+) -> list[tuple[int, int]]:
+    """With ``gates.track_rival_confidence``: a pairing of a sighting whose track is bound to
+    nothing yet is dropped when another confirmed point is inside that gate of it."""
+    if gates.track_rival_confidence is None:
+        return pairs
+    near = compat.d2 < chi2_threshold(gates.track_rival_confidence, 2)
+    return [
+        (i, c) for i, c in pairs if int(bound[i]) >= 0 or int(near[i].sum()) - int(near[i, c]) == 0
+    ]
 
 
 def _relocalization(
@@ -418,6 +470,39 @@ def decide_tentative_sightings(compat: Compatibility, gates: PointGates) -> Asso
     result.pairs.sort()
     result.ambiguous.sort()
     result.new.sort()
+    return result
+
+
+def decide_tracked_tentatives(
+    compat: Compatibility,
+    gates: PointGates,
+    bound: np.ndarray,
+    state: JointState,
+    tracked: set[int] | frozenset[int] = frozenset(),
+) -> Association:
+    """With sighting tracks: a sighting counts for the tentative point its track is bound to
+    (inside its pairing gate) and for no other tracked point (``tracked``: ids of the points
+    a live track is bound to); a sighting of no track yet may count for an untracked one
+    (its track broke, or it began in a released window) when it fits that one alone
+    (decide_tentative_sightings); any other sighting near a tentative point is ambiguous (a
+    neighbour's sightings cannot confirm a point another track started), the rest new."""
+    m, n = compat.shape
+    column = {state.features[int(k)].id: c for c, k in enumerate(compat.feature_indices)}
+    near = np.asarray((compat.d2 < gates.new).any(axis=1)) if n else np.zeros(m, dtype=bool)
+    untracked = [c for f, c in column.items() if f not in tracked]
+    loose = decide_tentative_sightings(compat, gates)
+    loose_pairs = dict(loose.pairs)
+    result = Association()
+    for i, feature in enumerate(np.asarray(bound).tolist()):
+        c = column.get(int(feature))
+        if c is not None and compat.d2[i, c] < gates.pair:
+            result.pairs.append((i, c))
+        elif c is None and feature < 0 and loose_pairs.get(i) in untracked:
+            result.pairs.append((i, loose_pairs[i]))
+        elif near[i]:
+            result.ambiguous.append(i)
+        else:
+            result.new.append(i)
     return result
 
 

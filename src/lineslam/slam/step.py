@@ -64,6 +64,7 @@ from lineslam.slam.point_association import (
 )
 from lineslam.slam.repeats import PointRepeats, inflate_repeated_sightings
 from lineslam.slam.revisit import close_loops
+from lineslam.slam.sighting_tracks import SightingTracks
 from lineslam.slam.state import JointState
 from lineslam.slam.telemetry import (
     TIMING_KEYS,
@@ -230,7 +231,7 @@ class Slam:
         )
         #: The multiple-hypothesis branches for points (slam/hypotheses.py), None: off.
         self.hypotheses = hypotheses_for(config)
-        self.point_repeats = PointRepeats(config.points)  # slam/repeats.py: correlated sightings
+        self.point_repeats, self.tracks = PointRepeats(config.points), SightingTracks(config.points)
         self.latest: StepOutput | None = None
         self._dead_reckoning: FloatArray | None = None
         self._pending: deque[_Event] = deque()
@@ -336,7 +337,8 @@ class Slam:
             t0 = time.perf_counter()
             u, q, motion_source = self.motion.increment(odom, event.scan)
             q = _predict(self.state, self.hypotheses, u, q, motion_source, self.config)
-            self.point_window.move(u, q)
+            for carried in (self.point_window, self.tracks):
+                carried.move(u, q)
             assert self._dead_reckoning is not None
             self._dead_reckoning = compose(self._dead_reckoning, u)
             timings["predict"] = time.perf_counter() - t0
@@ -380,10 +382,11 @@ class Slam:
         points, point_groups = sightings_to_decide(
             event.points, self.config, self.point_window, gates.relocalizing(state)
         )
+        tracks = self.tracks.link(points, point_groups, state)  # before any compatibility
         t0 = time.perf_counter()
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
         line_assoc = _line_repeats(state, line_assoc, lines, self._step, self.config, self.latest)
-        point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups)
+        point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups, tracks)
         point_assoc = self.point_repeats.inflate(state, point_assoc, self._step, event.stamp)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -408,7 +411,7 @@ class Slam:
                 self.counts.score(state, *point_assoc, points.ids, mapped, True)
             if point_assoc[0].new:
                 out.new_ids += self.mapper.new_points(
-                    state, points, point_assoc[0].new, self._step, point_groups
+                    state, points, point_assoc[0].new, self._step, point_groups, tracks
                 )
         split = split_contested(state, points, point_assoc, point_groups, self._step, gates)
         out.new_ids += split[0]
@@ -510,6 +513,7 @@ def _associate(
     landmark_feature: dict[int, int],
     gates: PointGates,
     groups: np.ndarray | None = None,
+    tracks: SightingTracks | None = None,
 ) -> AssociationItem | None:
     """One kind's association at this step (points decided by slam/point_association.py)."""
     if obs is None:
@@ -518,10 +522,15 @@ def _associate(
         reanchor_first_estimates(state, config)  # ekf.reanchor_*: before the lines' Jacobians
 
     def decide_points(compat: Compatibility) -> Association:
-        return associate_points(compat, state, gates, groups)
+        return associate_points(compat, state, gates, groups, bound)
+
+    bound = None if tracks is None else tracks.bound
 
     with match_error_in_gate(state, config.motion.match_error_in_gate):
-        return associate_observations(state, obs, config, landmark_feature, decide_points)
+        item = associate_observations(state, obs, config, landmark_feature, decide_points)
+    if tracks is not None and isinstance(obs, PointObservations):
+        tracks.bind_pairs(state, item)
+    return item
 
 
 def _update(
