@@ -297,6 +297,13 @@ class PointsConfig(_Section):
     track_range_correlation: float = Field(0.97, ge=0.0, lt=1.0)
     track_bearing_correlation: float = Field(0.64, ge=0.0, lt=1.0)
     track_correlation_time_s: float = Field(11.0, gt=0.0)
+    #: False: tracks decide only the tentative points' sightings; sightings of confirmed points
+    #: are associated as without tracks.
+    track_confirmed: bool = True
+    #: A track is not continued when the odometry since its last sighting leaves its bearing
+    #: σ above this (degrees): while the robot turns, one step's heading noise is as large as
+    #: the bearing between two tubes of a cluster. None: always.
+    track_max_carried_bearing_sigma_deg: float | None = Field(None, gt=0.0)
     #: A sighting of a track not yet bound to a feature is not paired when another confirmed
     #: point is inside this χ²(2) gate (confidence) of it: it cannot tell them apart. None: off.
     track_unbound_rival_confidence: float | None = Field(None, gt=0.0, lt=1.0)

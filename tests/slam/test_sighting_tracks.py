@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,11 @@ from lineslam.slam.point_association import (
     associate_points,
     decide_tracked_tentatives,
 )
-from lineslam.slam.sighting_tracks import SightingTracks, link_distances, unique_links
+from lineslam.slam.sighting_tracks import (
+    SightingTracks,
+    link_distances,
+    nearest_links,
+)
 from lineslam.slam.state import JointState
 from lineslam.slam.step import Slam
 
@@ -74,13 +79,14 @@ def test_one_sighting_cannot_tell_the_tubes_apart_but_two_consecutive_ones_can()
         rho,
     )
     assert d2[0, 0] < 9.21 < d2[1, 0]
-    assert unique_links(d2, 9.21) == {0: 0}
+    assert nearest_links(d2, 9.21) == ({0: 0}, {})
 
 
-def test_a_sighting_inside_two_tracks_gates_links_to_neither() -> None:
-    d2 = np.array([[1.0, 2.0], [30.0, 0.5]])
-    assert unique_links(d2, 9.21) == {}  # track 1 fits both sightings, sighting 0 both tracks
-    assert unique_links(np.array([[1.0, 20.0], [30.0, 0.5]]), 9.21) == {0: 0, 1: 1}
+def test_links_go_nearest_first_each_track_and_sighting_once() -> None:
+    d2 = np.array([[1.0, 2.0], [0.5, 30.0]])
+    # Sighting 1 takes track 0 (the nearest pair); sighting 0 then takes track 1.
+    assert nearest_links(d2, 9.21) == ({1: 0, 0: 1}, {})
+    assert nearest_links(np.array([[1.0, 20.0], [30.0, 10.0]]), 9.21) == ({0: 0}, {})
 
 
 def test_tracks_follow_the_robots_motion_between_scans() -> None:
@@ -160,3 +166,35 @@ def test_only_a_points_own_track_counts_for_a_tentative_point() -> None:
     assert own.pairs == [(0, 0)]
     other = decide_tracked_tentatives(compat, gates, np.array([-1]), state)
     assert other.pairs == [] and other.ambiguous == [0]
+
+
+def _tracks_with_one_sighting(**points: Any) -> tuple[SightingTracks, JointState]:
+    tracks = SightingTracks(_config(track_sightings=True, **points).points)
+    state = JointState(np.zeros(3))
+    z = POINT_MODEL.predict(np.zeros(3), TUBE_A[None])[0]
+    tracks.link(PointObservations(1.0, z, R_WIDE[None]), None, state)
+    return tracks, state
+
+
+def test_a_track_carried_through_a_wide_heading_noise_is_not_continued_when_asked() -> None:
+    """While the robot turns, the heading noise since the last sighting is as large as the
+    bearing between two tubes: with a bound on the carried bearing σ the track ends there."""
+    z = POINT_MODEL.predict(np.zeros(3), TUBE_A[None])[0]
+    for limit, continued in ((None, True), (1.0, False)):
+        tracks, state = _tracks_with_one_sighting(track_max_carried_bearing_sigma_deg=limit)
+        tracks.move(np.zeros(3), np.diag([1e-8, 1e-8, np.deg2rad(2.0) ** 2]))
+        tracks.link(PointObservations(1.15, z, R_WIDE[None]), None, state)
+        assert (tracks._rows == [0]) is continued
+        assert len(tracks._tracks) == (1 if continued else 2)
+
+
+def test_tracks_one_sighting_fits_are_merged_and_unbound_when_they_disagree() -> None:
+    d2 = np.array([[1.0, 2.0, 50.0]])
+    links, merged = nearest_links(d2, 9.21)
+    assert links == {0: 0} and merged == {0: [1]}
+    tracks, state = _tracks_with_one_sighting()
+    tracks._tracks.append(copy.deepcopy(tracks._tracks[0]))
+    tracks._tracks[0].feature, tracks._tracks[1].feature = 3, 4
+    z = POINT_MODEL.predict(np.zeros(3), TUBE_A[None])[0]
+    tracks.link(PointObservations(1.15, z, R_WIDE[None]), None, state)
+    assert len(tracks._tracks) == 1 and tracks._tracks[0].feature == -1

@@ -75,18 +75,6 @@ def link_distances(
     return d2
 
 
-def unique_links(d2: FloatArray, gate: float) -> dict[int, int]:
-    """sighting → track for the pairs inside ``gate`` where the sighting has only that track
-    inside and the track only that sighting."""
-    inside = d2 < gate
-    links: dict[int, int] = {}
-    for i in range(d2.shape[0]):
-        cols = np.flatnonzero(inside[i])
-        if cols.size == 1 and int(inside[:, cols[0]].sum()) == 1:
-            links[i] = int(cols[0])
-    return links
-
-
 def nearest_links(d2: FloatArray, gate: float) -> tuple[dict[int, int], dict[int, list[int]]]:
     """sighting → track by smallest distance first, each at most once, inside ``gate``; and,
     per linked sighting, the other unlinked tracks it also fits (tracks it cannot be told
@@ -117,6 +105,8 @@ class SightingTracks:
         self.max_gap = config.track_max_gap_s
         self.rho0 = (config.track_range_correlation, config.track_bearing_correlation)
         self.tau = config.track_correlation_time_s
+        limit = config.track_max_carried_bearing_sigma_deg
+        self.max_carried_bearing_var = np.inf if limit is None else np.radians(limit) ** 2
         self._tracks: list[_Track] = []
         self._rows: list[int] = []  # the track of each sighting of the scan being decided
         #: The feature each of those sightings' track is bound to (−1: none); None: untracked.
@@ -159,6 +149,7 @@ class SightingTracks:
             decay = np.exp(-dt / self.tau)
             rho = (self.rho0[0] * decay, self.rho0[1] * decay)
             d2 = link_distances(np.array(carried_z), carried_q, z, r, rho)
+            d2[:, [q[1, 1] > self.max_carried_bearing_var for q in carried_q]] = np.inf
             links, merged = nearest_links(d2, self.gate)
             self._merge(links, merged)
         for i in range(len(z)):

@@ -524,7 +524,7 @@ def _associate(
     def decide_points(compat: Compatibility) -> Association:
         return associate_points(compat, state, gates, groups, bound)
 
-    bound = None if tracks is None else tracks.bound
+    bound = None if tracks is None or not config.points.track_confirmed else tracks.bound
 
     with match_error_in_gate(state, config.motion.match_error_in_gate):
         item = associate_observations(state, obs, config, landmark_feature, decide_points)
