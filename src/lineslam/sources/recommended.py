@@ -330,6 +330,15 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # re-localization threshold still swings single robots 2–5× (6°: robot 3 0.17 m, robot 1 0.76;
 # 12°: robot 5 1.44 m). Without the sighting correlation the new noise is worse everywhere
 # (0.44/1.10/0.65/0.87/1.07 m). Tables: /work/coord/s5/points/sweep*.txt.
+# Not adopted (session 5, helper tracks): short-term sighting tracks (points.track_sightings,
+# slam/sighting_tracks.py: a tentative point counts only its own track's sightings, a tracked
+# sighting pairs only with its track's point). With the noise above, ATE (m) / wrong (by
+# majority): 0.692/0.793/0.188/0.782/0.327 m, 20/17/11/33/13% (12/14/7/12/7): robots 3 and 5
+# within 1.2× their known runs and fewer wrong pairings on robots 1, 2, 3, 5 than this
+# profile, but only robot 3 gains ATE on it (sum 2.78 vs 2.14 m; robot 1's 0.6 m comes after
+# a gap without sightings, which tracks do not touch); with this profile's earlier noise,
+# worse on every robot. 8.5% of the links join neighbouring tubes 0.18 m apart at ~4.4 m
+# (robot 2), and each hands its track to the neighbour's point (/work/coord/s5/tracks/).
 _EARLIER_NOISE: dict[str, Any] = {
     "source": {
         "mrclam_command_delay_s": 0.0,
