@@ -300,6 +300,9 @@ class PointsConfig(_Section):
     #: False: tracks decide only the tentative points' sightings; sightings of confirmed points
     #: are associated as without tracks.
     track_confirmed: bool = True
+    #: A tracked sighting another confirmed point fits better (smaller D²) than its track's
+    #: point is decided as an untracked one (its link may have joined two neighbours).
+    track_yield_to_nearer: bool = False
     #: A track is not continued when the odometry since its last sighting leaves its bearing
     #: σ above this (degrees): while the robot turns, one step's heading noise is as large as
     #: the bearing between two tubes of a cluster. None: always.

@@ -198,3 +198,15 @@ def test_tracks_one_sighting_fits_are_merged_and_unbound_when_they_disagree() ->
     z = POINT_MODEL.predict(np.zeros(3), TUBE_A[None])[0]
     tracks.link(PointObservations(1.15, z, R_WIDE[None]), None, state)
     assert len(tracks._tracks) == 1 and tracks._tracks[0].feature == -1
+
+
+def test_a_tracked_sighting_another_point_fits_better_is_decided_untracked_when_asked() -> None:
+    """A sighting of A whose track is bound to B (a link that joined the neighbours): kept to
+    B by default, decided as untracked (here: paired with A, the nearer) with
+    ``track_yield_to_nearer``."""
+    state, compat = _two_mapped_tubes()
+    assert compat.d2[0, 0] < compat.d2[0, 1] < 9.21
+    to_b = np.array([state.features[1].id])
+    for yield_, expected in ((False, [(0, 1)]), (True, [(0, 0)])):
+        gates = PointGates.from_config(_config(track_yield_to_nearer=yield_))
+        assert associate_points(compat, state, gates, bound=to_b).pairs == expected

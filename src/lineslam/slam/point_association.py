@@ -89,6 +89,7 @@ class PointGates:
     relocalize_max_turn: float | None = None  # radians
     relocalize_turn_sigma_fraction: float | None = None
     track_rival_confidence: float | None = None
+    track_yield_to_nearer: bool = False
 
     @property
     def pair(self) -> float:
@@ -125,6 +126,7 @@ class PointGates:
             relocalize_max_turn=_radians_or_none(p.relocalize_max_turn_deg),
             relocalize_turn_sigma_fraction=p.relocalize_max_turn_sigma_fraction,
             track_rival_confidence=p.track_unbound_rival_confidence,
+            track_yield_to_nearer=p.track_yield_to_nearer,
         )
 
     def relocalizing(self, state: JointState) -> bool:
@@ -164,7 +166,7 @@ def associate_points(
     if gates.relocalizing(state):
         return _relocalization(compat, state, gates, groups)
     if bound is not None:
-        masked, to_tentative = track_masked(compat, state, bound)
+        masked, to_tentative = track_masked(compat, state, bound, gates.track_yield_to_nearer)
         assoc = associate_points(masked, state, gates, groups)
         pairs = _without_unbound_rivals(compat, assoc.pairs, bound, gates)
         result = _with_new_and_ambiguous(
@@ -204,11 +206,12 @@ def associate_points(
 
 
 def track_masked(
-    compat: Compatibility, state: JointState, bound: np.ndarray
+    compat: Compatibility, state: JointState, bound: np.ndarray, yield_to_nearer: bool = False
 ) -> tuple[Compatibility, list[int]]:
     """The compatibility with each tracked sighting's pairings restricted to its track's
     feature (slam/sighting_tracks.py), and the sightings whose track is bound to a tentative
-    point (they pair with no confirmed one)."""
+    point (they pair with no confirmed one). ``yield_to_nearer``: a sighting that another
+    confirmed point fits better than its track's is left unrestricted."""
     d2 = compat.d2.copy()
     column = {state.features[int(k)].id: c for c, k in enumerate(compat.feature_indices)}
     present = {f.id for f in state.features}
@@ -217,6 +220,8 @@ def track_masked(
         if feature < 0 or feature not in present:
             continue
         keep = d2[i, column[feature]] if feature in column else np.inf
+        if yield_to_nearer and feature in column and keep > d2[i].min():
+            continue
         d2[i] = np.inf
         if feature in column:
             d2[i, column[feature]] = keep
