@@ -303,6 +303,9 @@ class PointsConfig(_Section):
     #: A tracked sighting another confirmed point fits better (smaller D²) than its track's
     #: point is decided as an untracked one (its link may have joined two neighbours).
     track_yield_to_nearer: bool = False
+    #: Link a scan's sightings jointly, with the odometry's heading error common to all
+    #: tracks (slam/sighting_tracks.common_turn_distances).
+    track_common_turn: bool = False
     #: A track is not continued when the odometry since its last sighting leaves its bearing
     #: σ above this (degrees): while the robot turns, one step's heading noise is as large as
     #: the bearing between two tubes of a cluster. None: always.

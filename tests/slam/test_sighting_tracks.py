@@ -210,3 +210,24 @@ def test_a_tracked_sighting_another_point_fits_better_is_decided_untracked_when_
     for yield_, expected in ((False, [(0, 1)]), (True, [(0, 0)])):
         gates = PointGates.from_config(_config(track_yield_to_nearer=yield_))
         assert associate_points(compat, state, gates, bound=to_b).pairs == expected
+
+
+def test_a_common_turn_estimated_from_another_landmark_keeps_neighbours_apart() -> None:
+    """Scan 1 sees tube A and a far landmark C; the robot turns (carried heading σ 2°) and
+    scan 2 sees A's neighbour B and C. Alone, B's sighting fits A's track under the turn's
+    heading noise; linked jointly with C's sighting (the heading error common to both
+    tracks) it does not (MRCLAM's measured bearing σ 0.6°)."""
+    r = np.tile(np.diag([0.15**2, np.deg2rad(0.6) ** 2]), (2, 1, 1))
+    far = np.array([2.0, -3.0])
+    first = POINT_MODEL.predict(np.zeros(3), np.vstack([TUBE_A, far]))[0]
+    second = POINT_MODEL.predict(np.zeros(3), np.vstack([TUBE_B, far]))[0]
+    rows = {}
+    for common in (False, True):
+        tracks = SightingTracks(_config(track_sightings=True, track_common_turn=common).points)
+        state = JointState(np.zeros(3))
+        tracks.link(PointObservations(1.0, first, r), None, state)
+        tracks.move(np.zeros(3), np.diag([1e-8, 1e-8, np.deg2rad(2.0) ** 2]))
+        tracks.link(PointObservations(1.15, second, r), None, state)
+        rows[common] = list(tracks._rows)
+    assert rows[False] == [0, 1]  # B continued A's track
+    assert rows[True] == [2, 1]  # B starts its own; C continues its track

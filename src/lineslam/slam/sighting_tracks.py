@@ -50,6 +50,35 @@ class _Track:
     covariance: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
+def link_terms(
+    tracks_z: FloatArray,
+    tracks_q: list[FloatArray],
+    z: FloatArray,
+    r: FloatArray,
+    rho: tuple[FloatArray, FloatArray],
+) -> tuple[FloatArray, FloatArray]:
+    """Innovation (m, t, 2) and its covariance (m, t, 2, 2) between each sighting and each
+    track's last sighting carried into this frame. ``tracks_q`` (t × (2, 2)): the carried
+    odometry's covariance in range-bearing; ``rho`` (t,) range and bearing correlation of the
+    two sightings' errors: the difference of two sightings with variance σ² each and
+    correlation ρ has variance 2σ²(1 − ρ)."""
+    m, t = len(z), len(tracks_z)
+    nu = np.empty((m, t, 2))
+    s = np.empty((m, t, 2, 2))
+    for j in range(t):
+        nu[:, j] = z - tracks_z[j]
+        nu[:, j, 1] = (nu[:, j, 1] + np.pi) % (2 * np.pi) - np.pi
+        for i in range(m):
+            s[i, j] = tracks_q[j]
+            s[i, j, 0, 0] += 2.0 * r[i, 0, 0] * (1.0 - rho[0][j])
+            s[i, j, 1, 1] += 2.0 * r[i, 1, 1] * (1.0 - rho[1][j])
+    return nu, s
+
+
+def _distances(nu: FloatArray, s: FloatArray) -> FloatArray:
+    return np.einsum("...i,...i->...", nu, np.linalg.solve(s, nu[..., None])[..., 0])
+
+
 def link_distances(
     tracks_z: FloatArray,
     tracks_q: list[FloatArray],
@@ -57,22 +86,52 @@ def link_distances(
     r: FloatArray,
     rho: tuple[FloatArray, FloatArray],
 ) -> FloatArray:
-    """Squared Mahalanobis distance (m, t) between each sighting and each track's last
-    sighting carried into this frame. ``tracks_q`` (t × (2, 2)): the carried odometry's
-    covariance in range-bearing; ``rho`` (t,) range and bearing correlation of the two
-    sightings' errors: the difference of two sightings with variance σ² each and correlation
-    ρ has variance 2σ²(1 − ρ)."""
-    m, t = len(z), len(tracks_z)
-    d2 = np.full((m, t), np.inf)
-    for j in range(t):
-        nu = z - tracks_z[j]
-        nu[:, 1] = (nu[:, 1] + np.pi) % (2 * np.pi) - np.pi
-        for i in range(m):
-            s = tracks_q[j].copy()
-            s[0, 0] += 2.0 * r[i, 0, 0] * (1.0 - rho[0][j])
-            s[1, 1] += 2.0 * r[i, 1, 1] * (1.0 - rho[1][j])
-            d2[i, j] = float(nu[i] @ np.linalg.solve(s, nu[i]))
+    """Squared Mahalanobis distance (m, t) of ``link_terms``."""
+    return np.asarray(_distances(*link_terms(tracks_z, tracks_q, z, r, rho)))
+
+
+def common_turn_distances(
+    nu: FloatArray, s: FloatArray, heading_var: FloatArray, confidence: float
+) -> FloatArray:
+    """The distances with the links that are not jointly compatible set to ∞ (a JCBB over
+    links, greedy from the nearest). The odometry's heading error is common to every track:
+    the bearing innovations of two links correlate by the heading variance both tracks carry
+    (min of the two, the increments they share). While the robot turns, the carried heading
+    σ (1–3°) is as large as the bearing between two tubes; a second landmark seen in the same
+    scan then tells which of them a sighting continues. ``heading_var`` (t,): each track's
+    carried heading variance."""
+    d2 = np.asarray(_distances(nu, s))
+    gate = chi2_threshold(confidence, 2)
+    rows, cols = np.nonzero(d2 < gate)
+    accepted: list[tuple[int, int]] = []
+    for k in np.argsort(d2[rows, cols], kind="stable"):
+        i, j = int(rows[k]), int(cols[k])
+        if any(i == a or j == b for a, b in accepted):
+            continue
+        trial = [*accepted, (i, j)]
+        if joint_link_distance(nu, s, heading_var, trial) < chi2_threshold(
+            confidence, 2 * len(trial)
+        ):
+            accepted = trial
+        else:
+            d2[i, j] = np.inf
     return d2
+
+
+def joint_link_distance(
+    nu: FloatArray, s: FloatArray, heading_var: FloatArray, links: list[tuple[int, int]]
+) -> float:
+    """Joint squared Mahalanobis distance of a set of links (sighting, track) with the common
+    heading error's cross terms between their bearings."""
+    k = len(links)
+    v = np.concatenate([nu[i, j] for i, j in links])
+    cov = np.zeros((2 * k, 2 * k))
+    for a, (i, j) in enumerate(links):
+        cov[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] = s[i, j]
+        for b, (_, jb) in enumerate(links):
+            if b != a:
+                cov[2 * a + 1, 2 * b + 1] = min(float(heading_var[j]), float(heading_var[jb]))
+    return float(v @ np.linalg.solve(cov, v))
 
 
 def nearest_links(d2: FloatArray, gate: float) -> tuple[dict[int, int], dict[int, list[int]]]:
@@ -101,10 +160,12 @@ class SightingTracks:
 
     def __init__(self, config: PointsConfig) -> None:
         self.enabled = config.track_sightings
+        self.confidence = config.track_confidence
         self.gate = chi2_threshold(config.track_confidence, 2)
         self.max_gap = config.track_max_gap_s
         self.rho0 = (config.track_range_correlation, config.track_bearing_correlation)
         self.tau = config.track_correlation_time_s
+        self.common_turn = config.track_common_turn
         limit = config.track_max_carried_bearing_sigma_deg
         self.max_carried_bearing_var = np.inf if limit is None else np.radians(limit) ** 2
         self._tracks: list[_Track] = []
@@ -148,7 +209,12 @@ class SightingTracks:
             dt = np.array([stamp - t.stamp for t in self._tracks])
             decay = np.exp(-dt / self.tau)
             rho = (self.rho0[0] * decay, self.rho0[1] * decay)
-            d2 = link_distances(np.array(carried_z), carried_q, z, r, rho)
+            nu, s = link_terms(np.array(carried_z), carried_q, z, r, rho)
+            if self.common_turn:
+                heading = np.array([t.covariance[2, 2] for t in self._tracks])
+                d2 = common_turn_distances(nu, s, heading, self.confidence)
+            else:
+                d2 = np.asarray(_distances(nu, s))
             d2[:, [q[1, 1] > self.max_carried_bearing_var for q in carried_q]] = np.inf
             links, merged = nearest_links(d2, self.gate)
             self._merge(links, merged)
