@@ -131,6 +131,12 @@ class AssociationConfig(_Section):
     fuse_floor_phi_deg: float = Field(0.0, ge=0.0)
     #: Never fuse two lines last seen at the same step: two segments of one scan, two walls.
     fuse_skip_seen_together: bool = True
+    #: Lines: withhold (as ambiguous) a pairing the scan does not decide (slam/contested.py):
+    #: the sighting lies inside the gates of two lines that the map tells apart (their
+    #: difference fails the ``fuse_confidence`` test); or the line lies inside the gates of two
+    #: sightings that overlap along it (two parallel segments side by side).
+    contested_lines: bool = False
+    contested_segments: bool = False
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are
@@ -158,6 +164,11 @@ class MapConfig(_Section):
 
     min_observations: int = Field(1, ge=1)
     tentative_timeout_steps: int = Field(10, ge=1)
+    #: Lines: a sighting that pairs with no tentative line but lies inside one's
+    #: ``association.new_feature_confidence`` gate (or lost it to another sighting of the
+    #: scan) is ambiguous and dropped, as against confirmed lines, rather than made a second
+    #: tentative copy of that wall (False: only the pairing gate is asked).
+    tentative_new_gate: bool = False
     max_misses: int | None = Field(None, ge=1)
     #: A feature unseen for this many steps or more is not counted as missed (None: always
     #: judged): on return to a place mapped long ago, the old walls fall outside their gates

@@ -68,6 +68,13 @@ def grow_extent(state: JointState, index: int, world_points: FloatArray) -> None
     info.extent = np.array([foot + t.min() * d, foot + t.max() * d])
 
 
+def new_tentative_gate(config: Config) -> float:
+    """D² outside which (of every tentative line) a sighting of none becomes a new one."""
+    a = config.association
+    wide = config.map.tentative_new_gate
+    return chi2_threshold(a.new_feature_confidence if wide else a.confidence, 2)
+
+
 #: From this many pairs on, extents are grown in one batch (measured break-even: about 4).
 _BATCH_FROM = 4
 
@@ -112,6 +119,7 @@ class MapKeeper:
         self.observer = observer
         self.counts = counts
         self._gate = chi2_threshold(config.association.confidence, 2)
+        self._new_tentative_gate = new_tentative_gate(config)
         self.landmark_feature: dict[int, int] = {}  # known association: landmark id → feature id
         self.deleted: list[int] = []  # ids of the features deleted so far
 
@@ -219,7 +227,7 @@ class MapKeeper:
             max_gap = self.config.association.max_segment_gap_m
             if max_gap is not None:
                 compat = gate_by_extent(compat, state, lines.endpoints[rows], max_gap)
-            assoc = nearest_neighbour(compat, self._gate, self._gate)
+            assoc = nearest_neighbour(compat, self._gate, self._new_tentative_gate)
             confirming: list[tuple[int, int]] = []
             for r, col in assoc.pairs:
                 j = int(compat.feature_indices[col])

@@ -38,6 +38,7 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.slam.associate import Association, Compatibility, associate_observations
+from lineslam.slam.contested import withhold_contested
 from lineslam.slam.fuse import fuse_duplicates
 from lineslam.slam.hypotheses import hypotheses_for, hypothesis_step, predict_all, scored_counts
 from lineslam.slam.map import AssociationItem, MapKeeper, ObserverLimits, grow_extents
@@ -492,7 +493,10 @@ def _associate(
     def decide_points(compat: Compatibility) -> Association:
         return associate_points(compat, state, gates, groups)
 
-    return associate_observations(state, obs, config, landmark_feature, decide_points)
+    assoc, compat = associate_observations(state, obs, config, landmark_feature, decide_points)
+    if isinstance(obs, LineObservations):
+        assoc = withhold_contested(assoc, compat, state, obs.endpoints, config)
+    return assoc, compat
 
 
 def _update(
