@@ -137,6 +137,9 @@ class AssociationConfig(_Section):
     #: sightings that overlap along it (two parallel segments side by side).
     contested_lines: bool = False
     contested_segments: bool = False
+    #: Lines, with ``contested_lines``: a rival line whose D² exceeds the pick's by this much
+    #: or more does not contest it (None: every rival inside the gate does).
+    contested_margin: float | None = Field(None, gt=0.0)
     #: JCBB: hypotheses tested per scan before it falls back to nearest neighbour.
     jcbb_max_nodes: int = Field(5000, ge=1)
     #: Known association: point observations with an id ≥ 0 (a barcode, a landmark id) are

@@ -143,3 +143,14 @@ def test_a_sighting_near_a_tentative_line_is_not_made_a_second_copy() -> None:
         mapper.new_lines(state, off, [0], step=1)
         assert state.n_features == copies
         assert all(not f.confirmed for f in state.features)
+
+
+def test_a_rival_clearly_worse_than_the_pick_does_not_contest_it() -> None:
+    state, near, _ = two_walls_then_drift()
+    obs = _sighting((observe_line(state.pose, near)[0], -1.0, 1.0))
+    _, compat = associate_observations(state, obs, _config(), {})
+    gap = float(compat.d2[0, 1] - compat.d2[0, 0])  # the far wall's D² above the near one's
+    assert 0.5 < gap < 2.0
+    assert _decide(state, obs, _config(contested_lines=True, contested_margin=2.0))[0] == []
+    kept = _decide(state, obs, _config(contested_lines=True, contested_margin=0.5))[0]
+    assert kept == [(0, state.features[0].id)]

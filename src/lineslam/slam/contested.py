@@ -9,8 +9,10 @@ short segments). Two contests are decided jointly here, after the scan's associa
 - **A sighting inside the gates of two lines the map tells apart** (``contested_lines``):
   the two lines' own difference is not χ²(2)-compatible with zero under the joint covariance
   (``fuse_confidence``, the duplicate-fusion test of slam/fuse.py), so they are two walls, and
-  the sighting, fitting both, cannot say which it is. Two copies of one wall (a difference
-  compatible with zero) are no contest: the nearer copy takes it, as before.
+  the sighting, fitting both, cannot say which it is (with ``contested_margin`` δ: unless
+  the other's D² exceeds the pick's by δ or more, a likelihood ratio e^(δ/2)). Two copies
+  of one wall (a difference compatible with zero) are no contest: the nearer copy takes it,
+  as before.
 - **A line inside the gates of two sightings that overlap along it** (``contested_segments``):
   one wall seen as two parallel segments side by side — a wall and a shelf, a door recess, a
   glass front — fits at most one of them. Collinear pieces (a wall broken by a door) do not
@@ -63,6 +65,8 @@ def contested_observations(
         for i, col in assoc.pairs:
             others = np.flatnonzero(gated[i])
             others = others[others != col]
+            if cfg.contested_margin is not None:  # a rival clearly worse than the pick is none
+                others = others[compat.d2[i, others] - compat.d2[i, col] < cfg.contested_margin]
             if others.size == 0:
                 continue
             picked = np.full(others.size, compat.feature_indices[col])
