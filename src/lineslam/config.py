@@ -172,6 +172,11 @@ class MapConfig(_Section):
     #: scan) is ambiguous and dropped, as against confirmed lines, rather than made a second
     #: tentative copy of that wall (False: only the pairing gate is asked).
     tentative_new_gate: bool = False
+    #: Lines: the scan's association decides "new" against the pose before the scan's update;
+    #: with this, each such sighting is compared again after the update with the confirmed
+    #: lines, and one now inside a line's ``new_feature_confidence`` gate is ambiguous and
+    #: dropped rather than a copy of that line.
+    recheck_new_after_update: bool = False
     max_misses: int | None = Field(None, ge=1)
     #: A feature unseen for this many steps or more is not counted as missed (None: always
     #: judged): on return to a place mapped long ago, the old walls fall outside their gates

@@ -154,3 +154,28 @@ def test_a_rival_clearly_worse_than_the_pick_does_not_contest_it() -> None:
     assert _decide(state, obs, _config(contested_lines=True, contested_margin=2.0))[0] == []
     kept = _decide(state, obs, _config(contested_lines=True, contested_margin=0.5))[0]
     assert kept == [(0, state.features[0].id)]
+
+
+def test_a_sighting_judged_new_before_the_update_is_checked_again_after_it() -> None:
+    """The scan's association called a sighting new against the pose before the update; after
+    the update it lies inside a confirmed line's new-feature gate: with
+    ``map.recheck_new_after_update`` it is dropped, not made a tentative copy of that line."""
+    wall = np.array([2.0, 0.0])
+    for recheck, added in ((False, 1), (True, 0)):
+        config = load_config(
+            None,
+            {
+                "association": {"confidence": 0.95},
+                "map": {"min_observations": 3, "recheck_new_after_update": recheck},
+            },
+        )
+        mapper = MapKeeper(config, ObserverLimits(0.5, 5), AssociationCounts())
+        state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-8, 1e-8, 1e-10]))
+        _add_line(state, wall)
+        sigma = np.sqrt(2.0) * 0.01
+        near = _sighting((wall + np.array([3.0 * sigma, 0.0]), -1.0, 1.0))  # D² ≈ 9
+        far = _sighting((wall + np.array([10.0 * sigma, 0.0]), -1.0, 1.0))  # D² ≈ 100
+        mapper.new_lines(state, near, [0], step=1)
+        assert state.n_features == 1 + added
+        mapper.new_lines(state, far, [0], step=2)  # outside every gate: new either way
+        assert state.n_features == 2 + added

@@ -75,6 +75,33 @@ def new_tentative_gate(config: Config) -> float:
     return chi2_threshold(a.new_feature_confidence if wide else a.confidence, 2)
 
 
+def still_new(
+    state: JointState, lines: LineObservations, new: list[int], config: Config
+) -> list[int]:
+    """The sightings of ``new`` outside every confirmed line's new-feature gate (and extent
+    gate) now, after the scan's update: the association judged them before it
+    (``map.recheck_new_after_update``; off: all of ``new``)."""
+    confirmed = state.indices_of_kind(FeatureKind.LINE, confirmed=True)
+    if not config.map.recheck_new_after_update or not new or confirmed.size == 0:
+        return new
+    rows = np.asarray(new)
+    wide = chi2_threshold(config.association.new_feature_confidence, 2)
+    compat = compatibility(
+        state,
+        FeatureKind.LINE,
+        lines.lines[rows],
+        lines.covariances[rows],
+        feature_indices=confirmed,
+        judged_below=wide,
+        gate_at_current=config.ekf.gate_jacobians == "current",
+    )
+    max_gap = config.association.max_segment_gap_m
+    if max_gap is not None:
+        compat = gate_by_extent(compat, state, lines.endpoints[rows], max_gap, judged_below=wide)
+    near: list[bool] = np.any(compat.d2 < wide, axis=1).tolist()
+    return [i for i, n in zip(new, near, strict=True) if not n]
+
+
 #: From this many pairs on, extents are grown in one batch (measured break-even: about 4).
 _BATCH_FROM = 4
 
@@ -208,7 +235,7 @@ class MapKeeper:
         sightings only count; it is not updated, drawn or counted until confirmed. Returns the
         ids of the features that entered the map at this step.
         """
-        min_obs = self.config.map.min_observations
+        min_obs, new = self.config.map.min_observations, still_new(state, lines, new, self.config)
         if min_obs <= 1:
             return self.add_lines(state, lines, new, step)
         confirmed_now: list[int] = []
