@@ -182,7 +182,18 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # 0.0315 m, Freiburg 079 0.167 → 0.362. Freiburg 079 swings with any change of the
         # fusion (0.999 gate: 2.08 m, every 20 steps: 1.67, 0.2 m gap: 0.23), the others do not
         # (the 0.999 gate: Freiburg campus 2.67 m, Intel 0.038 m). A σ floor on the gate fuses
-        # distinct walls (Infinite Corridor 83 m).
+        # distinct walls (Infinite Corridor 83 m; 3 cm / 0.3° with FEJ: 38–85 m, Freiburg campus
+        # 6–9 m, at each of five gates 0.94 … 0.96).
+        # Measured at the five gates 0.94 … 0.96 and not taken (issue 11, session 5; the
+        # development logs' SLAM ATE medians, this default → the option):
+        # - association.contested_lines (a sighting inside the gates of two lines the map tells
+        #   apart is withheld, slam/contested.py): Belgioioso 0.125 → 0.122 (its 0.96 member
+        #   0.33 → 0.136), Freiburg campus 1.24 → 0.97, but Infinite Corridor 3.43 → 3.62 (4.73
+        #   at 0.95), Freiburg 079 0.555 → 0.789, Örebro 0.224 → 0.228 (above its motion input's
+        #   0.227). With a margin of 2 on D² (contested_margin) every gain is lost.
+        # - map.tentative_new_gate (no second tentative copy inside a tentative's new-feature
+        #   gate): Freiburg campus 1.24 → 0.718 (duplicates 4.3 → 2.4%), CSAIL 0.271 → 0.257, but
+        #   Infinite Corridor 3.43 → 7.14 and Freiburg 079 0.555 → 1.52.
         "fuse": True,
     },
     # The first-estimates Jacobian EKF (Huang, Mourikis & Roumeliotis 2010; docs/theory.md
