@@ -194,6 +194,11 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # - map.tentative_new_gate (no second tentative copy inside a tentative's new-feature
         #   gate): Freiburg campus 1.24 → 0.718 (duplicates 4.3 → 2.4%), CSAIL 0.271 → 0.257, but
         #   Infinite Corridor 3.43 → 7.14 and Freiburg 079 0.555 → 1.52.
+        # - map.recheck_new_after_update (a sighting called new is checked again after the
+        #   scan's update): Freiburg campus 1.24 → 1.26, Infinite Corridor 3.43 → 3.81.
+        # None brings the Infinite Corridor's duplicates under 5%: 20 of the 37 pairs the metric
+        # counts there are parallel walls 1–4.5 m apart, 8–250σ apart under the joint covariance
+        # (the metric uses the marginals, σρ 1–2 m there; /work/coord/s5/dups).
         "fuse": True,
     },
     # The first-estimates Jacobian EKF (Huang, Mourikis & Roumeliotis 2010; docs/theory.md
