@@ -194,6 +194,8 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # - map.tentative_new_gate (no second tentative copy inside a tentative's new-feature
         #   gate): Freiburg campus 1.24 → 0.718 (duplicates 4.3 → 2.4%), CSAIL 0.271 → 0.257, but
         #   Infinite Corridor 3.43 → 7.14 and Freiburg 079 0.555 → 1.52.
+        # - Both together: Freiburg campus 0.688 (≤ 1 m at four gates), Belgioioso ≤ 0.15 at all
+        #   five, but Infinite Corridor 5.0, CSAIL 0.775 at 0.94, Örebro 0.227 (its motion input's).
         # - map.recheck_new_after_update (a sighting called new is checked again after the
         #   scan's update): Freiburg campus 1.24 → 1.26, Infinite Corridor 3.43 → 3.81.
         # None brings the Infinite Corridor's duplicates under 5%: 20 of the 37 pairs the metric
