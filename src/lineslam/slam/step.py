@@ -38,6 +38,7 @@ from lineslam.records import (
     TruthRecord,
 )
 from lineslam.slam.associate import Association, Compatibility, associate_observations
+from lineslam.slam.contested import withhold_contested
 from lineslam.slam.fuse import fuse_duplicates
 from lineslam.slam.hypotheses import (
     PointHypotheses,
@@ -527,10 +528,12 @@ def _associate(
     bound = None if tracks is None or not config.points.track_confirmed else tracks.bound
 
     with match_error_in_gate(state, config.motion.match_error_in_gate):
-        item = associate_observations(state, obs, config, landmark_feature, decide_points)
+        assoc, compat = associate_observations(state, obs, config, landmark_feature, decide_points)
+    if isinstance(obs, LineObservations):
+        assoc = withhold_contested(assoc, compat, state, obs.endpoints, config)
     if tracks is not None and isinstance(obs, PointObservations):
-        tracks.bind_pairs(state, item)
-    return item
+        tracks.bind_pairs(state, (assoc, compat))
+    return assoc, compat
 
 
 def _update(
