@@ -128,6 +128,18 @@ class AssociationConfig(_Section):
     revisit_sigma_theta_deg: float = Field(5.0, ge=0.0)
     revisit_min_pairs: int = Field(3, ge=1)
     revisit_min_spread_deg: float = Field(30.0, ge=0.0, le=90.0)
+    #: Lines: geometric verification of a revisit hypothesis before it is applied (None: off).
+    #: The pose the hypothesis implies (its pairings with the current pose as a prior of the
+    #: inflated covariance) must place clearly more of the scan on the map than the current
+    #: pose does: the observed segments' length whose endpoints both lie within
+    #: ``revisit_verify_tolerance_m`` of a confirmed line, within ``revisit_verify_gap_m`` of
+    #: its extent, must grow by at least this many metres (slam/revisit.py verify_revisit).
+    revisit_verify_gain_m: float | None = Field(None, ge=0.0)
+    revisit_verify_tolerance_m: float = Field(0.1, gt=0.0)
+    revisit_verify_gap_m: float = Field(0.5, ge=0.0)
+    #: A rejected hypothesis' lines are not mapped as new walls at that scan (the old walls
+    #: they may be stay findable by the next scans' revisit search).
+    revisit_withhold_rejected: bool = False
     #: Lines: fuse duplicate features (lineslam.slam.fuse) every ``fuse_every_steps`` steps
     #: and right after a revisit closure: two confirmed lines whose difference is χ²(2)
     #: compatible at ``fuse_confidence`` under the joint covariance (cross terms included; a

@@ -23,11 +23,12 @@ import numpy as np
 
 from lineslam.config import Config
 from lineslam.features.base import FeatureKind
-from lineslam.geometry import stacked_segments
+from lineslam.geometry import line_residual, observe_line, stacked_segments, wrap_angle
+from lineslam.geometry import segment_gaps as line_segment_gaps
 from lineslam.records import LineObservations
 from lineslam.slam.associate import Association, compatibility, gate_by_extent, jcbb_search
 from lineslam.slam.map import grow_extents
-from lineslam.slam.state import JointState, pose_variance_added
+from lineslam.slam.state import POSE_DIM, JointState, pose_variance_added
 from lineslam.slam.update import settling_updates, update_seen
 
 
@@ -36,6 +37,8 @@ class Revisit:
     """Pairs (observation index, feature state index) found by the revisit search."""
 
     pairs: list[tuple[int, int]]
+    #: False when the verification (``revisit_verify_gain_m``) rejected the pairs found.
+    verified: bool = True
 
 
 def _spread_deg(phis: np.ndarray) -> float:
@@ -105,7 +108,11 @@ def revisit_search(
     phis = state.feature_values(compat.feature_indices[cols])[:, 1]
     if _spread_deg(phis) < cfg.revisit_min_spread_deg:
         return Revisit([])
-    return Revisit([(int(rows[i]), int(compat.feature_indices[c])) for i, c in search.pairs])
+    pairs = [(int(rows[i]), int(compat.feature_indices[c])) for i, c in search.pairs]
+    verify = cfg.revisit_verify_gain_m is not None
+    if verify and not verify_revisit(state, lines, pairs, unmatched, config):
+        return Revisit(pairs, verified=False)
+    return Revisit(pairs)
 
 
 def close_loops(
@@ -116,6 +123,13 @@ def close_loops(
     (observation index, feature id); empty when no loop was closed."""
     found = revisit_search(state, lines, assoc.new, step, config)
     if not found.pairs:
+        return []
+    if not found.verified:
+        if config.association.revisit_withhold_rejected:
+            # Neither closed nor mapped: new copies of the old walls would take these lines at
+            # the next scans, and a later scan with more evidence could no longer close the loop.
+            held = {i for i, _ in found.pairs}
+            assoc.new = [i for i in assoc.new if i not in held]
         return []
     rows = np.array([i for i, _ in found.pairs], dtype=int)
     features = np.array([j for _, j in found.pairs], dtype=int)
@@ -129,3 +143,92 @@ def close_loops(
     taken = set(rows.tolist())
     assoc.new = [i for i in assoc.new if i not in taken]
     return [(i, state.features[j].id) for i, j in found.pairs]
+
+
+# -- verification of a revisit hypothesis before it is applied -----------------------------------
+
+
+def hypothesis_pose(
+    state: JointState,
+    lines: LineObservations,
+    pairs: list[tuple[int, int]],
+    prior_covariance: np.ndarray | None = None,
+    iterations: int = 5,
+) -> tuple[np.ndarray, float]:
+    """The robot pose that the hypothesis' pairings imply, the map held fixed (Gauss-Newton on
+    the pairs' innovations, each weighted by R + H_f P_ff H_fᵀ), with the current pose as a
+    prior of ``prior_covariance`` when given. Returns the pose and the pairings' χ² there."""
+    start = state.pose
+    prior = np.zeros((3, 3)) if prior_covariance is None else np.linalg.inv(prior_covariance)
+    pose = start.copy()
+    chi2 = float("inf")
+    for _ in range(iterations):
+        off = pose - start
+        off[2] = float(wrap_angle(off[2]))
+        info, grad, chi2 = prior.copy(), -prior @ off, 0.0
+        for i, j in pairs:
+            z_hat, h_r, h_f = observe_line(pose, state.feature_values([j])[0])
+            v, sign = line_residual(lines.lines[i], z_hat)
+            d = np.diag([sign, 1.0])
+            p_ff = state.covariance_block([POSE_DIM + 2 * j, POSE_DIM + 2 * j + 1])
+            s = d @ lines.covariances[i] @ d + h_f @ p_ff @ h_f.T
+            w = np.linalg.inv(s)
+            info += h_r.T @ w @ h_r
+            grad += h_r.T @ w @ v
+            chi2 += float(v @ w @ v)
+        step = np.linalg.lstsq(info, grad, rcond=None)[0]
+        pose = pose + step
+        pose[2] = float(wrap_angle(pose[2]))
+    return pose, chi2
+
+
+def scan_support(
+    state: JointState, endpoints: np.ndarray, pose: np.ndarray, tolerance_m: float, max_gap_m: float
+) -> np.ndarray:
+    """Which observed segments lie on a confirmed map line when placed at ``pose``: both
+    endpoints within ``tolerance_m`` of the line and the segment within ``max_gap_m`` of its
+    extent (along the line). Returns a boolean mask (m,)."""
+    m = int(endpoints.shape[0])
+    idx = state.indices_of_kind(FeatureKind.LINE, confirmed=True)
+    if m == 0 or idx.size == 0:
+        return np.zeros(m, dtype=bool)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    world = endpoints @ np.array([[c, s], [-s, c]]) + pose[:2]  # (m, 2, 2)
+    values = state.feature_values(idx)
+    normals = np.stack([np.cos(values[:, 1]), np.sin(values[:, 1])], axis=1)  # (n, 2)
+    off = np.abs(world @ normals.T - values[:, 0])  # (m, 2, n)
+    near = (off <= tolerance_m).all(axis=1)  # (m, n)
+    extents = stacked_segments([state.features[j].extent for j in idx.tolist()])
+    gaps = line_segment_gaps(world, values, extents)
+    return (near & (gaps <= max_gap_m)).any(axis=1)
+
+
+def verify_revisit(
+    state: JointState,
+    lines: LineObservations,
+    pairs: list[tuple[int, int]],
+    unmatched: list[int],
+    config: Config,
+) -> bool:
+    """Does the hypothesis explain clearly more of the scan than the no-closure alternative?
+
+    The pose the pairings imply (the current pose as a prior with the search's inflated
+    covariance, the map held fixed) against the current pose: the length of the scan's
+    unmatched segments lying on a confirmed map line (:func:`scan_support`: endpoints on the
+    line, segment on its extent) must grow by ``revisit_verify_gain_m``. The segments the
+    ordinary association took are left out: a true closure moves the recent map with the robot,
+    so they say nothing about it. A false closure in clutter pairs short segments with walls
+    whose (ρ, φ) agree under the inflated covariance but whose extents or endpoints do not (Neira,
+    Tardós & Castellanos 2003: a relocation hypothesis is verified on the scan before it is
+    accepted)."""
+    cfg = config.association
+    s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
+    prior = state.pose_covariance + np.diag([s_xy**2, s_xy**2, s_th**2])
+    moved, _ = hypothesis_pose(state, lines, pairs, prior)
+    ends = lines.endpoints[np.asarray(unmatched, dtype=int)].reshape(-1, 2, 2)
+    length = np.hypot(ends[:, 1, 0] - ends[:, 0, 0], ends[:, 1, 1] - ends[:, 0, 1])
+    tol, gap = cfg.revisit_verify_tolerance_m, cfg.revisit_verify_gap_m
+    before = float(length[scan_support(state, ends, state.pose, tol, gap)].sum())
+    after = float(length[scan_support(state, ends, moved, tol, gap)].sum())
+    assert cfg.revisit_verify_gain_m is not None
+    return after >= before + cfg.revisit_verify_gain_m
