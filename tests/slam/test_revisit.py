@@ -10,7 +10,14 @@ from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LineModel
 from lineslam.records import LineObservations
 from lineslam.slam.associate import chi2_threshold, compatibility
-from lineslam.slam.revisit import old_lines_near, revisit_search
+from lineslam.slam.associate import Association
+from lineslam.slam.revisit import (
+    close_loops,
+    hypothesis_pose,
+    old_lines_near,
+    revisit_search,
+    scan_support,
+)
 from lineslam.slam.state import JointState, pose_variance_added
 
 TRUE_POSE = np.zeros(3)
@@ -45,8 +52,9 @@ def _observed(world: np.ndarray) -> LineObservations:
     )
 
 
-def _config():
-    return load_config(None, {"association": {"revisit": True, "revisit_after_steps": 50}})
+def _config(**extra: object):
+    assoc = {"revisit": True, "revisit_after_steps": 50, **extra}
+    return load_config(None, {"association": assoc})
 
 
 def test_old_walls_outside_their_gates_are_found_again_jointly() -> None:
@@ -113,3 +121,73 @@ def test_the_inflated_search_leaves_the_state_exactly_as_it_was() -> None:
     np.testing.assert_array_equal(state.x, x0)
     revisit_search(state, obs, [0, 1, 2], step=100, config=_config())
     np.testing.assert_array_equal(state.P, p0)
+
+
+# -- verification of a hypothesis before it is applied -----------------------------------------
+
+WORLD = np.array([[2.0, 0.0], [3.0, np.pi / 2], [1.5, np.pi]])
+
+
+def _short_segments_off_the_extents(world: np.ndarray) -> LineObservations:
+    """A false closure: short segments on the old walls' lines (so their (ρ, φ) agree under
+    the inflated pose covariance) but 1.2 m beyond each wall's mapped extent, where the
+    extent gate of the search (1 m + 2σ) still lets them pair."""
+    obs = _observed(world)
+    return LineObservations(
+        stamp=obs.stamp,
+        lines=obs.lines,
+        covariances=obs.covariances,
+        endpoints=np.array([_segment(w, 3.2, 3.6) for w in world]),
+    )
+
+
+def test_hypothesis_pose_recovers_the_pose_the_walls_imply() -> None:
+    state, obs = _mapped_state(WORLD), _observed(WORLD)
+    pose, chi2 = hypothesis_pose(state, obs, [(0, 0), (1, 1), (2, 2)])
+    np.testing.assert_allclose(pose, TRUE_POSE, atol=1e-6)
+    assert chi2 < 1e-6
+    # A prior at the (wrong) current pose pulls it part of the way back.
+    prior = hypothesis_pose(state, obs, [(0, 0), (1, 1), (2, 2)], np.diag([0.1, 0.1, 0.01]))[0]
+    assert 0.0 < np.hypot(*prior[:2]) < np.hypot(*ERROR[:2])
+
+
+def test_scan_support_wants_endpoints_on_the_line_and_the_segment_on_its_extent() -> None:
+    state = _mapped_state(WORLD)
+    on = _segment(WORLD[0], -1.0, 1.0)
+    off_line = on + np.array([0.2, 0.0])  # 20 cm off the wall x = 2
+    past_extent = _segment(WORLD[0], 3.0, 3.5)  # on the line, 1 m beyond its extent
+    mask = scan_support(state, np.array([on, off_line, past_extent]), TRUE_POSE, 0.1, 0.5)
+    assert mask.tolist() == [True, False, False]
+    assert scan_support(state, np.array([on]), ERROR, 0.1, 0.5).tolist() == [False]
+
+
+def test_a_true_closure_passes_the_verification() -> None:
+    state, obs = _mapped_state(WORLD), _observed(WORLD)
+    found = revisit_search(state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=1.5))
+    assert sorted(found.pairs) == [(0, 0), (1, 1), (2, 2)]
+    assert found.verified
+
+
+def test_a_false_closure_is_rejected_by_the_verification() -> None:
+    state, obs = _mapped_state(WORLD), _short_segments_off_the_extents(WORLD)
+    # Without the verification the search accepts it: the pairs are jointly compatible.
+    plain = revisit_search(state, obs, [0, 1, 2], 100, _config())
+    assert sorted(plain.pairs) == [(0, 0), (1, 1), (2, 2)] and plain.verified
+    found = revisit_search(state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=1.0))
+    assert not found.verified
+    x0 = state.x.copy()
+    assoc = Association(pairs=[], new=[0, 1, 2])
+    assert close_loops(state, obs, assoc, 100, _config(revisit_verify_gain_m=1.0)) == []
+    np.testing.assert_array_equal(state.x, x0)  # nothing applied
+    assert assoc.new == [0, 1, 2]  # mapped as new walls (the default)
+    held = _config(revisit_verify_gain_m=1.0, revisit_withhold_rejected=True)
+    assert close_loops(state, obs, assoc, 100, held) == []
+    assert assoc.new == []  # neither closed nor mapped
+
+
+def test_the_verification_gain_is_measured_in_metres_of_scan() -> None:
+    state, obs = _mapped_state(WORLD), _observed(WORLD)  # 3 segments of 3 m on the old walls
+    assert revisit_search(state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=8.5)).verified
+    assert not revisit_search(
+        state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=9.5)
+    ).verified
