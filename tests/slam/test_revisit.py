@@ -9,8 +9,7 @@ from lineslam.config import load_config
 from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LineModel
 from lineslam.records import LineObservations
-from lineslam.slam.associate import chi2_threshold, compatibility
-from lineslam.slam.associate import Association
+from lineslam.slam.associate import Association, chi2_threshold, compatibility
 from lineslam.slam.revisit import (
     close_loops,
     hypothesis_pose,
