@@ -137,9 +137,6 @@ class AssociationConfig(_Section):
     revisit_verify_gain_m: float | None = Field(None, ge=0.0)
     revisit_verify_tolerance_m: float = Field(0.1, gt=0.0)
     revisit_verify_gap_m: float = Field(0.5, ge=0.0)
-    #: A rejected hypothesis' lines are not mapped as new walls at that scan (the old walls
-    #: they may be stay findable by the next scans' revisit search).
-    revisit_withhold_rejected: bool = False
     #: Lines: fuse duplicate features (lineslam.slam.fuse) every ``fuse_every_steps`` steps
     #: and right after a revisit closure: two confirmed lines whose difference is χ²(2)
     #: compatible at ``fuse_confidence`` under the joint covariance (cross terms included; a

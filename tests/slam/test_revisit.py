@@ -178,10 +178,7 @@ def test_a_false_closure_is_rejected_by_the_verification() -> None:
     assoc = Association(pairs=[], new=[0, 1, 2])
     assert close_loops(state, obs, assoc, 100, _config(revisit_verify_gain_m=1.0)) == []
     np.testing.assert_array_equal(state.x, x0)  # nothing applied
-    assert assoc.new == [0, 1, 2]  # mapped as new walls (the default)
-    held = _config(revisit_verify_gain_m=1.0, revisit_withhold_rejected=True)
-    assert close_loops(state, obs, assoc, 100, held) == []
-    assert assoc.new == []  # neither closed nor mapped
+    assert assoc.new == [0, 1, 2]  # mapped as new walls, as without the revisit search
 
 
 def test_the_verification_gain_is_measured_in_metres_of_scan() -> None:

@@ -125,11 +125,6 @@ def close_loops(
     if not found.pairs:
         return []
     if not found.verified:
-        if config.association.revisit_withhold_rejected:
-            # Neither closed nor mapped: new copies of the old walls would take these lines at
-            # the next scans, and a later scan with more evidence could no longer close the loop.
-            held = {i for i, _ in found.pairs}
-            assoc.new = [i for i in assoc.new if i not in held]
         return []
     rows = np.array([i for i, _ in found.pairs], dtype=int)
     features = np.array([j for _, j in found.pairs], dtype=int)
@@ -218,9 +213,8 @@ def verify_revisit(
     line, segment on its extent) must grow by ``revisit_verify_gain_m``. The segments the
     ordinary association took are left out: a true closure moves the recent map with the robot,
     so they say nothing about it. A false closure in clutter pairs short segments with walls
-    whose (ρ, φ) agree under the inflated covariance but whose extents or endpoints do not (Neira,
-    Tardós & Castellanos 2003: a relocation hypothesis is verified on the scan before it is
-    accepted)."""
+    whose (ρ, φ) agree under the inflated covariance but whose extents or endpoints do not (the
+    geometric verification of a loop hypothesis on the sensor data, as in place recognition)."""
     cfg = config.association
     s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
     prior = state.pose_covariance + np.diag([s_xy**2, s_xy**2, s_th**2])
