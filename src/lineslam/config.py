@@ -131,12 +131,15 @@ class AssociationConfig(_Section):
     #: Lines: geometric verification of a revisit hypothesis before it is applied (None: off).
     #: The pose the hypothesis implies (its pairings with the current pose as a prior of the
     #: inflated covariance) must place clearly more of the scan on the map than the current
-    #: pose does: the observed segments' length whose endpoints both lie within
-    #: ``revisit_verify_tolerance_m`` of a confirmed line, within ``revisit_verify_gap_m`` of
-    #: its extent, must grow by at least this many metres (slam/revisit.py verify_revisit).
+    #: pose does: the length of the scan's unmatched segments whose endpoints both lie within
+    #: ``revisit_verify_tolerance_m`` of a confirmed line, the segment within
+    #: ``revisit_verify_gap_m`` of its extent along the line, must grow by at least this many
+    #: metres (slam/revisit.py verify_revisit). The gap is wider than the ordinary extent gate
+    #: (``max_segment_gap_m``): on return the robot often sees a wall beyond what was mapped
+    #: of it (CSAIL's closing segment lies 1.03 m past its old extent at gate 0.96).
     revisit_verify_gain_m: float | None = Field(None, ge=0.0)
     revisit_verify_tolerance_m: float = Field(0.1, gt=0.0)
-    revisit_verify_gap_m: float = Field(0.5, ge=0.0)
+    revisit_verify_gap_m: float = Field(1.5, ge=0.0)
     #: Lines: fuse duplicate features (lineslam.slam.fuse) every ``fuse_every_steps`` steps
     #: and right after a revisit closure: two confirmed lines whose difference is χ²(2)
     #: compatible at ``fuse_confidence`` under the joint covariance (cross terms included; a

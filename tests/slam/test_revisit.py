@@ -172,11 +172,14 @@ def test_a_false_closure_is_rejected_by_the_verification() -> None:
     # Without the verification the search accepts it: the pairs are jointly compatible.
     plain = revisit_search(state, obs, [0, 1, 2], 100, _config())
     assert sorted(plain.pairs) == [(0, 0), (1, 1), (2, 2)] and plain.verified
-    found = revisit_search(state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=1.0))
-    assert not found.verified
+    verify = _config(revisit_verify_gain_m=1.0, revisit_verify_gap_m=0.5)
+    assert not revisit_search(state, obs, [0, 1, 2], 100, verify).verified
+    # Placed 1.2 m beyond the extents is within a 1.5 m verification gap: accepted there.
+    wide = _config(revisit_verify_gain_m=1.0, revisit_verify_gap_m=1.5)
+    assert revisit_search(state, obs, [0, 1, 2], 100, wide).verified
     x0 = state.x.copy()
     assoc = Association(pairs=[], new=[0, 1, 2])
-    assert close_loops(state, obs, assoc, 100, _config(revisit_verify_gain_m=1.0)) == []
+    assert close_loops(state, obs, assoc, 100, verify) == []
     np.testing.assert_array_equal(state.x, x0)  # nothing applied
     assert assoc.new == [0, 1, 2]  # mapped as new walls, as without the revisit search
 
