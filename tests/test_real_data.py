@@ -85,12 +85,9 @@ def test_freiburg_corrected_log_with_added_odometry_noise(data_dir: Path) -> Non
     assert metrics["features"] < 0.5 * metrics["steps"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 11: with the local-map ICP default, Intel's SLAM is locally better (relation "
-    "error 0.032 m) but globally bent: aligned ATE against GMapping 0.60 m, its motion input "
-    "0.52 m (scan-to-scan default: 0.18 m)",
-)
 def test_intel_slam_beats_its_motion_input_against_the_reference(intel_run) -> None:
+    # Issue 11: the global bend (aligned ATE 0.58 m against the motion input's 0.52 m) was
+    # false revisit closures (step 764 moved SLAM 0.84 m off); verified on the scan before
+    # they are applied (slam/revisit.py verify_revisit) they no longer bend it.
     _, metrics = intel_run
     assert metrics["reference_ate_rmse_m"] < metrics["odometry_reference_ate_rmse_m"]
