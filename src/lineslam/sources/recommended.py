@@ -183,7 +183,8 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # for 2 m more of segment than at the current pose. Unverified, Freiburg 079's closures
         # paired three 0.3–0.5 m segments of clutter with old walls and ping-ponged (13 of 23
         # away from the reference), and Intel's step 764 moved SLAM 0.84 m off it; verified,
-        # every applied closure moved toward the reference (5 of 5, 25 rejected). SLAM ATE m,
+        # every applied closure moved toward the reference (4 applied, 25 rejected; some of
+        # the rejected ones would have helped: the pose they imply is closer). SLAM ATE m,
         # before → after at gates 0.94 / 0.945 / 0.95 / 0.955 / 0.96 (benchmarks/buildings.py,
         # /work/coord/s5/closure): Intel 0.47 → 0.21, 0.57 → 0.22, 0.58 → 0.22, 0.61 → 0.50,
         # 0.49 → 0.48 (relation error within ±0.0005 m: 0.0314 → 0.0315 at 0.95); Freiburg
