@@ -185,8 +185,8 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # away from the reference), and Intel's step 764 moved SLAM 0.84 m off it; verified,
         # every applied closure moved toward the reference (4 applied, 25 rejected; some of
         # the rejected ones would have helped: the pose they imply is closer). SLAM ATE m,
-        # before → after at gates 0.94 / 0.945 / 0.95 / 0.955 / 0.96 (benchmarks/buildings.py,
-        # /work/coord/s5/closure): Intel 0.47 → 0.21, 0.57 → 0.22, 0.58 → 0.22, 0.61 → 0.50,
+        # before → after at gates 0.94 / 0.945 / 0.95 / 0.955 / 0.96 (benchmarks/buildings.py
+        # --reference-sigma 0.02,0.3): Intel 0.47 → 0.21, 0.57 → 0.22, 0.58 → 0.22, 0.61 → 0.50,
         # 0.49 → 0.48 (relation error within ±0.0005 m: 0.0314 → 0.0315 at 0.95); Freiburg
         # 079 0.56 → 0.23, 0.96 → 0.31, 0.22 → 0.20, 0.19 → 0.18, 1.73 → 0.27 (RPE10 at
         # 0.95: 0.262 m / 3.5° → 0.160 m / 1.7°); CSAIL keeps its loop at every gate (0.268
