@@ -178,23 +178,23 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # decaying ρ with the distance moved (line_repeat_length_m 1.5 m) does not (6.69 m).
         "revisit": True,
         # Each revisit hypothesis is verified on the scan before it is applied (slam/revisit.py
-        # verify_revisit, issue 11): at the pose it implies, the scan's unmatched segments must
-        # lie on confirmed walls (endpoints within 10 cm, within 1.5 m of the mapped extent)
-        # for 2 m more of segment than at the current pose. Unverified, Freiburg 079's closures
-        # paired three 0.3–0.5 m segments of clutter with old walls and ping-ponged (13 of 23
-        # away from the reference), and Intel's step 764 moved SLAM 0.84 m off it; verified,
-        # every applied closure moved toward the reference (4 applied, 25 rejected; some of
-        # the rejected ones would have helped: the pose they imply is closer). SLAM ATE m,
-        # before → after at gates 0.94 / 0.945 / 0.95 / 0.955 / 0.96 (benchmarks/buildings.py
-        # --reference-sigma 0.02,0.3): Intel 0.47 → 0.21, 0.57 → 0.22, 0.58 → 0.22, 0.61 → 0.50,
-        # 0.49 → 0.48 (relation error within ±0.0005 m: 0.0314 → 0.0315 at 0.95); Freiburg
-        # 079 0.56 → 0.23, 0.96 → 0.31, 0.22 → 0.20, 0.19 → 0.18, 1.73 → 0.27 (RPE10 at
-        # 0.95: 0.262 m / 3.5° → 0.160 m / 1.7°); CSAIL keeps its loop at every gate (0.268
-        # at 0.95, equal); Infinite Corridor equal but 3.43 → 4.29 at 0.94 and 5.93 → 4.07 at
-        # 0.96; Belgioioso, Örebro, Freiburg campus equal (Belgioioso 0.33 → 0.32 at 0.96).
-        # Gain 1 m lets false closures through (Intel 0.60, Freiburg 079 1.10 at 0.95), 2.5 m
-        # loses CSAIL's loop; a 0.5 m extent gap loses it at gate 0.96 (a wall seen 1.03 m
-        # past its mapped extent). Counting the whole scan instead of its unmatched segments
+        # verify_revisit, issue 11): at the pose it implies, the scan's unmatched segments must lie
+        # on confirmed walls (endpoints within 10 cm, within 1.5 m of the mapped extent) for 2 m
+        # more of segment than at the current pose. Unverified, Freiburg 079's closures paired three
+        # 0.3–0.5 m segments of clutter with old walls and ping-ponged (13 of 23 away from the
+        # reference), and Intel's step 764 moved SLAM 0.84 m off it; verified, every applied closure
+        # moved toward the reference (4 applied, 25 rejected; some of the rejected ones would have
+        # helped: the pose they imply is closer). SLAM ATE m, before → after at gates 0.94 / 0.945 /
+        # 0.95 / 0.955 / 0.96 (benchmarks/buildings.py --reference-sigma 0.02,0.3): Intel 0.47 →
+        # 0.21, 0.57 → 0.22, 0.58 → 0.22, 0.61 → 0.50, 0.49 → 0.48 (relation error within ±0.0005 m:
+        # 0.0314 → 0.0315 at 0.95); Freiburg 079 0.56 → 0.23, 0.96 → 0.31, 0.22 → 0.20, 0.19 → 0.18,
+        # 1.73 → 0.27 (RPE10 at 0.95: 0.262 m / 3.5° → 0.160 m / 1.7°); CSAIL keeps its loop at
+        # every gate (0.268 at 0.95, equal); Infinite Corridor equal but 3.43 → 4.29 at 0.94 (one
+        # closure of 1.1 m support rejected, which cut a 7.5 m error by 1.1 m) and 5.93 → 4.07 at
+        # 0.96; Belgioioso, Örebro, Freiburg campus equal (Belgioioso 0.33 → 0.32 at 0.96). With a
+        # 0.5 m gap, gain 1 m lets false closures through (Intel 0.60, Freiburg 079 1.10 at 0.95)
+        # and 2.5 m loses CSAIL's loop; the 0.5 m gap itself loses it at gate 0.96 (a wall seen 1.03
+        # m past its mapped extent). Counting the whole scan instead of its unmatched segments
         # rejects CSAIL's true closure: its other segments lie on the recent, drifted map.
         "revisit_verify_gain_m": 2.0,
         # Duplicate walls fused (slam/fuse.py): every 10 steps and after a revisit closure, two
