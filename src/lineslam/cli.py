@@ -256,8 +256,19 @@ def run(
         bool,
         typer.Option(help="Start paused: n / → one step, space run/pause, q stop.", metavar=""),
     ] = False,
+    motion_process: Annotated[
+        str,
+        typer.Option(
+            "--motion-process",
+            help="auto | on | off: scan matching in a second process, ahead of the filter "
+            "(same results, less wall time; auto: on with ICP and ≥ 2 CPUs; always off with "
+            "--view, --video, --rerun).",
+        ),
+    ] = "auto",
 ) -> None:
     """Run EKF-SLAM on SOURCE (default: the simulated world) and write the results folder."""
+    if motion_process not in ("auto", "on", "off"):
+        fail(f"--motion-process {motion_process!r}: expected auto, on or off")
     _not_a_flag_value(source)
     if t_max_diff is not None and not (0.0 <= t_max_diff < float("inf")):
         fail(f"--t-max-diff {t_max_diff!r}: expected a finite number of seconds ≥ 0")
@@ -324,6 +335,8 @@ def run(
                 progress=not quiet,
                 console=console,
                 on_step=observers,
+                # Viewers and recorders see the run as it goes: one process, as before.
+                motion_process="off" if (view or video or rerun) else motion_process,  # type: ignore[arg-type]
             )
     console.print(summary, highlight=False)
     for name, written, note in observers.reports if observers is not None else []:

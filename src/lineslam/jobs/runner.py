@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +33,7 @@ from lineslam.evaluate import (
 from lineslam.features.base import FloatArray
 from lineslam.frontend.line_batch import batch_size, extract_lines_batch, retain_freed_memory
 from lineslam.geometry import compose
+from lineslam.jobs.motion_process import MotionProcess, MotionWorker, motion_process_wanted
 from lineslam.output import check_out_folder, write_results
 from lineslam.records import (
     MotionRecord,
@@ -47,6 +49,7 @@ from lineslam.sources import Source, SourceWrapper, open_source
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable
+    from contextlib import AbstractContextManager
 
     from rich.console import Console
 
@@ -92,6 +95,8 @@ def run(
     truth_map: TruthMap | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
     source_name: str = "",
+    reopen: Callable[[], AbstractContextManager[Iterable[Record]]] | None = None,
+    motion_process: MotionProcess = "off",
 ) -> Result:
     """Run the filter over every record of ``source`` and return the Result.
 
@@ -103,6 +108,11 @@ def run(
 
     ``on_step`` is called after every filter step (progress bars, viewers, recorders). If it
     raises KeyboardInterrupt the run stops and the Result of the steps so far is returned.
+
+    ``reopen``: opens the same records again (an offline log); with it, ``motion_process``
+    "on" (or "auto": see motion_process_wanted) computes the motion input in a second process
+    reading them ahead of the filter (jobs/motion_process.py): the same results, in less
+    wall time.
     """
     kind = source_kind or str(getattr(source, "kind", "sim"))
     if config is None:
@@ -118,12 +128,19 @@ def run(
     slam.step_maps = on_step is not None  # no one else sees the steps' maps
     interrupted = False
     records = _lines_extracted_ahead(source, slam) if slam.frontend == "scan" else source
+    worker = None
+    if reopen is not None and motion_process_wanted(motion_process, config, slam.frontend):
+        worker = MotionWorker(reopen, config, slam.frontend)
+        slam.motion.ahead = worker.calls()
     try:
         for record in records:
             slam.process(record)
         slam.flush()
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        if worker is not None:
+            worker.stop()
     result = slam.result(source_name or getattr(source, "name", ""))
     result.interrupted = interrupted
     return result
@@ -361,9 +378,11 @@ def run_source_tracked(
     kind: str,
     config: Config,
     on_step: Callable[[StepOutput], None] | None = None,
+    motion_process: MotionProcess = "off",
 ) -> tuple[Result, list[PathTrack]]:
     """Open a source, run the filter over it (no files), and return the Result with its
-    dead-reckoning paths: the wheel odometry and, for another motion input, that input's."""
+    dead-reckoning paths: the wheel odometry and, for another motion input, that input's.
+    ``motion_process``: see ``run`` (the worker opens the source again)."""
     with open_source(source_path, config.source, config.sim) as source:
         tap = OdometryTap(source)
         result = run(
@@ -372,6 +391,8 @@ def run_source_tracked(
             source_kind=kind,
             on_step=on_step,
             source_name=getattr(source, "name", kind),
+            reopen=partial(open_source, source_path, config.source, config.sim),
+            motion_process=motion_process,
         )
     return result, dead_reckoning_tracks(result, tap.wheel_odometry(result))
 
@@ -381,9 +402,10 @@ def run_source(
     kind: str,
     config: Config,
     on_step: Callable[[StepOutput], None] | None = None,
+    motion_process: MotionProcess = "off",
 ) -> Result:
     """Open a source and run the filter over it (no files)."""
-    return run_source_tracked(source_path, kind, config, on_step)[0]
+    return run_source_tracked(source_path, kind, config, on_step, motion_process)[0]
 
 
 def run_and_write(
@@ -398,8 +420,10 @@ def run_and_write(
     progress: bool = False,
     console: Console | None = None,
     on_step: Callable[[StepOutput], None] | None = None,
+    motion_process: MotionProcess = "off",
 ) -> RunSummary:
     """Run and write the results folder. Ctrl-C stops the run and still writes what it has.
+    ``motion_process``: see ``run``.
 
     The reference and relations files are read first, and checked against the source's scan
     stamps: a bad one, or one with no stamp in common with the run, fails before the run.
@@ -444,7 +468,11 @@ def run_and_write(
         bar.start()
     try:
         result, tracks = run_source_tracked(
-            source_path, kind, config, on_step=on_each if callbacks else None
+            source_path,
+            kind,
+            config,
+            on_step=on_each if callbacks else None,
+            motion_process=motion_process,
         )
     finally:
         if bar is not None:

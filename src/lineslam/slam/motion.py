@@ -17,7 +17,7 @@ from __future__ import annotations
 import statistics
 from collections import Counter, deque
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -26,6 +26,8 @@ from lineslam.geometry import between, compose, compound, wrap_angle
 from lineslam.records import MotionRecord, OdometryRecord, ScanRecord
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from lineslam.config import MotionConfig
     from lineslam.frontend.icp import ReferenceScan
     from lineslam.frontend.line_extraction import LineExtractionParams
@@ -317,8 +319,31 @@ class ScanToMapMotion:
         return result.delta, result.covariance, "scan_to_map"
 
 
+class AheadMotion(NamedTuple):
+    """One motion call of a run, computed ahead of the filter (jobs/motion_process.py runs the
+    same records through slam/motion_ahead.py in a second process)."""
+
+    #: "start" (the first step) or "increment"; the stamp of the step's scan (None: no scan).
+    call: str
+    scan_stamp: float | None
+    u: FloatArray | None
+    q: FloatArray | None
+    source: str
+    #: The outcomes the call counted: ("icp" | "scan_to_map", key) pairs; matches reseeded.
+    counted: tuple[tuple[str, str], ...]
+    reseeded: int
+
+
+class MotionAheadError(RuntimeError):
+    """The motion computed ahead does not belong to this step (a bug, never bad input)."""
+
+
 class MotionInput:
-    """Everything predict needs between two steps, from whichever motion records arrive."""
+    """Everything predict needs between two steps, from whichever motion records arrive.
+
+    ``ahead``: the run's motion calls computed ahead, in order (offline logs; see
+    AheadMotion). Then start and increment only take the next one: the same values as
+    computing them here, since they depend on the records alone, never on the filter."""
 
     def __init__(self, motion: MotionConfig, extraction: LineExtractionParams) -> None:
         self.config = motion
@@ -328,10 +353,28 @@ class MotionInput:
         self.scan_to_map = ScanToMapMotion(motion, extraction)
         #: The odometry pose at the last step (None until a step had odometry).
         self.odometry_at_last_step: FloatArray | None = None
+        self.ahead: Iterator[AheadMotion] | None = None
+
+    def _take_ahead(self, call: str, scan: ScanRecord | None) -> AheadMotion:
+        assert self.ahead is not None
+        item = next(self.ahead, None)
+        stamp = None if scan is None else scan.stamp
+        if item is None or item.call != call or item.scan_stamp != stamp:
+            got = "nothing" if item is None else f"{item.call} at {item.scan_stamp!r}"
+            raise MotionAheadError(
+                f"motion computed ahead: expected {call} at {stamp!r}, got {got}"
+            )
+        for counter, key in item.counted:
+            (self.icp.counts if counter == "icp" else self.scan_to_map.counts)[key] += 1
+        self.icp.reseeded += item.reseeded
+        return item
 
     def start(self, scan: ScanRecord | None) -> None:
         """The first step: nothing to predict; its scan is the first ICP reference."""
         self.accumulated.restart()
+        if self.ahead is not None:
+            self._take_ahead("start", scan)
+            return
         self.icp.keep_reference(scan)
         self.scan_to_map.start(scan)
 
@@ -339,6 +382,10 @@ class MotionInput:
         self, odom: FloatArray | None, scan: ScanRecord | None
     ) -> tuple[FloatArray, FloatArray, str]:
         """(u, Q, source) from the last step to this one (odometry pose ``odom`` at it)."""
+        if self.ahead is not None:
+            item = self._take_ahead("increment", scan)
+            assert item.u is not None and item.q is not None
+            return item.u, item.q, item.source
         if odom is not None and self.odometry_at_last_step is not None:
             u = between(self.odometry_at_last_step, odom)
             q = self.config.covariance(u)
