@@ -259,18 +259,28 @@ def memory_row(n: int) -> dict[str, Any]:
     return dict(json.loads(out.strip().splitlines()[-1]))
 
 
-def realtime_row(path: Path, label: str) -> dict[str, Any]:
-    """End-to-end SLAM on a real log (reading, extraction, filter): data time / wall time."""
+def realtime_row(path: Path, label: str, motion_process: str = "off") -> dict[str, Any]:
+    """End-to-end SLAM on a real log (reading, extraction, filter): data time / wall time.
+    ``motion_process`` "on": the motion input in a second process (jobs/motion_process.py);
+    its CPU is ``worker_cpu_s`` (the filter's process: ``cpu_s``)."""
+    import resource
+
     from lineslam.configure import build_config
     from lineslam.jobs.runner import run_source
 
+    def children_cpu() -> float:
+        usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return usage.ru_utime + usage.ru_stime
+
     config, kind = build_config(None, path, {})
     config = config.model_copy(update={"output": config.output.model_copy(update={"plots": False})})
-    t0, c0 = time.perf_counter(), time.process_time()
-    result = run_source(path, kind, config)
+    t0, c0, w0 = time.perf_counter(), time.process_time(), children_cpu()
+    result = run_source(path, kind, config, motion_process=motion_process)  # type: ignore[arg-type]
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "dataset": label,
+        "motion_process": motion_process,
+        "worker_cpu_s": children_cpu() - w0,
         "scans": result.steps,
         "features": len(result.map),
         "data_s": result.data_duration_s,
@@ -328,11 +338,15 @@ def run_benchmarks(
 
         data = Path(os.environ.get("LINESLAM_DATA", Path.cwd().parent / "shared" / "data"))
         path = intel if intel is not None else data / "intel-lab" / "intel-raw.clf"
-        realtime = [realtime_row(path, "intel")] if path.is_file() else []
+        # One process, then the motion input in a second one (same results, jobs/motion_process.py).
+        modes = ("off", "on")
+        realtime = [realtime_row(path, "intel", m) for m in modes] if path.is_file() else []
         tables["realtime"] = BenchTable(
-            "SLAM end to end on a real log; target ratio = factor / 1,000",
+            "SLAM end to end on a real log, the motion input in this process (off) or a second "
+            "one (on); cpu_s: this process; target ratio = factor / 1,000",
             [
                 "dataset",
+                "motion_process",
                 "scans",
                 "features",
                 "data_s",
@@ -340,6 +354,7 @@ def run_benchmarks(
                 "realtime_factor",
                 "cpu_s",
                 "realtime_factor_cpu",
+                "worker_cpu_s",
                 "ms_per_scan",
                 "target_ratio",
             ],
