@@ -67,12 +67,19 @@ def test_second_process_gives_the_same_simulated_run() -> None:
 
 
 def test_truncated_log_gives_the_same_run(data_dir: Path, tmp_path: Path) -> None:
+    """The same steps, and the cut-off record is reported once (by the filter's reader)."""
     lines = dataset(data_dir, INTEL).read_bytes().splitlines(keepends=True)[:900]
     cut = tmp_path / "cut.clf"
     cut.write_bytes(b"".join(lines) + lines[-1][: len(lines[-1]) // 2])  # a record cut off
-    one = _run(cut, "off")
-    two = _run(cut, "on")
-    _assert_same(one, two)
+    _assert_same(_run(cut, "off"), _run(cut, "on"))
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
+    done = subprocess.run(
+        [sys.executable, "-m", "lineslam.cli", "run", str(cut), "--out", str(tmp_path / "o"),
+         "--quiet", "--no-plots", "--motion-process", "on"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert (done.stdout + done.stderr).count("cut short") == 1
 
 
 def _fail_at(call: int, action: Any) -> Any:

@@ -18,9 +18,11 @@ batches through a pipe; the filter (this process) takes them in order
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import signal
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -78,6 +80,10 @@ def _work(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     unused.close()  # the filter's end: a dead filter then breaks this pipe
+    # The filter's own reader reports the same records (a line cut short, a skipped record):
+    # said once, not twice.
+    logging.disable(logging.CRITICAL)
+    warnings.simplefilter("ignore")
     from lineslam.slam.motion_ahead import MotionOnly
 
     shadow = MotionOnly(config, frontend)
