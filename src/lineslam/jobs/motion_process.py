@@ -39,8 +39,9 @@ if TYPE_CHECKING:
 
 MotionProcess = Literal["auto", "on", "off"]
 
-#: Motion calls per message: ≈ 6 kB, about 1/16 of a second of Intel's worker.
-BATCH = 32
+#: Motion calls per message (≈ 1.5 kB): few enough that the filter's first wait is short
+#: (8 ICP steps, ≈ 15 ms on Intel); the pipe costs ≈ 2.4 µs a call on the filter's side.
+BATCH = 8
 
 
 class MotionWorkerError(LineslamError):
