@@ -247,3 +247,28 @@ def test_motion_computed_ahead_replaces_the_filters_own(
     assert len(slams[0].icp_counts) > (1 if gate else 0)
     assert slams[0].motion.icp.reseeded == slams[1].motion.icp.reseeded
     assert next(slams[1].motion.ahead, None) is None  # every call was taken, in order
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_killed_filter_leaves_no_worker_behind(data_dir: Path, tmp_path: Path) -> None:
+    """SIGKILL runs no cleanup: the worker ends on its own (the pipe to the filter breaks)."""
+    log = dataset(data_dir, LONG_LOG)
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lineslam.cli", "run", str(log), "--out", str(tmp_path / "X"),
+         "--quiet", "--no-plots", "--motion-process", "on"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    workers: list[int] = []
+    deadline = time.monotonic() + 60
+    while not workers and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        workers = _children(proc.pid)
+    assert workers, "the worker process never started"
+    time.sleep(2.0)
+    proc.kill()
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert [pid for pid in workers if _alive(pid)] == []
