@@ -5,7 +5,8 @@ Usage: python benchmarks/motion_process.py [--rounds N] [--log PATH] [--out TABL
 Each run is `lineslam.jobs.bench.realtime_row` (the default configuration) in a fresh
 interpreter; the two modes alternate, the order swapped every round, so that both see the same
 load. Reported per run: the 1-minute load average before it, the wall time and real-time
-factor, the CPU of the filter's process and of the worker; then the medians and the per-round
+factor, the CPU of the filter's process and of the worker (rtf_two_cores: data time over the
+larger of the two, the pace with two free cores, waits aside); then the medians and the per-round
 wall ratio off / on (> 1: the second process is faster). On a machine whose cores are busy
 with other work the second process has no core of its own, and the ratio says so (≤ 1).
 """
@@ -42,7 +43,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     lines = [f"{'round':>5} {'mode':>4} {'load1':>6} {'wall_s':>7} {'rtf':>6} {'cpu_s':>6} "
-             f"{'worker_cpu_s':>12}"]  # fmt: skip
+             f"{'worker_cpu_s':>12} {'rtf_two_cores':>13}"]  # fmt: skip
     print(lines[0], flush=True)
     runs: dict[str, list[dict[str, Any]]] = {"off": [], "on": []}
     for r in range(args.rounds):
@@ -53,7 +54,8 @@ def main() -> None:
             runs[mode].append(row)
             lines.append(
                 f"{r:>5} {mode:>4} {load:>6.2f} {row['wall_s']:>7.3f} "
-                f"{row['realtime_factor']:>6.0f} {row['cpu_s']:>6.3f} {row['worker_cpu_s']:>12.3f}"
+                f"{row['realtime_factor']:>6.0f} {row['cpu_s']:>6.3f} {row['worker_cpu_s']:>12.3f} "
+                f"{row['realtime_factor_two_cores']:>13.0f}"
             )
             print(lines[-1], flush=True)
     data_s = runs["off"][0]["data_s"]

@@ -277,10 +277,13 @@ def realtime_row(path: Path, label: str, motion_process: str = "off") -> dict[st
     t0, c0, w0 = time.perf_counter(), time.process_time(), children_cpu()
     result = run_source(path, kind, config, motion_process=motion_process)  # type: ignore[arg-type]
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    worker = children_cpu() - w0
     return {
         "dataset": label,
         "motion_process": motion_process,
-        "worker_cpu_s": children_cpu() - w0,
+        "worker_cpu_s": worker,
+        # With two free cores the slower of the two processes sets the pace (waits aside).
+        "realtime_factor_two_cores": result.data_duration_s / max(cpu, worker, 1e-9),
         "scans": result.steps,
         "features": len(result.map),
         "data_s": result.data_duration_s,
@@ -288,7 +291,7 @@ def realtime_row(path: Path, label: str, motion_process: str = "off") -> dict[st
         "realtime_factor": result.data_duration_s / wall if wall > 0 else float("nan"),
         # CPU time is what a shared machine's load distorts least.
         "cpu_s": cpu,
-        "realtime_factor_cpu": result.data_duration_s / cpu if cpu > 0 else float("nan"),
+        "realtime_factor_cpu": result.data_duration_s / (cpu + worker) if cpu > 0 else float("nan"),
         "ms_per_scan": wall / max(result.steps, 1) * 1e3,
         "target_ratio": result.data_duration_s / wall / 1000.0 if wall > 0 else float("nan"),
     }
@@ -343,7 +346,8 @@ def run_benchmarks(
         realtime = [realtime_row(path, "intel", m) for m in modes] if path.is_file() else []
         tables["realtime"] = BenchTable(
             "SLAM end to end on a real log, the motion input in this process (off) or a second "
-            "one (on); cpu_s: this process; target ratio = factor / 1,000",
+            "one (on); cpu_s: this process, realtime_factor_cpu: over both processes' CPU, "
+            "_two_cores: over the larger of the two; target ratio = factor / 1,000",
             [
                 "dataset",
                 "motion_process",
@@ -355,6 +359,7 @@ def run_benchmarks(
                 "cpu_s",
                 "realtime_factor_cpu",
                 "worker_cpu_s",
+                "realtime_factor_two_cores",
                 "ms_per_scan",
                 "target_ratio",
             ],
