@@ -181,14 +181,21 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
-def test_sigterm_leaves_no_worker_behind(data_dir: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("group", "sig", "code"), [(False, signal.SIGTERM, 143), (True, signal.SIGINT, 130)]
+)
+def test_stopped_run_keeps_its_steps_and_leaves_no_worker(
+    data_dir: Path, tmp_path: Path, group: bool, sig: int, code: int
+) -> None:
+    """SIGTERM to the filter's process (timeout, systemd), or Ctrl-C to the whole process group
+    (a terminal): the run's results are written and the worker is gone."""
     log = dataset(data_dir, LONG_LOG)
     out = tmp_path / "X"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "lineslam.cli", "run", str(log), "--out", str(out), "--quiet",
          "--no-plots", "--motion-process", "on"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=group,
     )  # fmt: skip
     workers: list[int] = []
     deadline = time.monotonic() + 60
@@ -197,10 +204,14 @@ def test_sigterm_leaves_no_worker_behind(data_dir: Path, tmp_path: Path) -> None
         workers = _children(proc.pid)
     assert workers, "the worker process never started"
     time.sleep(3.0)
-    proc.send_signal(signal.SIGTERM)
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 143, err.decode()
-    assert json.loads((out / "metrics.json").read_text())["interrupted"] is True
+    assert proc.returncode == code, err.decode()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and metrics["steps"] > 0
     time.sleep(0.5)
     assert [pid for pid in workers if _alive(pid)] == []
 

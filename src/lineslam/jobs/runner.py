@@ -129,10 +129,10 @@ def run(
     interrupted = False
     records = _lines_extracted_ahead(source, slam) if slam.frontend == "scan" else source
     worker = None
-    if reopen is not None and motion_process_wanted(motion_process, config, slam.frontend):
-        worker = MotionWorker(reopen, config, slam.frontend)
-        slam.motion.ahead = worker.calls()
     try:
+        if reopen is not None and motion_process_wanted(motion_process, config, slam.frontend):
+            worker = MotionWorker(reopen, config, slam.frontend)
+            slam.motion.ahead = worker.calls()
         for record in records:
             slam.process(record)
         slam.flush()
