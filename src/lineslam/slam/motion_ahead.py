@@ -7,6 +7,10 @@ motion input left out: it takes the same records through the same event order as
 the same motion calls, which it keeps as AheadMotion items. A run fed those items
 (``MotionInput.ahead``) gives the filter the values it would have computed itself.
 jobs/motion_process.py runs this in a second process, ahead of the filter.
+
+Kept in step with Slam._filter_step's motion branch (first step: start; a later instant:
+increment; the same instant: nothing). Should the motion input ever read the filter's state
+(a seed from the estimate, say), computing it ahead is wrong and must be switched off.
 """
 
 from __future__ import annotations
