@@ -108,6 +108,20 @@ def test_options_and_set_values_merge_section_by_section() -> None:
     assert config.map.min_observations == 2
 
 
+def test_set_null_turns_off_an_option_the_source_profile_turns_on() -> None:
+    from lineslam.configure import build_config
+
+    carmen = {"source.kind": "carmen"}  # the laser profile sets revisit_verify_gain_m
+    profiled, _ = build_config(None, None, carmen, [])
+    assert profiled.association.revisit_verify_gain_m is not None
+    config, _ = build_config(None, None, carmen, ["association.revisit_verify_gain_m=null"])
+    assert config.association.revisit_verify_gain_m is None
+    # An option left out on the command line (None) still means "not given".
+    left_out = {**carmen, "association.revisit_verify_gain_m": None}
+    kept, _ = build_config(None, None, left_out, [])
+    assert kept.association.revisit_verify_gain_m == profiled.association.revisit_verify_gain_m
+
+
 def test_a_bad_reference_fails_before_the_run(tmp_path: Path) -> None:
     bad = tmp_path / "ref.tum"
     bad.write_text("1 2 3\n")

@@ -17,13 +17,15 @@ if TYPE_CHECKING:
     from lineslam.config import Config
 
 
-def dotted_overrides(pairs: dict[str, Any]) -> dict[str, Any]:
-    """``{"map.min_observations": 3}`` → ``{"map": {"min_observations": 3}}`` (None: unset)."""
+def dotted_overrides(pairs: dict[str, Any], keep_none: bool = False) -> dict[str, Any]:
+    """``{"map.min_observations": 3}`` → ``{"map": {"min_observations": 3}}``. None means
+    "not given" (a command-line option left out) unless ``keep_none``: an explicit
+    ``--set key=null`` sets an optional value to None (e.g. turns an opt-in check off)."""
     from lineslam.config import set_dotted
 
     tree: dict[str, Any] = {}
     for key, value in pairs.items():
-        if value is not None:
+        if value is not None or keep_none:
             set_dotted(tree, key, value)
     return tree
 
@@ -83,7 +85,9 @@ def build_config(
     from lineslam.config import merge_overrides
     from lineslam.sources import guess_kind
 
-    overrides = merge_overrides(dotted_overrides(parse_set(sets)), dotted_overrides(options))
+    overrides = merge_overrides(
+        dotted_overrides(parse_set(sets), keep_none=True), dotted_overrides(options)
+    )
     kind = overrides.get("source", {}).get("kind", "auto")
     if kind == "auto":
         kind = guess_kind(source_path)
