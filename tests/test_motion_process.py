@@ -180,17 +180,12 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
-@pytest.mark.parametrize(
-    ("group", "sig", "code"), [(False, signal.SIGTERM, 143), (True, signal.SIGINT, 130)]
-)
-def test_stopped_run_keeps_its_steps_and_leaves_no_worker(
-    data_dir: Path, tmp_path: Path, group: bool, sig: int, code: int
-) -> None:
-    """SIGTERM to the filter's process (timeout, systemd), or Ctrl-C to the whole process group
-    (a terminal): the run's results are written and the worker is gone."""
+def _run_with_worker(
+    data_dir: Path, out: Path, group: bool = False
+) -> tuple[subprocess.Popen[bytes], list[int]]:
+    """``lineslam run`` on the long log with the motion input in a second process, once that
+    process exists: (the run, its worker pids)."""
     log = dataset(data_dir, LONG_LOG)
-    out = tmp_path / "X"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "lineslam.cli", "run", str(log), "--out", str(out), "--quiet",
@@ -203,6 +198,20 @@ def test_stopped_run_keeps_its_steps_and_leaves_no_worker(
         time.sleep(0.2)
         workers = _children(proc.pid)
     assert workers, "the worker process never started"
+    return proc, workers
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+@pytest.mark.parametrize(
+    ("group", "sig", "code"), [(False, signal.SIGTERM, 143), (True, signal.SIGINT, 130)]
+)
+def test_stopped_run_keeps_its_steps_and_leaves_no_worker(
+    data_dir: Path, tmp_path: Path, group: bool, sig: int, code: int
+) -> None:
+    """SIGTERM to the filter's process (timeout, systemd), or Ctrl-C to the whole process group
+    (a terminal): the run's results are written and the worker is gone."""
+    out = tmp_path / "X"
+    proc, workers = _run_with_worker(data_dir, out, group)
     time.sleep(3.0)
     if group:
         os.killpg(proc.pid, sig)
@@ -263,19 +272,7 @@ def test_motion_computed_ahead_replaces_the_filters_own(
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_killed_filter_leaves_no_worker_behind(data_dir: Path, tmp_path: Path) -> None:
     """SIGKILL runs no cleanup: the worker ends on its own (the pipe to the filter breaks)."""
-    log = dataset(data_dir, LONG_LOG)
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT / "src"))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "lineslam.cli", "run", str(log), "--out", str(tmp_path / "X"),
-         "--quiet", "--no-plots", "--motion-process", "on"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    workers: list[int] = []
-    deadline = time.monotonic() + 60
-    while not workers and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-        workers = _children(proc.pid)
-    assert workers, "the worker process never started"
+    proc, workers = _run_with_worker(data_dir, tmp_path / "X")
     time.sleep(2.0)
     proc.kill()
     proc.wait(timeout=30)
