@@ -78,3 +78,13 @@ def test_map_legend_names_the_paths_and_the_map_kind() -> None:
     # The running mean of a constant stays constant up to both ends (no zero padding).
     np.testing.assert_allclose(running_mean(np.full(40, 3.0), 11), 3.0)
     assert PathTrack("odometry", "wheel odometry", np.zeros((1, 3))).label == "wheel odometry"
+
+
+def test_a_real_logs_own_poses_are_drawn_as_a_reference_not_as_truth() -> None:
+    from lineslam.viz.plots import truth_label
+
+    assert truth_label("sim") == "true path"
+    assert "Vicon" in truth_label("mrclam")
+    for kind in ("carmen", "rosbag"):
+        label = truth_label(kind)
+        assert label.startswith("reference") and "true" not in label

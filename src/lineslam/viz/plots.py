@@ -67,6 +67,17 @@ def _map_label(kinds: np.ndarray) -> str:
     return f"{kind} ({'; '.join(parts)})"
 
 
+def truth_label(source_kind: str) -> str:
+    """The source's own poses, named for what they are: a simulator's and Vicon's are the true
+    path; a real log's (a corrected log, a noise-added log's original poses) are a reference
+    with errors of their own."""
+    if source_kind == "sim":
+        return "true path"
+    if source_kind == "mrclam":
+        return "true path (Vicon)"
+    return "reference path (the log's own poses)"
+
+
 def plot_map(
     result: Result,
     path: Path,
@@ -102,7 +113,8 @@ def plot_map(
     handles.append(Line2D([], [], color="tab:blue", label=_map_label(m.kinds), **style))
     truth = truth_at_steps(result)
     if np.isfinite(truth).any():
-        (h,) = ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=1.0, label="true path")
+        label = truth_label(result.config.source.kind)
+        (h,) = ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=1.0, label=label)
         handles.append(h)
     if reference is not None:
         handles += _draw_reference(ax, result, reference)
