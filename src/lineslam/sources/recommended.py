@@ -199,6 +199,11 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # and 2.5 m loses CSAIL's loop; the 0.5 m gap itself loses it at gate 0.96 (a wall seen 1.03
         # m past its mapped extent). Counting the whole scan instead of its unmatched segments
         # rejects CSAIL's true closure: its other segments lie on the recent, drifted map.
+        # The gain's window with the 1.5 m gap (gate 0.95; CSAIL / Intel / Freiburg 079 ATE m):
+        # 1.5 m lets Intel's false closures through (their gains 1.52 and 1.57 m: 0.268 / 0.601 /
+        # 0.348); 2.0: 0.268 / 0.215 / 0.201; 2.5: 0.268 / 0.215 / 0.212; 3.0 and 4.0: 0.268 /
+        # 0.225 / 0.213; CSAIL's true closures gain 4.8 and 9.2 m. 2.0 is the best measured,
+        # 0.43 m above the largest false gain seen: a closer call than the middle of the window.
         "revisit_verify_gain_m": 2.0,
         # Duplicate walls fused (slam/fuse.py): every 10 steps and after a revisit closure, two
         # confirmed lines whose difference is jointly compatible at 99% under the full
