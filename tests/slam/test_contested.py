@@ -122,20 +122,23 @@ def test_two_parallel_segments_side_by_side_on_one_line_are_withheld() -> None:
     )
 
 
+def _mapper_and_state(**map_options: bool) -> tuple[MapKeeper, JointState]:
+    """A map keeper with tentative lines (3 sightings to confirm) and ``map_options``, and a
+    robot known almost exactly at the origin."""
+    config = load_config(
+        None,
+        {"association": {"confidence": 0.95}, "map": {"min_observations": 3, **map_options}},
+    )
+    mapper = MapKeeper(config, ObserverLimits(0.5, 5), AssociationCounts())
+    return mapper, JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-8, 1e-8, 1e-10]))
+
+
 def test_a_sighting_near_a_tentative_line_is_not_made_a_second_copy() -> None:
     """A tentative wall; the next sighting of it falls outside the pairing gate (3σ in ρ) but
     inside the new-feature gate: by default it starts a second tentative copy of the wall, with
     ``map.tentative_new_gate`` it is ambiguous and dropped."""
     for wide, copies in ((False, 2), (True, 1)):
-        config = load_config(
-            None,
-            {
-                "association": {"confidence": 0.95},
-                "map": {"min_observations": 3, "tentative_new_gate": wide},
-            },
-        )
-        mapper = MapKeeper(config, ObserverLimits(0.5, 5), AssociationCounts())
-        state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-8, 1e-8, 1e-10]))
+        mapper, state = _mapper_and_state(tentative_new_gate=wide)
         wall = np.array([2.0, 0.0])
         mapper.new_lines(state, _sighting((wall, -1.0, 1.0)), [0], step=0)
         sigma = np.sqrt(2.0) * 0.01  # the difference of two sightings' ρ
@@ -162,15 +165,7 @@ def test_a_sighting_judged_new_before_the_update_is_checked_again_after_it() -> 
     ``map.recheck_new_after_update`` it is dropped, not made a tentative copy of that line."""
     wall = np.array([2.0, 0.0])
     for recheck, added in ((False, 1), (True, 0)):
-        config = load_config(
-            None,
-            {
-                "association": {"confidence": 0.95},
-                "map": {"min_observations": 3, "recheck_new_after_update": recheck},
-            },
-        )
-        mapper = MapKeeper(config, ObserverLimits(0.5, 5), AssociationCounts())
-        state = JointState([0.0, 0.0, 0.0], covariance=np.diag([1e-8, 1e-8, 1e-10]))
+        mapper, state = _mapper_and_state(recheck_new_after_update=recheck)
         _add_line(state, wall)
         sigma = np.sqrt(2.0) * 0.01
         near = _sighting((wall + np.array([3.0 * sigma, 0.0]), -1.0, 1.0))  # D² ≈ 9

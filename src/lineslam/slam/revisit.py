@@ -122,9 +122,7 @@ def close_loops(
     those lines are no longer new (removed from ``assoc.new``). Returns the pairs as
     (observation index, feature id); empty when no loop was closed."""
     found = revisit_search(state, lines, assoc.new, step, config)
-    if not found.pairs:
-        return []
-    if not found.verified:
+    if not found.pairs or not found.verified:
         return []
     rows = np.array([i for i, _ in found.pairs], dtype=int)
     features = np.array([j for _, j in found.pairs], dtype=int)
