@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
+
+import pytest
 
 from lineslam.config import load_config
 from lineslam.jobs.runner import run
@@ -28,3 +32,28 @@ def test_run_with_a_config_still_takes_the_front_end_from_the_source(data_dir: P
         result = run(source, config)
     assert len(result.map) > 0
     assert result.config.motion.model == "odometry"  # the given config is used as is
+
+
+def test_ctrl_c_waits_for_the_record_being_processed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A SIGINT that arrives in the middle of a filter step stops the run after that step,
+    not inside it: the state stays whole and the steps so far make a Result."""
+    from lineslam.config import Config
+    from lineslam.sim.source import SimulatedSource
+    from lineslam.slam.step import Slam
+
+    process = Slam.process
+    done: list[object] = []
+
+    def interrupted_half_way(self: Slam, record: object) -> None:
+        if len(done) == 50:
+            os.kill(os.getpid(), signal.SIGINT)  # Python runs its handler right here
+        process(self, record)  # type: ignore[arg-type]
+        done.append(record)
+
+    monkeypatch.setattr(Slam, "process", interrupted_half_way)
+    base = Config()
+    config = base.model_copy(update={"sim": base.sim.model_copy(update={"max_steps": 40})})
+    result = run(SimulatedSource(config.sim), config)
+    assert result.interrupted
+    assert len(done) == 51  # the record being processed was finished
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored

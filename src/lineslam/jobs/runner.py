@@ -9,10 +9,14 @@ sweeps all call ``run_and_write``.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -48,7 +52,7 @@ from lineslam.slam.telemetry import Result, StepOutput
 from lineslam.sources import Source, SourceWrapper, open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterable
+    from collections.abc import Iterable
     from contextlib import AbstractContextManager
 
     from rich.console import Console
@@ -130,12 +134,15 @@ def run(
     records = _lines_extracted_ahead(source, slam) if slam.frontend == "scan" else source
     worker = None
     try:
-        if reopen is not None and motion_process_wanted(motion_process, config, slam.frontend):
-            worker = MotionWorker(reopen, config, slam.frontend)
-            slam.motion.ahead = worker.calls()
-        for record in records:
-            slam.process(record)
-        slam.flush()
+        with interrupts_between_records() as deliver:
+            if reopen is not None and motion_process_wanted(motion_process, config, slam.frontend):
+                worker = MotionWorker(reopen, config, slam.frontend)
+                slam.motion.ahead = worker.calls()
+            for record in records:
+                slam.process(record)
+                deliver()
+            slam.flush()
+            deliver()
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -144,6 +151,42 @@ def run(
     result = slam.result(source_name or getattr(source, "name", ""))
     result.interrupted = interrupted
     return result
+
+
+@contextmanager
+def interrupts_between_records() -> Iterator[Callable[[], None]]:
+    """Ctrl-C (and SIGTERM, where the CLI turns it into one) waits for the record being
+    processed: an interrupt in the middle of a filter step would leave the joint state half
+    changed (a feature's rows added and not its bookkeeping, or the reverse), and the steps so
+    far could then not be written. Yields ``deliver``: call it between records to raise the
+    interrupt that came meanwhile (through the handler it was meant for). Signals whose
+    handler is not Python's (SIGTERM's default ends the process) and runs off the main
+    thread are left as they are."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    pending: list[tuple[int, FrameType | None]] = []
+
+    def hold(signum: int, frame: FrameType | None) -> None:
+        pending.append((signum, frame))
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    held: dict[int, Callable[[int, FrameType | None], Any]] = {
+        int(sig): handler for sig, handler in previous.items() if callable(handler)
+    }
+    for sig in held:
+        signal.signal(sig, hold)
+
+    def deliver() -> None:
+        if pending:
+            signum, frame = pending.pop(0)
+            held[signum](signum, frame)
+
+    try:
+        yield deliver
+    finally:
+        for sig, handler in held.items():
+            signal.signal(sig, handler)
 
 
 def _lines_extracted_ahead(source: Iterable[Record], slam: Slam) -> Iterator[Record]:
