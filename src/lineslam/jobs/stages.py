@@ -238,7 +238,7 @@ def _comparison(
     reference: Path | None,
 ) -> tuple[StageVideo, bool]:
     """Two filters on the same records in lockstep, drawn side by side."""
-    from lineslam.jobs.runner import slam_for
+    from lineslam.jobs.runner import interrupts_between_records, slam_for
     from lineslam.sources import open_source
     from lineslam.viz.scene import ComparisonFrame
     from lineslam.viz.video import FramePicker, VideoWriter
@@ -286,13 +286,16 @@ def _comparison(
         with open_source(source_path, a.source, a.sim) as source:
             name = source.name
             try:
-                for record in source:
+                with interrupts_between_records() as deliver:
+                    for record in source:
+                        for slam in slams:
+                            slam.process(record)
+                        deliver()
+                        drain()
                     for slam in slams:
-                        slam.process(record)
+                        slam.flush()
+                    deliver()
                     drain()
-                for slam in slams:
-                    slam.flush()
-                drain()
             except KeyboardInterrupt:
                 interrupted = True
         if last is not None and not last_drawn:
