@@ -38,7 +38,9 @@ this). Fitting in the base frame saves the per-line transform, which matters at 
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
@@ -178,21 +180,25 @@ def _beam_directions(n: int, angle_min: float, increment: float, laser_theta: fl
 
 def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     """The valid readings as base-frame points; see :func:`scan_points`."""
-    ranges = np.asarray(scan.ranges, dtype=np.float64).reshape(-1)
+    ranges = scan.ranges
+    if not (type(ranges) is np.ndarray and ranges.dtype == np.float64 and ranges.ndim == 1):
+        ranges = np.asarray(ranges, dtype=np.float64).reshape(-1)
     cap = float(scan.range_max)
     if params.max_valid_range_m is not None:
         cap = min(cap, params.max_valid_range_m)
     # NaN fails both comparisons and −inf fails the first, so only +inf needs its own test,
     # and only when the cap is not finite.
-    valid = (ranges > scan.range_min) & (ranges < cap)
+    valid = ranges > scan.range_min
+    valid &= ranges < cap
     if not math.isfinite(cap):
         valid &= np.isfinite(ranges)
     beams = valid.nonzero()[0]
     lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
     table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
     rows = np.empty((5, beams.shape[0]))
-    np.take(table, beams, axis=1, out=rows[3:5])
-    np.take(ranges, beams, out=rows[2])
+    # The methods, not np.take: the module function's dispatch costs as much as the gather.
+    table.take(beams, axis=1, out=rows[3:5])
+    ranges.take(beams, out=rows[2])
     np.multiply(rows[3:5], rows[2], out=rows[0:2])
     rows[0] += lx
     rows[1] += ly
@@ -214,8 +220,7 @@ def scan_points(scan: ScanRecord, params: LineExtractionParams) -> tuple[FloatAr
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
-class _Cluster:
+class _Cluster(NamedTuple):  # a tuple: built a few times a scan, where a dataclass costs 0.5 µs
     start: int
     end: int  # exclusive
     ring: bool  # the cluster closes on itself around the robot (a full scan of one room)
@@ -262,21 +267,29 @@ def _clusters(
     jump = params.cluster_jump_m
     max_step = params.max_gap_beams + 1
 
-    r, beams = pts.ranges, pts.beams
-    gaps = beams[1:] - beams[:-1]
-    step_xy = pts.xy[:, 1:] - pts.xy[:, :-1]  # np.diff without its per-call overhead
+    rows, beams = pts.rows, pts.beams
+    r = rows[2]
+    step_xy = rows[0:2, 1:] - rows[0:2, :-1]  # np.diff without its per-call overhead
     step_xy *= step_xy
     allowed = np.minimum(r[:-1], r[1:])
     table = _jump_table(step, grazing, max_step)
-    if int(gaps.max()) > 1:  # missing beams widen the angle between neighbours
+    # Beam indices increase by at least one per point, so some beam between two points is
+    # missing exactly when they span more than m − 1 beams: no pass over the gaps needed then.
+    missing = beams.item(m - 1) - beams.item(0) > m - 1
+    if missing:  # missing beams widen the angle between neighbours
+        gaps = beams[1:] - beams[:-1]
         allowed *= table[np.minimum(gaps, max_step)]
     else:
-        allowed *= float(table[1])
+        allowed *= table.item(1)
     allowed += noise
     np.maximum(allowed, jump, out=allowed)
     allowed *= allowed
-    cut = (gaps > max_step) | (step_xy[0] + step_xy[1] > allowed)  # as .sum(axis=0) adds
-    starts = [0, *(cut.nonzero()[0] + 1).tolist()]
+    far = step_xy[0]
+    far += step_xy[1]  # as .sum(axis=0) adds
+    cut = far > allowed
+    if missing:
+        cut |= gaps > max_step
+    starts = [0, *(i + 1 for i in cut.nonzero()[0].tolist())]
 
     joined = False
     n = scan.ranges.shape[0]
@@ -287,7 +300,7 @@ def _clusters(
         steps = max(0, round(n - int(pts.beams[-1]) + int(pts.beams[0]) - overlap))
         if steps <= max_step:
             d2 = (pts.x[0] - pts.x[-1]) ** 2 + (pts.y[0] - pts.y[-1]) ** 2
-            near = min(float(r[0]), float(r[-1]))
+            near = min(r.item(0), r.item(m - 1))
             ok = max(jump, near * _jump_ratio(step * steps, grazing) + noise)
             joined = bool(d2 <= ok * ok)
 
@@ -320,14 +333,13 @@ def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
     The sums over any index range [s, e) are one column difference away, so the split loop
     gets each segment's total-least-squares line, and its sum of squared distances, in O(1).
     """
-    f = np.empty((3, x.shape[0] + 1), dtype=np.complex128)
-    f[:, 0] = 0.0
+    f = np.zeros((3, x.shape[0] + 1), dtype=np.complex128)
     z = f[0, 1:]
     z.real = x
     z.imag = y
     np.multiply(z, z, out=f[1, 1:])
     np.multiply(z, z.conj(), out=f[2, 1:])  # x² + y², imaginary part exactly 0
-    return np.cumsum(f, axis=1, out=f)
+    return f.cumsum(axis=1, out=f)
 
 
 def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
@@ -363,10 +375,15 @@ def _split(
     min_points = params.min_points
     budget = params.max_segments
     x, y = xy[0], xy[1]
+    m = x.shape[0]
     prefix = _prefix_sums(x, y)
+    # Python numbers from .item(): a visit's arithmetic is on a few scalars, where numpy's
+    # indexing and scalar types cost more than the arithmetic itself.
+    at, x_at, y_at = prefix.item, x.item, y.item
+    normal = np.empty(2)
     # Rounding of the running sums, far above their error (≈ 1e-16 of the total) and far
     # below the threshold's square.
-    guard = 1e-12 * prefix[2, -1].real
+    guard = 1e-12 * at(2, m).real
     threshold2 = threshold * threshold
     within = threshold2 - guard
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
@@ -381,7 +398,7 @@ def _split(
     normals: list[float] = []
     # Every visit either ends a segment (at most m/2: each holds ≥ 2 points) or consumes its
     # breakpoint, which no later segment holds (at most m): 2m visits always suffice.
-    for _ in range(2 * x.shape[0] + 1):
+    for _ in range(2 * m + 1):
         if not stack:
             break
         s, e, cid, ring = stack.pop()
@@ -392,7 +409,8 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            z1, z2, z3 = (prefix[:, e] - prefix[:, s]).tolist()  # _tls, inlined: visits are many
+            # _tls, inlined: visits are many
+            z1, z2, z3 = at(0, e) - at(0, s), at(1, e) - at(1, s), at(2, e) - at(2, s)
             mean = z1 / (e - s)
             c = z1 * mean - z2
             phi = 0.5 * math.atan2(c.imag, c.real)
@@ -406,11 +424,12 @@ def _split(
             else:
                 cos, sin = math.cos(phi), math.sin(phi)
                 rho = mean.real * cos + mean.imag * sin
-                d = np.array((cos, sin)) @ xy[:, s:e]
-                cut = d[d.argmax()] - rho > threshold or rho - d[d.argmin()] > threshold
+                normal[0], normal[1] = cos, sin
+                d = normal @ xy[:, s:e]
+                cut = d.item(d.argmax()) - rho > threshold or rho - d.item(d.argmin()) > threshold
             if cut:
-                x0, y0 = float(x[s]), float(y[s])
-                vx, vy = float(x[e - 1]) - x0, float(y[e - 1]) - y0
+                x0, y0 = x_at(s), y_at(s)
+                vx, vy = x_at(e - 1) - x0, y_at(e - 1) - y0
                 # |chord| × signed distance to the chord, + c0. Element-wise, not one product:
                 # readings in mirror image tie exactly here, and a product's rounding (FMA)
                 # would break the tie the other way (seen on the Infinite Corridor).
@@ -418,7 +437,7 @@ def _split(
                 cross -= y[s:e] * vx
                 c0 = x0 * vy - y0 * vx
                 kmax, kmin = int(cross.argmax()), int(cross.argmin())
-                k = kmax if cross[kmax] - c0 >= c0 - cross[kmin] else kmin
+                k = kmax if cross.item(kmax) - c0 >= c0 - cross.item(kmin) else kmin
         if 0 < k < e - s - 1 and len(starts) + len(stack) + 2 <= budget:
             # The breakpoint itself joins neither piece: when noise caused the cut it is the
             # outlier, and as an end point it would tilt the piece it joined (and fail the
@@ -460,7 +479,9 @@ class _Segments:
     @staticmethod
     def of(starts: list[int], ends: list[int], m: int) -> _Segments:
         # Plain lists: a scan has a handful of segments, and numpy takes lists as indices.
-        bounds = [i for pair in zip(starts, ends, strict=True) for i in pair]
+        bounds = [0] * (2 * len(starts))
+        bounds[0::2] = starts
+        bounds[1::2] = ends
         runs = [b - a for a, b in zip([0, *bounds], [*bounds, m], strict=True)]
         return _Segments(starts, ends, bounds, runs)
 
@@ -484,15 +505,16 @@ def _moments(
     evaluated (see :func:`fit_line`): var d_i = σ_r² cos² α_i + r_i² σ_θ² sin² α_i, α_i the
     incidence angle of beam i on that line. ``bearing_term`` is r_i² σ_θ² (None when σ_θ = 0).
     """
-    x, y = pts.x, pts.y
-    m = x.shape[0]
+    rows = pts.rows
+    m = rows.shape[1]
     # cos α_i = (cos θ_i, sin θ_i) · (cos φ, sin φ), θ_i the beam direction.
     normals = np.zeros((2, len(segments.runs)))
-    normals[0, 1::2] = np.cos(phi)
-    normals[1, 1::2] = np.sin(phi)
+    np.cos(phi, out=normals[0, 1::2])
+    np.sin(phi, out=normals[1, 1::2])
     spread = normals.repeat(segments.runs, axis=1)
-    spread *= pts.directions
-    c2 = spread[0] + spread[1]  # the same sum as .sum(axis=0), without a reduction
+    spread *= rows[3:5]
+    c2 = spread[0]
+    c2 += spread[1]  # the same sum as .sum(axis=0), without a reduction
     c2 *= c2
     f = np.empty((6, m + 1))  # every row is written up to m; the last column ends reduceat
     f[:, m] = 0.0
@@ -504,11 +526,10 @@ def _moments(
         c2 *= bearing_term
         w += c2
     np.divide(1.0, w, out=w)
-    np.multiply(w, x, out=f[1, :m])
-    np.multiply(w, y, out=f[2, :m])
-    np.multiply(f[1, :m], x, out=f[3, :m])
-    np.multiply(f[1, :m], y, out=f[4, :m])
-    np.multiply(f[2, :m], y, out=f[5, :m])
+    xy = rows[0:2]
+    np.multiply(w, xy, out=f[1:3, :m])  # w x, w y
+    np.multiply(f[1, :m], xy, out=f[3:5, :m])  # w x², w x y
+    np.multiply(f[2, :m], xy[1], out=f[5, :m])  # w y²
     # reduceat also sums the gaps between segments (odd slots); they are dropped.
     return np.add.reduceat(f, segments.bounds, axis=1)[:, ::2]
 
@@ -524,6 +545,12 @@ class _Line(NamedTuple):
     ok: bool  # False for a degenerate segment (all points coincide)
     cos: float  # cos φ, sin φ: reused for the end points
     sin: float
+
+
+#: ``_Line`` from one tuple, without the keyword-capable ``__new__`` (fits are many).
+_new_line: Callable[[tuple[float, float, float, float, float, bool, float, float]], _Line] = (
+    functools.partial(tuple.__new__, _Line)
+)
 
 
 def _fit_sums(sums: list[float]) -> _Line:
@@ -551,7 +578,7 @@ def _fit_sums(sums: list[float]) -> _Line:
     ok = saa > 1e-9 * (sxx_0 + syy_0)
     var_phi = 1.0 / max(saa, 1e-300)
     cross = a_bar * var_phi
-    return _Line(rho, phi, a_bar * cross + 1.0 / w, cross, var_phi, ok, c, s)
+    return _new_line((rho, phi, a_bar * cross + 1.0 / w, cross, var_phi, ok, c, s))
 
 
 def _wrap(angle: float) -> float:
@@ -624,28 +651,23 @@ def fit_line(
 # ---------------------------------------------------------------------------------------------
 
 
-def _pair_chi2(
-    line1: tuple[float, float],
-    cov1: tuple[float, float, float],
-    line2: tuple[float, float],
-    cov2: tuple[float, float, float],
-) -> float:
+def _pair_chi2(line1: _Line, line2: _Line) -> float:
     """χ²(2) statistic of the difference of two independent estimates of (ρ, φ).
 
-    Adjacent segments share no point, so the difference has covariance C1 + C2 (given as
-    (var ρ, cov ρφ, var φ)). The first line is re-expressed in the second's convention when
-    their normals point apart ((ρ, φ) ≡ (−ρ, φ + π), which matters for lines passing near the
-    origin), with the sign of its ρ row flipped in C1.
+    Adjacent segments share no point, so the difference has covariance C1 + C2. The first line
+    is re-expressed in the second's convention when their normals point apart ((ρ, φ) ≡
+    (−ρ, φ + π), which matters for lines passing near the origin), with the sign of its ρ row
+    flipped in C1.
     """
-    e_phi = (line1[1] - line2[1] + math.pi) % _FULL_TURN - math.pi
+    e_phi = (line1.phi - line2.phi + math.pi) % _FULL_TURN - math.pi
     sign = 1.0
     if abs(e_phi) > 0.5 * math.pi:
         sign = -1.0
         e_phi = (e_phi + _FULL_TURN) % _FULL_TURN - math.pi
-    e_rho = sign * line1[0] - line2[0]
-    a = cov1[0] + cov2[0]
-    b = sign * cov1[1] + cov2[1]
-    d = cov1[2] + cov2[2]
+    e_rho = sign * line1.rho - line2.rho
+    a = line1.var_rho + line2.var_rho
+    b = sign * line1.cov_rho_phi + line2.cov_rho_phi
+    d = line1.var_phi + line2.var_phi
     return (d * e_rho * e_rho - 2.0 * b * e_rho * e_phi + a * e_phi * e_phi) / (a * d - b * b)
 
 
@@ -680,13 +702,7 @@ def _merge(
             break
         chi2 = [math.inf] * (n + 1)  # chi2[i + 1] tests groups i and i + 1; padded both ends
         for i in candidates:
-            a, b = fits[i], fits[i + 1]
-            chi2[i + 1] = _pair_chi2(
-                (a.rho, a.phi),
-                (a.var_rho, a.cov_rho_phi, a.var_phi),
-                (b.rho, b.phi),
-                (b.var_rho, b.cov_rho_phi, b.var_phi),
-            )
+            chi2[i + 1] = _pair_chi2(fits[i], fits[i + 1])
         chosen = {
             i + 1
             for i in candidates
@@ -744,10 +760,10 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
             f"beam_labels {scan.beam_labels.shape} and ranges {scan.ranges.shape} differ in shape"
         )
     pts = _valid_points(scan, params)
-    if pts.x.shape[0] < params.min_points:
+    if pts.beams.shape[0] < params.min_points:
         return _empty(scan.stamp, labelled)
     pts, clusters = _clusters(pts, scan, params)
-    m = pts.x.shape[0]
+    m = pts.beams.shape[0]
     seg_start, seg_end, seg_owner, seg_normal = _split(pts.xy, clusters, params)
     if not seg_start:
         return _empty(scan.stamp, labelled)
@@ -755,7 +771,8 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
     k = len(seg_start)
     range_var = params.range_sigma_m**2
     bearing_var = params.bearing_sigma_rad**2
-    bearing_term = bearing_var * pts.ranges * pts.ranges if bearing_var > 0.0 else None
+    ranges = pts.rows[2]
+    bearing_term = bearing_var * ranges * ranges if bearing_var > 0.0 else None
 
     # Fit every segment with weights at its total-least-squares normal (as fit_line does) and
     # merge. A merged group's parts were weighted at their own normals, so when any merge
@@ -785,16 +802,18 @@ def _observations(
     groups shorter than ``min_length_m`` or degenerate; their majority labels when labelled.
     """
     n_groups = len(first)
-    ends = [*(segments.starts[f] for f in first), *(segments.ends[t] - 1 for t in last)]
-    ex, ey = pts.x[ends].tolist(), pts.y[ends].tolist()
+    x_at, y_at = pts.rows[0].item, pts.rows[1].item
+    seg_starts, seg_ends = segments.starts, segments.ends
     # Flat rows, reshaped once: numpy builds arrays from nested sequences slowly.
     lines: list[float] = []
     covs: list[float] = []
     endpoints: list[float] = []
     keep: list[int] = []
-    for g, fit in enumerate(fits):
+    for g in range(n_groups):
+        fit = fits[g]
         c, s, rho = fit.cos, fit.sin, fit.rho
-        x0, y0, x1, y1 = ex[g], ey[g], ex[g + n_groups], ey[g + n_groups]
+        i0, i1 = seg_starts[first[g]], seg_ends[last[g]] - 1
+        x0, y0, x1, y1 = x_at(i0), y_at(i0), x_at(i1), y_at(i1)
         off0 = x0 * c + y0 * s - rho
         off1 = x1 * c + y1 * s - rho
         x0, y0, x1, y1 = x0 - off0 * c, y0 - off0 * s, x1 - off1 * c, y1 - off1 * s
