@@ -205,6 +205,10 @@ def test_wrap_angle_of_arrays_is_the_mod_formula_bit_for_bit() -> None:
         rng.uniform(-np.pi, np.pi, (80, 60)),
         *(rng.uniform(-2 * np.pi, 2 * np.pi, size) for size in range(70)),
         *(rng.uniform(-np.pi, np.pi, g._WRAP_FAST_SIZE + d) for d in (-1, 0, 1)),
+        # the in-range check, at its size threshold, and one angle just out of range
+        *(rng.uniform(-np.pi, np.pi, g._WRAP_RANGE_SIZE + d) for d in (-1, 0, 1)),
+        np.concatenate([rng.uniform(-np.pi, np.pi, g._WRAP_RANGE_SIZE), [np.nextafter(np.pi, 4)]]),
+        np.concatenate([rng.uniform(-np.pi, np.pi, g._WRAP_RANGE_SIZE), [-np.pi, -0.0, np.pi]]),
     ]
     with np.errstate(invalid="ignore"):
         for a in samples:

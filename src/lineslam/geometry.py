@@ -22,6 +22,10 @@ _TWO_PI = 2.0 * math.pi
 #: costs ~10 µs, so below a few thousand angles np.mod is cheaper (measured: 1.3–1.8× slower
 #: at 400–2,400 angles, 0.9× at 6,000; with warm caches 4–7× faster from ~100 angles on).
 _WRAP_FAST_SIZE = 4096
+#: From this many angles on, ``wrap_angle`` first checks whether every angle is in range
+#: already (an update's φ of every map line, say): then np.mod is the identity and its
+#: ≈ 20 ns an angle are saved for two reductions.
+_WRAP_RANGE_SIZE = 512
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
@@ -33,7 +37,12 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     """
     a = np.asarray(angle, dtype=float)
     y = np.pi - a  # a new array: the rest works in it
-    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < y.min() <= y.max() < _TWO_PI:
+    if y.size < _WRAP_RANGE_SIZE:
+        return np.pi - np.mod(y, _TWO_PI)
+    low, high = y.min(), y.max()
+    if 0.0 <= low and high < _TWO_PI:  # every a already in (−π, π]: fmod(y, 2π) is y itself
+        return np.subtract(np.pi, y, out=y)
+    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < low <= high < _TWO_PI:
         return np.pi - np.mod(y, _TWO_PI)
     np.add(y, _TWO_PI, out=y, where=y < 0.0)
     return np.subtract(np.pi, y, out=y)

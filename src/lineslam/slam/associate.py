@@ -115,8 +115,10 @@ def compatibility(
     ``linearization``: the test asks whether z fits the estimate, the update must not gain
     information along N.
     """
+    every_feature = False
     if feature_indices is None:
         feature_indices = state.indices_of_kind(kind)
+        every_feature = len(feature_indices) == state.n_features  # then idx is 0, 1, …, n − 1
     idx = np.asarray(feature_indices, dtype=int)
     m = np.asarray(z).reshape(-1, 2).shape[0]
     if idx.size == 0 or m == 0:
@@ -132,7 +134,7 @@ def compatibility(
         )
     if linearization is None:
         linearization = state.linearization
-    current = state.feature_values(idx)
+    current = state.feature_values(None if every_feature else idx)  # a copy, not a gather
     r = np.asarray(r, dtype=float)
     if judged_below is not None and kind == FeatureKind.LINE and idx.size >= _JUDGED_FROM:
         cols = _possible_lines(state, idx, z, r, current, judged_below)
@@ -244,15 +246,24 @@ def _possible_lines(
     # first-estimates state): the larger of the two bounds holds for either.
     at = state.linearization_pose
     x_h, y_h = max((x, y), (float(at[0]), float(at[1])), key=lambda p: p[0] ** 2 + p[1] ** 2)
-    tr_s = (4.0 + x_h * x_h + y_h * y_h) * (
-        np.trace(state.pose_covariance) + feature_trace_bounds(state, idx)
-    )
-    tr_s = np.add.outer(np.trace(r, axis1=1, axis2=2), tr_s)  # (m, n)
+    p_rr = state.pose_covariance
+    trace_rr = p_rr[0, 0] + p_rr[1, 1] + p_rr[2, 2]  # np.trace's sum, without its dispatch
+    tr_s = (4.0 + x_h * x_h + y_h * y_h) * (trace_rr + feature_trace_bounds(state, idx))
+    tr_s = (r[:, 0, 0] + r[:, 1, 1])[:, None] + tr_s  # (m, n)
+    tr_s *= _BOUND_SLACK * judged_below
     z = np.asarray(z, dtype=float).reshape(-1, 2)
-    gap = np.square(np.subtract.outer(np.abs(z[:, 0]), np.abs(rho_hat)))
-    turn = np.mod(np.subtract.outer(z[:, 1], current[:, 1] - theta), np.pi)
-    gap += np.square(np.minimum(turn, np.pi - turn))
-    excluded = (gap > (_BOUND_SLACK * judged_below) * tr_s).all(axis=0)
+    # Broadcasting, not ufunc.outer, and no np.mod (≈ 20 ns an element): the distance of the
+    # angle difference from the nearest multiple of π, min(d mod π, π − d mod π), is
+    # |d − π·rint(d/π)|, to within rounding far below the slack.
+    gap = np.abs(z[:, 0])[:, None] - np.abs(rho_hat)
+    gap *= gap
+    turn = z[:, 1][:, None] - (current[:, 1] - theta)
+    nearest = np.rint(turn / np.pi)
+    nearest *= np.pi
+    turn -= nearest
+    turn *= turn
+    gap += turn
+    excluded = (gap > tr_s).all(axis=0)
     return np.flatnonzero(~excluded)
 
 
