@@ -58,6 +58,8 @@ from lineslam.records import LineObservations, ScanRecord
 COS2_INCIDENCE_FLOOR = 0.01
 
 _FULL_TURN = 2.0 * math.pi
+# Module-level names for the math functions of the per-segment code (no attribute lookup).
+_atan2, _cos, _sin, _hypot = math.atan2, math.cos, math.sin, math.hypot
 
 
 class LineExtractionParams(BaseModel):
@@ -413,7 +415,7 @@ def _split(
             z1, z2, z3 = at(0, e) - at(0, s), at(1, e) - at(1, s), at(2, e) - at(2, s)
             mean = z1 / (e - s)
             c = z1 * mean - z2
-            phi = 0.5 * math.atan2(c.imag, c.real)
+            phi = 0.5 * _atan2(c.imag, c.real)
             # The sum of squared distances to the line (the scatter's smaller eigenvalue)
             # bounds the largest one both ways: most visits need no pass over their points.
             residual = 0.5 * (z3.real - (z1 * mean.conjugate()).real - abs(c))
@@ -422,7 +424,7 @@ def _split(
             elif residual > (e - s) * threshold2 + guard:
                 cut = True
             else:
-                cos, sin = math.cos(phi), math.sin(phi)
+                cos, sin = _cos(phi), _sin(phi)
                 rho = mean.real * cos + mean.imag * sin
                 normal[0], normal[1] = cos, sin
                 d = normal @ xy[:, s:e]
@@ -566,17 +568,17 @@ def _fit_sums(sums: list[float]) -> _Line:
     syy = syy_0 - sy * my
     dyx = syy - sxx
     sxy2 = -2.0 * (sxy_0 - sx * my)
-    phi = 0.5 * math.atan2(sxy2, dyx)
-    c, s = math.cos(phi), math.sin(phi)
+    phi = 0.5 * _atan2(sxy2, dyx)
+    c, s = _cos(phi), _sin(phi)
     rho = mx * c + my * s
     if rho < 0.0:
         rho, phi, c, s = -rho, _wrap(phi + math.pi), -c, -s
     a_bar = my * c - mx * s  # the centroid's coordinate along t = (−sin φ, cos φ)
-    saa = 0.5 * (math.hypot(dyx, sxy2) + sxx + syy)
+    saa = 0.5 * (_hypot(dyx, sxy2) + sxx + syy)
     # A spread along the line below 1e-9 of the points' mean square distance from the origin
     # is rounding noise of the moment sums: the points coincide and there is no line.
     ok = saa > 1e-9 * (sxx_0 + syy_0)
-    var_phi = 1.0 / max(saa, 1e-300)
+    var_phi = 1.0 / (1e-300 if 1e-300 > saa else saa)  # max(saa, 1e-300), NaN kept
     cross = a_bar * var_phi
     return _new_line((rho, phi, a_bar * cross + 1.0 / w, cross, var_phi, ok, c, s))
 
@@ -802,6 +804,7 @@ def _observations(
     groups shorter than ``min_length_m`` or degenerate; their majority labels when labelled.
     """
     n_groups = len(first)
+    min_length = params.min_length_m
     x_at, y_at = pts.rows[0].item, pts.rows[1].item
     seg_starts, seg_ends = segments.starts, segments.ends
     # Flat rows, reshaped once: numpy builds arrays from nested sequences slowly.
@@ -819,7 +822,7 @@ def _observations(
         x0, y0, x1, y1 = x0 - off0 * c, y0 - off0 * s, x1 - off1 * c, y1 - off1 * s
         # Every segment holds at least min_points points (_split drops smaller pieces), so
         # only the length and degenerate fits remain to filter.
-        if not (fit.ok and math.hypot(x1 - x0, y1 - y0) >= params.min_length_m):
+        if not (fit.ok and _hypot(x1 - x0, y1 - y0) >= min_length):
             continue
         keep.append(g)
         lines += (rho, fit.phi)
