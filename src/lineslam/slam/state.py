@@ -321,7 +321,8 @@ class JointState:
         self._P[:n, new] = cross.T
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = p_new = 0.5 * (p_new + p_new.T)
-        traces = np.diagonal(p_new).reshape(k, FEATURE_DIM).sum(axis=1)
+        diagonal = p_new.diagonal()
+        traces = diagonal[0::2] + diagonal[1::2]  # each feature's trace (its two variances)
         self._trace_bound = np.concatenate([self._trace_bound, traces])
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
@@ -386,11 +387,14 @@ class JointState:
         s += np.matmul(h_f, pht[cols].reshape(m, FEATURE_DIM, k)).reshape(k, k)
         return _apply_update(self, pht, s + _block_diagonal(r), innovations)
 
-    def _canonicalize(self) -> None:
-        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines)."""
+    def _canonicalize(self) -> NDArray[np.intp] | None:
+        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines) in x.
+        Returns the state rows whose sign flipped (their rows and columns of P are to be
+        negated: :func:`_negate_rows`), or None."""
         self._x[2] = wrap_scalar(float(self._x[2]))
-        if self.features:
-            _canonicalize_features(self._x, self._P, self._dim, self._indices_by_kind())
+        if not self.features:
+            return None
+        return _canonicalize_features(self._x, self._dim, self._indices_by_kind())
 
     def _indices_by_kind(self) -> dict[FeatureKind, NDArray[np.intp]]:
         """The feature indices of each kind present, kept until the feature list changes."""
@@ -535,10 +539,18 @@ def feature_cross_covariances(state: JointState, first: Indices, second: Indices
 def _apply_update(
     state: JointState, pht: FloatArray, s: FloatArray, innov: FloatArray
 ) -> UpdateReport:
-    """The update's common end: the downdate, then the canonical form (``JointState.update``)."""
-    nis = _kalman_downdate(state._x, state._P, state._dim, pht, s, innov)
-    state._upper_stale = state._dim > POSE_DIM
-    state._canonicalize()
+    """The update's common end: the downdate and the canonical form (``JointState.update``).
+
+    The canonical form of x is taken between x's update and P's downdate (it reads only x):
+    its few numpy calls then run before dsyrk has streamed P through the caches, not after.
+    The sign flips it implies are applied to P after the downdate, as before."""
+    n = state._dim
+    w, nis = _kalman_gain(state._x, n, pht, s, innov)
+    flipped = state._canonicalize()
+    _downdate(state._P, n, w)
+    state._upper_stale = n > POSE_DIM
+    if flipped is not None:
+        _negate_rows(state._P, n, flipped)
     return UpdateReport(nis, int(s.shape[0]))
 
 
@@ -550,21 +562,25 @@ def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:
     return (FEATURE_DIM * idx[:, None] + (POSE_DIM + _COMPONENTS)).ravel()
 
 
-def _kalman_downdate(
-    x: FloatArray, p_buf: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
-) -> float:
-    """x ← x + W L⁻¹ v, P ← P − W Wᵀ (lower triangle, dsyrk) for S = L Lᵀ and W = P Hᵀ L⁻ᵀ;
-    the robot block is kept whole. Returns the NIS vᵀ S⁻¹ v."""
-    p = p_buf[:n, :n]
+def _kalman_gain(
+    x: FloatArray, n: int, pht: FloatArray, s: FloatArray, innov: FloatArray
+) -> tuple[FloatArray, float]:
+    """x ← x + W L⁻¹ v for S = L Lᵀ and W = P Hᵀ L⁻ᵀ. Returns W (for :func:`_downdate`) and
+    the NIS vᵀ S⁻¹ v."""
     l_inv = _inverse_cholesky(s)
     w = (l_inv @ pht.T).T  # (N, 2m) = P Hᵀ L⁻ᵀ (Fortran-ordered)
     white = l_inv @ np.ravel(innov)
     x[:n] += w @ white
+    return w, float(white @ white)
+
+
+def _downdate(p_buf: FloatArray, n: int, w: FloatArray) -> None:
+    """P ← P − W Wᵀ (lower triangle, dsyrk); the robot block is kept whole."""
     # dsyrk is faster on W with each state row's 2m entries contiguous (one small copy).
     syrk_lower_inplace(p_buf, n, np.ascontiguousarray(w), -1.0)
     # Keep the robot block whole (predict reads it so).
+    p = p_buf[:n, :n]
     p[:POSE_DIM, :POSE_DIM] = p[_ROBOT_LOWER]
-    return float(white @ white)
 
 
 @contextmanager
@@ -609,15 +625,16 @@ def _block_offsets(cap: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
 
 
 def _canonicalize_features(
-    x: FloatArray, p: FloatArray, n: int, kind_indices: dict[FeatureKind, NDArray[np.intp]]
-) -> None:
-    """Bring the features of x[:n] to their canonical form, negating P's row and column of
-    every component whose sign flips.
+    x: FloatArray, n: int, kind_indices: dict[FeatureKind, NDArray[np.intp]]
+) -> NDArray[np.intp] | None:
+    """Bring the features of x[:n] to their canonical form; return the state rows of every
+    component whose sign flipped (P's rows and columns to negate), or None.
 
     An update moves every feature (through the correlations), so any of them may leave its
     canonical form: each kind's model puts them back in place in one vectorized pass (lines:
     one wrap of every φ unless some ρ < 0), with the bits of ``canonical``."""
     values = x[POSE_DIM:n].reshape(-1, FEATURE_DIM)
+    flipped: list[NDArray[np.intp]] = []
     for kind, of_kind in kind_indices.items():
         model = model_for(kind)
         if of_kind.shape[0] == values.shape[0]:  # one kind only: in place, no gather
@@ -627,9 +644,15 @@ def _canonicalize_features(
             negate = model.canonicalize(subset)
             values[of_kind] = subset
         if negate is not None and negate.any():
-            rows = (POSE_DIM + FEATURE_DIM * of_kind[:, None] + _COMPONENTS)[negate]
-            p[rows, :n] *= -1.0
-            p[:n, rows] *= -1.0
+            flipped.append((POSE_DIM + FEATURE_DIM * of_kind[:, None] + _COMPONENTS)[negate])
+    return np.concatenate(flipped) if flipped else None
+
+
+def _negate_rows(p: FloatArray, n: int, rows: NDArray[np.intp]) -> None:
+    """Negate P's rows and columns ``rows`` (a component's sign flipped): exact, and the same
+    however the rows are grouped (an entry of two flipped rows is negated twice)."""
+    p[rows, :n] *= -1.0
+    p[:n, rows] *= -1.0
 
 
 def _mirror_lower(p: FloatArray, n: int, block: int = 256) -> None:
