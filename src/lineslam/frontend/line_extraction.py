@@ -373,15 +373,12 @@ def _split(
     ``min_points`` points are dropped as soon as they appear: no line can come of them.
     Splitting stops once ``max_segments`` segments exist; the rest are kept unsplit.
     """
-    threshold = params.split_distance_m
-    min_points = params.min_points
-    budget = params.max_segments
+    threshold, min_points, budget = params.split_distance_m, params.min_points, params.max_segments
     x, y = xy[0], xy[1]
     m = x.shape[0]
-    prefix = _prefix_sums(x, y)
     # Python numbers from .item(): a visit's arithmetic is on a few scalars, where numpy's
     # indexing and scalar types cost more than the arithmetic itself.
-    at, x_at, y_at = prefix.item, x.item, y.item
+    at, x_at, y_at = _prefix_sums(x, y).item, x.item, y.item
     normal = np.empty(2)
     # Rounding of the running sums, far above their error (≈ 1e-16 of the total) and far
     # below the threshold's square.
@@ -411,8 +408,7 @@ def _split(
             k = int(far.argmax())
             phi = 0.0
         else:
-            # _tls, inlined: visits are many
-            z1, z2, z3 = at(0, e) - at(0, s), at(1, e) - at(1, s), at(2, e) - at(2, s)
+            z1, z2, z3 = at(0, e) - at(0, s), at(1, e) - at(1, s), at(2, e) - at(2, s)  # _tls
             mean = z1 / (e - s)
             c = z1 * mean - z2
             phi = 0.5 * _atan2(c.imag, c.real)

@@ -321,8 +321,7 @@ class JointState:
         self._P[:n, new] = cross.T
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = p_new = 0.5 * (p_new + p_new.T)
-        diagonal = p_new.diagonal()
-        traces = diagonal[0::2] + diagonal[1::2]  # each feature's trace (its two variances)
+        traces = p_new.diagonal()[0::2] + p_new.diagonal()[1::2]  # each feature's two variances
         self._trace_bound = np.concatenate([self._trace_bound, traces])
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
@@ -388,13 +387,11 @@ class JointState:
         return _apply_update(self, pht, s + _block_diagonal(r), innovations)
 
     def _canonicalize(self) -> NDArray[np.intp] | None:
-        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines) in x.
-        Returns the state rows whose sign flipped (their rows and columns of P are to be
-        negated: :func:`_negate_rows`), or None."""
+        """Wrap angles and bring features to their canonical form (ρ ≥ 0 for lines) in x;
+        the rows whose sign flipped (for :func:`_negate_rows`), or None."""
         self._x[2] = wrap_scalar(float(self._x[2]))
-        if not self.features:
-            return None
-        return _canonicalize_features(self._x, self._dim, self._indices_by_kind())
+        kinds = self._indices_by_kind() if self.features else None
+        return None if kinds is None else _canonicalize_features(self._x, self._dim, kinds)
 
     def _indices_by_kind(self) -> dict[FeatureKind, NDArray[np.intp]]:
         """The feature indices of each kind present, kept until the feature list changes."""
