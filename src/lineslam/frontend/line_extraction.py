@@ -657,15 +657,17 @@ def _pair_chi2(line1: _Line, line2: _Line) -> float:
     (−ρ, φ + π), which matters for lines passing near the origin), with the sign of its ρ row
     flipped in C1.
     """
-    e_phi = (line1.phi - line2.phi + math.pi) % _FULL_TURN - math.pi
+    rho1, phi1, var_rho1, cov1, var_phi1, _, _, _ = line1
+    rho2, phi2, var_rho2, cov2, var_phi2, _, _, _ = line2
+    e_phi = (phi1 - phi2 + math.pi) % _FULL_TURN - math.pi
     sign = 1.0
     if abs(e_phi) > 0.5 * math.pi:
         sign = -1.0
         e_phi = (e_phi + _FULL_TURN) % _FULL_TURN - math.pi
-    e_rho = sign * line1.rho - line2.rho
-    a = line1.var_rho + line2.var_rho
-    b = sign * line1.cov_rho_phi + line2.cov_rho_phi
-    d = line1.var_phi + line2.var_phi
+    e_rho = sign * rho1 - rho2
+    a = var_rho1 + var_rho2
+    b = sign * cov1 + cov2
+    d = var_phi1 + var_phi2
     return (d * e_rho * e_rho - 2.0 * b * e_rho * e_phi + a * e_phi * e_phi) / (a * d - b * b)
 
 
@@ -808,9 +810,7 @@ def _observations(
     covs: list[float] = []
     endpoints: list[float] = []
     keep: list[int] = []
-    for g in range(n_groups):
-        fit = fits[g]
-        c, s, rho = fit.cos, fit.sin, fit.rho
+    for g, (rho, phi, var_rho, cov, var_phi, ok, c, s) in enumerate(fits):  # one unpacking
         i0, i1 = seg_starts[first[g]], seg_ends[last[g]] - 1
         x0, y0, x1, y1 = x_at(i0), y_at(i0), x_at(i1), y_at(i1)
         off0 = x0 * c + y0 * s - rho
@@ -818,11 +818,11 @@ def _observations(
         x0, y0, x1, y1 = x0 - off0 * c, y0 - off0 * s, x1 - off1 * c, y1 - off1 * s
         # Every segment holds at least min_points points (_split drops smaller pieces), so
         # only the length and degenerate fits remain to filter.
-        if not (fit.ok and _hypot(x1 - x0, y1 - y0) >= min_length):
+        if not (ok and _hypot(x1 - x0, y1 - y0) >= min_length):
             continue
         keep.append(g)
-        lines += (rho, fit.phi)
-        covs += (fit.var_rho, fit.cov_rho_phi, fit.cov_rho_phi, fit.var_phi)
+        lines += (rho, phi)
+        covs += (var_rho, cov, cov, var_phi)
         endpoints += (x0, y0, x1, y1)
     if not keep:
         return _empty(scan.stamp, scan.beam_labels is not None)
