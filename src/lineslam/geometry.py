@@ -112,7 +112,7 @@ def normalize_line(line: ArrayLike) -> FloatArray:
     rho, phi = np.asarray(line, dtype=float)
     if rho < 0.0:
         rho, phi = -rho, phi + np.pi
-    return np.array([rho, float(wrap_angle(phi))])
+    return np.array([rho, wrap_scalar(float(phi))])
 
 
 def transform_line(
@@ -135,7 +135,7 @@ def transform_line(
         rho, phi = -rho, phi + np.pi
         f1[0] *= -1.0
         f2[0] *= -1.0
-    return np.array([rho, float(wrap_angle(phi))]), f1, f2
+    return np.array([rho, wrap_scalar(float(phi))]), f1, f2
 
 
 def observe_line(
@@ -157,7 +157,7 @@ def observe_line(
         rho, phi = -rho, phi + np.pi
         h_r[0] *= -1.0
         h_f[0] *= -1.0
-    return np.array([rho, float(wrap_angle(phi))]), h_r, h_f
+    return np.array([rho, wrap_scalar(float(phi))]), h_r, h_f
 
 
 def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float]:
@@ -170,9 +170,9 @@ def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float
     """
     rho_z, phi_z = np.asarray(z, dtype=float)
     rho_h, phi_h = np.asarray(predicted, dtype=float)
-    dphi = float(wrap_angle(phi_z - phi_h))
+    dphi = wrap_scalar(float(phi_z - phi_h))
     if abs(dphi) > np.pi / 2:
-        return np.array([-rho_z - rho_h, float(wrap_angle(dphi - np.pi))]), -1.0
+        return np.array([-rho_z - rho_h, wrap_scalar(dphi - math.pi)]), -1.0
     return np.array([rho_z - rho_h, dphi]), 1.0
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lineslam.features.base import FeatureKind, FloatArray
-from lineslam.geometry import normalize_line, transform_line, wrap_angle
+from lineslam.geometry import normalize_line, transform_line, wrap_angle, wrap_scalar
 
 
 class LineModel:
@@ -59,7 +59,7 @@ class LineModel:
     def normalize(self, feature: FloatArray) -> tuple[FloatArray, FloatArray]:
         if feature[0] < 0.0:
             return normalize_line(feature), np.diag([-1.0, 1.0])
-        return np.array([feature[0], float(wrap_angle(feature[1]))]), np.eye(2)
+        return np.array([feature[0], wrap_scalar(float(feature[1]))]), np.eye(2)
 
     def canonical(self, features: FloatArray) -> tuple[FloatArray, np.ndarray]:
         out = np.array(features, dtype=float).reshape(-1, 2)
