@@ -22,6 +22,10 @@ _TWO_PI = 2.0 * math.pi
 #: costs ~10 µs, so below a few thousand angles np.mod is cheaper (measured: 1.3–1.8× slower
 #: at 400–2,400 angles, 0.9× at 6,000; with warm caches 4–7× faster from ~100 angles on).
 _WRAP_FAST_SIZE = 4096
+#: From this many angles on, ``wrap_angle`` first checks whether every angle is in range
+#: already (an update's φ of every map line, say): then np.mod is the identity and its
+#: ≈ 20 ns an angle are saved for two reductions.
+_WRAP_RANGE_SIZE = 512
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
@@ -33,7 +37,12 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     """
     a = np.asarray(angle, dtype=float)
     y = np.pi - a  # a new array: the rest works in it
-    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < y.min() <= y.max() < _TWO_PI:
+    if y.size < _WRAP_RANGE_SIZE:
+        return np.pi - np.mod(y, _TWO_PI)
+    low, high = y.min(), y.max()
+    if 0.0 <= low and high < _TWO_PI:  # every a already in (−π, π]: fmod(y, 2π) is y itself
+        return np.subtract(np.pi, y, out=y)
+    if y.size < _WRAP_FAST_SIZE or not -_TWO_PI < low <= high < _TWO_PI:
         return np.pi - np.mod(y, _TWO_PI)
     np.add(y, _TWO_PI, out=y, where=y < 0.0)
     return np.subtract(np.pi, y, out=y)
@@ -103,7 +112,7 @@ def normalize_line(line: ArrayLike) -> FloatArray:
     rho, phi = np.asarray(line, dtype=float)
     if rho < 0.0:
         rho, phi = -rho, phi + np.pi
-    return np.array([rho, float(wrap_angle(phi))])
+    return np.array([rho, wrap_scalar(float(phi))])
 
 
 def transform_line(
@@ -126,7 +135,7 @@ def transform_line(
         rho, phi = -rho, phi + np.pi
         f1[0] *= -1.0
         f2[0] *= -1.0
-    return np.array([rho, float(wrap_angle(phi))]), f1, f2
+    return np.array([rho, wrap_scalar(float(phi))]), f1, f2
 
 
 def observe_line(
@@ -148,7 +157,7 @@ def observe_line(
         rho, phi = -rho, phi + np.pi
         h_r[0] *= -1.0
         h_f[0] *= -1.0
-    return np.array([rho, float(wrap_angle(phi))]), h_r, h_f
+    return np.array([rho, wrap_scalar(float(phi))]), h_r, h_f
 
 
 def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float]:
@@ -161,9 +170,9 @@ def line_residual(z: ArrayLike, predicted: ArrayLike) -> tuple[FloatArray, float
     """
     rho_z, phi_z = np.asarray(z, dtype=float)
     rho_h, phi_h = np.asarray(predicted, dtype=float)
-    dphi = float(wrap_angle(phi_z - phi_h))
+    dphi = wrap_scalar(float(phi_z - phi_h))
     if abs(dphi) > np.pi / 2:
-        return np.array([-rho_z - rho_h, float(wrap_angle(dphi - np.pi))]), -1.0
+        return np.array([-rho_z - rho_h, wrap_scalar(dphi - math.pi)]), -1.0
     return np.array([rho_z - rho_h, dphi]), 1.0
 
 
