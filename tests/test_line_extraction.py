@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from numpy.typing import ArrayLike, NDArray
 from pydantic import ValidationError
@@ -838,8 +838,11 @@ def test_split_decides_as_the_per_point_rule(
     """The split decides from running sums (the segment's sum of squared distances to its line
     bounds the largest distance both ways) and looks at the points only in between: the
     segments must be those of the per-point rule, on noisy polylines of every shape."""
-    rng = np.random.default_rng(seed)
     vertices = np.array(corners)
+    # A side of (almost) zero length puts its 20+ points on one spot: the farthest point from
+    # the chord is then a tie between coincident points, which no split rule can decide alike.
+    assume(bool(np.all(np.hypot(*np.diff(vertices, axis=0).T) > 0.05)))
+    rng = np.random.default_rng(seed)
     pieces = [
         a + np.linspace(0.0, 1.0, 20 + int(60 * rng.random()), endpoint=False)[:, None] * (b - a)
         for a, b in itertools.pairwise(vertices)
