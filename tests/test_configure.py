@@ -31,32 +31,21 @@ def test_an_option_still_wins_over_the_without_ids_recommendation(tmp_path: Path
     assert from_file.points.min_observations == 1  # and its own setting stays
 
 
-def test_mrclam_without_ids_changes_the_point_settings_and_keeps_the_earlier_noise() -> None:
-    from lineslam.config import MotionConfig
-    from lineslam.sources import SourceOptions
-
+def test_mrclam_without_ids_changes_the_point_settings_and_shares_the_noise_model() -> None:
     known = layered_config("mrclam", overrides={"association": {"known": True}})
     unknown = layered_config("mrclam", overrides={"association": {"known": False}})
     assert unknown.points.method == "jcbb"
     assert unknown.points != known.points
-    # With ids: the calibrated noise (sources/recommended.py); without: the earlier one, on
-    # which the association settings were chosen (the sighting correlation off too).
+    # One noise model for both modes (sources/recommended.py): the calibrated commands, the
+    # random-walk heading noise, the range-dependent σ and the sightings' time correlation.
     assert known.motion.theta_variance_per_rad_deg2 > 0.0 and known.source.mrclam_turn_scale < 1
-    assert known.points.repeat_range_correlation > 0.0
-    assert unknown.motion.theta_variance_per_rad_deg2 == 0.0
-    assert unknown.points.repeat_range_correlation == unknown.points.repeat_bearing_correlation == 0
-    plain = SourceOptions()
-    for name in ("mrclam_turn_scale", "mrclam_speed_scale", "mrclam_range_sigma_m"):
-        assert getattr(unknown.source, name) == getattr(plain, name), name
-    earlier = MotionConfig(
-        sigma_xy_m=0.005,
-        sigma_theta_deg=0.5,
-        xy_per_m=0.1,
-        theta_per_rad_deg=8.0,
-        theta_per_m_deg=4.0,
-    )
-    assert unknown.motion == earlier
-    exclude = {"association", "points", "source", "motion"}
+    assert unknown.motion == known.motion
+    assert unknown.source == known.source
+    for name in ("range", "bearing"):
+        for what in ("correlation", "time_s"):
+            key = f"repeat_{name}_{what}"
+            assert getattr(unknown.points, key) == getattr(known.points, key) != 0.0, key
+    exclude = {"association", "points"}
     assert known.model_dump(exclude=exclude) == unknown.model_dump(exclude=exclude)
 
 

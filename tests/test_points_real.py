@@ -134,7 +134,8 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     run's), the lone pairings it holds back, the split of contested points and the
     re-localization window keep the path within 2× the known run's ATE and the pairings
     mostly right (0.39 m, 1.1× the known run before its calibrated noise, 1.6× the 0.24 m it
-    now reaches; 18% wrong, 15% by majority, when written)."""
+    now reaches; 18% wrong, 15% by majority, when written; with the calibrated noise in both
+    modes, 0.40 m, 1.7×, 21% wrong, 6% by majority)."""
     from lineslam.configure import layered_config
 
     robot = {"source": {"robot": 2}}

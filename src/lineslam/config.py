@@ -276,6 +276,10 @@ class PointsConfig(_Section):
     break_ties: bool = False
     #: Keep only the pairings every best hypothesis shares (see point_association.py).
     unique_pairings: bool = False
+    #: With ``unique_pairings``: a pairing of the best hypothesis is kept unless a tie without
+    #: it comes within this much joint D² of the best (a likelihood ratio of exp(margin / 2));
+    #: None: unless any tie lacks it.
+    unique_pairings_margin: float | None = Field(None, ge=0.0)
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
     #: Tentative points are refined by each of their sightings (a consider update of the point

@@ -90,6 +90,26 @@ def test_jcbb_ties_go_to_the_smaller_joint_distance() -> None:
     assert associate_points(compat, state, excluding).new == [0]
 
 
+def test_unique_pairings_margin_decides_a_sighting_its_neighbour_fits_much_worse() -> None:
+    """Two tubes 0.2 m apart at 4 m, a heading σ that puts both inside the pairing gate of a
+    sighting of the first: with ``unique_pairings`` the sighting is ambiguous (a hypothesis
+    pairs it with the neighbour); with a margin below the neighbour's extra joint D² the best
+    hypothesis's pairing is kept, and with a margin above it the sighting stays ambiguous."""
+    pts = np.array([[4.0, 0.0], [4.0, 0.2]])
+    state = _mapped(pts, np.diag([1e-6, 1e-6, np.deg2rad(1.4) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), pts[:1])[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (1, 1, 1)))
+    search = jcbb_search(compat, state, 0.95, keep_ties=True)
+    assert sorted(map(tuple, search.ties)) == [((0, 0),), ((0, 1),)]
+    gap = max(search.tie_d2) - min(search.tie_d2)
+    assert search.d2 == min(search.tie_d2) and 1.0 < gap < _gates("jcbb").pair
+    strict = associate_points(compat, state, _gates("jcbb", unique_pairings=True))
+    assert strict.pairs == [] and strict.ambiguous == [0]
+    for margin, pairs in ((gap - 0.5, [(0, 0)]), (gap + 0.5, [])):
+        gates = _gates("jcbb", unique_pairings=True, unique_pairings_margin=margin)
+        assert associate_points(compat, state, gates).pairs == pairs, margin
+
+
 def test_new_landmark_gate_leaves_in_between_sightings_ambiguous() -> None:
     """Outside the pairing gate but inside the wider new-landmark gate: neither paired nor
     new. Far outside: new. The same sighting becomes new with a narrower new-landmark gate."""

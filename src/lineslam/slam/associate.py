@@ -390,6 +390,8 @@ class JcbbSearch:
     exhausted: bool
     #: With ``keep_ties``: every jointly compatible hypothesis with the best one's pairings.
     ties: list[list[tuple[int, int]]] = field(default_factory=list)
+    #: The joint D² of each of ``ties``.
+    tie_d2: list[float] = field(default_factory=list)
 
 
 def joint_predicted_covariance(
@@ -466,7 +468,7 @@ def jcbb_search(
     ok = compat.d2 < gate
     levels = [i for i in range(m) if ok[i].any()]
     if not levels:
-        return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [])
+        return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [], [0.0] if keep_ties else [])
     cand_cols = np.flatnonzero(ok.any(axis=0))
     options: list[list[int]] = []
     for i in levels:
@@ -487,7 +489,12 @@ def jcbb_search(
     tree.recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
     best = tree.best_pairs
     return JcbbSearch(
-        sorted(best), float(tree.best_d2) if best else 0.0, tree.nodes, tree.exhausted, tree.ties
+        sorted(best),
+        float(tree.best_d2) if best else 0.0,
+        tree.nodes,
+        tree.exhausted,
+        tree.ties,
+        tree.tie_d2,
     )
 
 
@@ -522,6 +529,7 @@ class _InterpretationTree:
         self.groups = groups  # scan of each observation (a feature is used once per scan)
         self.keep_ties = keep_ties
         self.ties: list[list[tuple[int, int]]] = []
+        self.tie_d2: list[float] = []
 
     def _key(self, level: int, col: int) -> object:
         """What ``used`` holds for pairing this level's observation with ``col``."""
@@ -544,9 +552,10 @@ class _InterpretationTree:
         if level == n_levels:
             if self.keep_ties:
                 if s > len(self.best_pairs):
-                    self.ties = []
+                    self.ties, self.tie_d2 = [], []
                 if s >= len(self.best_pairs):
                     self.ties.append(list(pairs))
+                    self.tie_d2.append(d2)
             if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
                 self.best_pairs, self.best_d2 = list(pairs), d2
             return

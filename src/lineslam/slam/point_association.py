@@ -53,6 +53,7 @@ from lineslam.records import PointObservations
 from lineslam.slam.associate import (
     Association,
     Compatibility,
+    JcbbSearch,
     chi2_threshold,
     jcbb_search,
     nearest_neighbour,
@@ -77,6 +78,7 @@ class PointGates:
     new_confidence: float
     max_nodes: int
     unique: bool = False
+    unique_margin: float | None = None
     break_ties: bool = False
     same_scan_exclusion: bool = False
     refine_tentatives: bool = False
@@ -114,6 +116,7 @@ class PointGates:
             ),
             max_nodes=a.jcbb_max_nodes,
             unique=p.unique_pairings,
+            unique_margin=p.unique_pairings_margin,
             break_ties=p.break_ties,
             same_scan_exclusion=p.same_scan_exclusion,
             refine_tentatives=p.refine_tentatives,
@@ -187,12 +190,11 @@ def associate_points(
             keep_ties=gates.break_ties or gates.unique,
         )
         if not search.exhausted:
-            pairs = list(search.pairs)
-            if gates.unique:
-                shared = set(search.ties[0]) if search.ties else set()
-                for hypothesis in search.ties[1:]:
-                    shared &= set(hypothesis)
-                pairs = sorted(shared)
+            pairs = (
+                unambiguous_pairings(search, gates.unique_margin)
+                if gates.unique
+                else list(search.pairs)
+            )
             pairs = _without_lone_wide_pairing(compat, pairs, gates)
             return _with_new_and_ambiguous(
                 compat, pairs, gates.new, groups, gates.same_scan_exclusion
@@ -203,6 +205,20 @@ def associate_points(
         pairs = [(i, c) for i, c in pairs if rivals[i] == 1]
     pairs = _without_lone_wide_pairing(compat, pairs, gates)
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def unambiguous_pairings(search: JcbbSearch, margin: float | None) -> list[tuple[int, int]]:
+    """The best hypothesis's pairings that no rival contradicts: a rival is a hypothesis with
+    as many pairings whose joint D² is within ``margin`` of the best's (None: every one). Two
+    tubes 0.18 m apart fit one sighting alike (a rival within a few units of D²), while a
+    sighting whose neighbour fits it much worse (a likelihood ratio of exp(margin / 2)) is
+    decided."""
+    rivals = [
+        set(hypothesis)
+        for hypothesis, d2 in zip(search.ties, search.tie_d2, strict=True)
+        if margin is None or d2 < search.d2 + margin
+    ]
+    return [p for p in search.pairs if all(p in rival for rival in rivals)]
 
 
 def track_masked(

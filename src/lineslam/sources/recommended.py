@@ -16,9 +16,9 @@ the commands delayed 0.25 s and scaled (the robots move and turn ~6% less than c
 a random-walk heading noise per radian turned, propagated increment by increment, the range σ
 growing with the range, and the sightings' errors correlated in time (a burst of sightings of
 one landmark is worth a few, not dozens). With ids the pose ANEES goes from 9–52 to 2.7–10 and
-the ATE drops on all five robots. Runs without ids keep the earlier noise (the association
-settings were chosen on it; the new one does not improve them as a whole). Association is
-unknown by default (``--known-association`` uses the barcodes, rejecting gross outliers).
+the ATE drops on all five robots. Runs without ids use the same noise model (since session 6,
+with the re-localization's turn bound re-set for it). Association is unknown by default
+(``--known-association`` uses the barcodes, rejecting gross outliers).
 
 Victoria Park (GTSAM's preprocessed file): association is known in that file (the landmark ids
 are the tree identities, and the 0.63 m σ of each sighting makes nearest neighbour among
@@ -364,8 +364,10 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # Not adopted for runs without ids (session 5, helper points): the noise model above. Its
 # association settings here were chosen on the earlier noise; with the new one (and the
 # variants below) robots 1–5 do not improve as a whole, so runs without ids keep the earlier
-# noise (_EARLIER_NOISE) and their results are unchanged. ATE (m) / wrong (by majority), the
-# earlier noise → the new one with this section → … and new_landmark_confidence 0.999:
+# noise (0.15 m, 1° sightings; 0.5° per step, 8°/rad and 4°/m turn noise, 0.1 m/m; no
+# calibration, no sighting correlation) and their results are unchanged. ATE (m) / wrong
+# (by majority), the earlier noise → the new one with this section → … and
+# new_landmark_confidence 0.999:
 # 0.455 → 0.644 → 0.641, 0.387 → 0.443 → 0.425, 0.419 → 0.400 → 0.470, 0.690 → 0.430 → 0.385,
 # 0.189 → 0.325 → 0.300; 27/18/18/27/28% (13/15/9/13/11) → 42/22/32/21/17% (20/6/3/9/11) →
 # 31/17/30/16/7% (16/11/6/7/4). Fewer wrong pairings by majority on robots 2–5 and robot 5
@@ -382,32 +384,20 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # a gap without sightings, which tracks do not touch); with this profile's earlier noise,
 # worse on every robot. 8.5% of the links join neighbouring tubes 0.18 m apart at ~4.4 m
 # (robot 2), and each hands its track to the neighbour's point (/work/coord/s5/tracks/).
-_EARLIER_NOISE: dict[str, Any] = {
-    "source": {
-        "mrclam_command_delay_s": 0.0,
-        "mrclam_speed_scale": 1.0,
-        "mrclam_turn_scale": 1.0,
-        "mrclam_turn_bias_deg_s": 0.0,
-        "mrclam_range_sigma_m": 0.15,
-        "mrclam_range_sigma_per_m": 0.0,
-        "mrclam_bearing_sigma_deg": 1.0,
-    },
-    "motion": {
-        "sigma_xy_m": 0.005,
-        "sigma_theta_deg": 0.5,
-        "xy_per_m": 0.1,
-        "theta_per_rad_deg": 8.0,
-        "theta_per_m_deg": 4.0,
-        "xy_variance_per_m": 0.0,
-        "theta_variance_per_rad_deg2": 0.0,
-        "theta_variance_per_m_deg2": 0.0,
-    },
-}
+# Then (session 6, helper points): one noise model for both modes. What had made the measured
+# noise worse without ids was the re-localization's turn bound, not the gates: the bound
+# (10°, or 0.4 σθ) was set when the earlier noise let σθ reach ~47° after a gap (0.4 σ ≈
+# 19°); the measured noise leaves σθ at ~13° after robot 1's 60–180 s gap, where the true
+# correction is ~15° (heading error 16°), so every window that would have found it was
+# refused and the robot stayed 11–16° off for minutes. With the bound at 15°, ATE (m) /
+# wrong (by majority), the earlier noise → this: 0.455 → 0.349, 0.387 → 0.400, 0.419 →
+# 0.331, 0.690 → 0.349, 0.189 → 0.320; 27/18/18/27/28% (13/15/9/13/11) → 32/21/33/29/15%
+# (12/6/6/7/5): summed ATE 2.14 → 1.75 m, fewer wrong by majority on all five robots, more
+# by the creator's label on robots 1–4 (features made from one tube that stand for its
+# neighbour). Fragile: 12° takes robot 1 back to 0.64 m, 20° (or 1.5 σθ) robot 2 to 0.48 m.
+# Tables: /work/coord/s6/points/.
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
-    **_EARLIER_NOISE,
     "points": {
-        "repeat_range_correlation": 0.0,
-        "repeat_bearing_correlation": 0.0,
         "method": "jcbb",
         "break_ties": True,
         "unique_pairings": True,
@@ -421,7 +411,7 @@ _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
         "relocalize_window_scans": 6,
         "relocalize_margin": 2,
         "relocalize_min_landmarks": 3,
-        "relocalize_max_turn_deg": 10.0,
+        "relocalize_max_turn_deg": 15.0,
         "relocalize_max_turn_sigma_fraction": 0.4,
     },
 }
