@@ -190,9 +190,7 @@ class JointState:
         """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
         if self._upper_stale:
             return _columns_from_lower(self._P, self._dim, cols)
-        # Each column copied whole from the Fortran buffer, then transposed in cache: 40 %
-        # faster than gathering N rows of len(cols) strided entries (same array).
-        out = self._P.T[cols, : self._dim]
+        out = self._P.T[cols, : self._dim]  # whole columns, then transposed (faster, same)
         if self._robot_rows_stale:  # their top rows from the robot columns
             out[:, :POSE_DIM] = self._P[cols, :POSE_DIM]
         return np.ascontiguousarray(out.T)
