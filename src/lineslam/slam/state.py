@@ -190,10 +190,10 @@ class JointState:
         """Whole columns P[:, cols] as a C-ordered (N, len(cols)) array, O(N) per column."""
         if self._upper_stale:
             return _columns_from_lower(self._P, self._dim, cols)
-        out = self._P.T[cols, : self._dim]  # whole columns, then transposed (faster, same)
+        out = np.ascontiguousarray(self._P[: self._dim, cols])
         if self._robot_rows_stale:  # their top rows from the robot columns
-            out[:, :POSE_DIM] = self._P[cols, :POSE_DIM]
-        return np.ascontiguousarray(out.T)
+            out[:POSE_DIM] = self._P[cols, :POSE_DIM].T
+        return out
 
     @property
     def pose(self) -> FloatArray:
@@ -666,9 +666,9 @@ def _columns_from_lower(p: FloatArray, n: int, cols: NDArray[np.integer]) -> Flo
     """Whole symmetric columns of p[:n, :n] (N, len(cols), C-ordered) read from its lower
     triangle: column c below the diagonal, and above it row c (three numpy calls, not two
     per column)."""
-    out = p.T[cols, :n]  # whole columns of the Fortran buffer (see JointState._columns)
-    np.copyto(out, p[cols, :n], where=np.arange(n) < cols[:, None])
-    return np.ascontiguousarray(out.T)
+    out = np.ascontiguousarray(p[:n, cols])
+    np.copyto(out, p[cols, :n].T, where=np.arange(n)[:, None] < cols)
+    return out
 
 
 def _compact(
