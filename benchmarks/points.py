@@ -20,7 +20,9 @@ robots 1–5 ≤ 10% wrong pairings and ATE ≤ 1.2× the known run's.
 Pairings are judged against the label of the sighting that created the feature ("wrong"); the
 column "by majority" judges them against the label most of the feature's pairings carry (a
 feature made from one landmark's sighting that ends up standing for its neighbour is wrong by
-the first count on every later pairing, right by the second).
+the first count on every later pairing, right by the second). "blended": ambiguous sightings
+that updated the robot against their candidate set without a pairing (points.ambiguous_update;
+counted neither as pairings nor as wrong).
 """
 
 from __future__ import annotations
@@ -83,8 +85,16 @@ def main() -> None:
     every = _overrides(args.set_all)
     methods = [m for m in args.methods.split(",") if m]
     lines = [
-        _row("run", "features (true)", "trajectory", "pairings wrong / all", "by majority", "time"),
-        _row("---", "---", "---", "---", "---", "---"),
+        _row(
+            "run",
+            "features (true)",
+            "trajectory",
+            "pairings wrong / all",
+            "by majority",
+            "blended",
+            "time",
+        ),
+        _row("---", "---", "---", "---", "---", "---", "---"),
     ]
     if not args.skip_victoria:
         vp = args.data / "victoria-park" / "victoria_park.txt"
@@ -94,6 +104,7 @@ def main() -> None:
                 "Victoria Park, known",
                 f"{m['features']} (151)",
                 "reference",
+                "—",
                 "—",
                 "—",
                 f"{dt:.0f} s",
@@ -112,6 +123,7 @@ def main() -> None:
                     f"{ate:.2f} m from known (odometry {odo:.1f} m)",
                     f"{a.wrong} / {a.correct + a.wrong}",
                     _share(a.wrong_by_majority, a.correct + a.wrong),
+                    a.blended,
                     f"{dt:.0f} s",
                 )
             )
@@ -130,6 +142,7 @@ def main() -> None:
                 f"{k_ate:.3f} m ATE",
                 "—",
                 "—",
+                "—",
                 f"{dt:.0f} s",
             )
         )
@@ -146,6 +159,7 @@ def main() -> None:
                     f"{m['ate_rmse_m']:.3f} m ({m['ate_rmse_m'] / k_ate:.2f}× known)",
                     f"{a.wrong} / {total} ({a.wrong / max(total, 1):.0%})",
                     _share(a.wrong_by_majority, total),
+                    a.blended,
                     f"{dt:.0f} s",
                 )
             )

@@ -280,6 +280,12 @@ class PointsConfig(_Section):
     #: it comes within this much joint D² of the best (a likelihood ratio of exp(margin / 2));
     #: None: unless any tie lacks it.
     unique_pairings_margin: float | None = Field(None, ge=0.0)
+    #: Ambiguous sightings (inside the pairing gate of at least ``ambiguous_min_candidates``
+    #: confirmed points, unpaired) update the robot against their candidates' moment-matched
+    #: observation (slam/ambiguous_sightings.py): "robot" moves the robot only (a consider
+    #: update: no landmark moves), "joint" the whole state; never a pairing or a new landmark.
+    ambiguous_update: Literal["off", "robot", "joint"] = "off"
+    ambiguous_min_candidates: int = Field(2, ge=1)
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
     #: Tentative points are refined by each of their sightings (a consider update of the point

@@ -135,6 +135,16 @@ class PointRepeats:
             alive = {f.id for f in state.features}
             self._last = {k: v for k, v in self._last.items() if k in alive}
 
+    def last_sighting(self, feature_id: int) -> float | None:
+        """The stamp of the point's previous sighting (paired, or blended: :meth:`note`)."""
+        return self._last.get(feature_id)
+
+    def note(self, feature_ids: list[int], stamp: float) -> None:
+        """These points were sighted at ``stamp`` without a pairing (an ambiguous sighting
+        blended over them, slam/ambiguous_sightings.py): their next sightings repeat it."""
+        for feature_id in feature_ids:
+            self._last[feature_id] = stamp
+
     def inflate(
         self, state: JointState, item: AssociationItem | None, step: int, stamp: float
     ) -> AssociationItem | None:

@@ -37,6 +37,7 @@ from lineslam.records import (
     TruthMap,
     TruthRecord,
 )
+from lineslam.slam.ambiguous_sightings import update_with_ambiguous
 from lineslam.slam.associate import Association, Compatibility, associate_observations
 from lineslam.slam.contested import withhold_contested
 from lineslam.slam.fuse import fuse_duplicates
@@ -391,8 +392,8 @@ class Slam:
         point_assoc = self.point_repeats.inflate(state, point_assoc, self._step, event.stamp)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out = _update(
-            state, self._step, line_assoc, point_assoc, lines, settling_updates(self.config)
+        out = _update_and_blend(
+            self, state, line_assoc, point_assoc, lines, points, point_groups, event.stamp
         )
         timings["update"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -534,6 +535,36 @@ def _associate(
     if tracks is not None and isinstance(obs, PointObservations):
         tracks.bind_pairs(state, (assoc, compat))
     return assoc, compat
+
+
+def _update_and_blend(
+    slam: Slam,
+    state: JointState,
+    line_assoc: AssociationItem | None,
+    point_assoc: AssociationItem | None,
+    lines: LineObservations | None,
+    points: PointObservations | None,
+    groups: np.ndarray | None,
+    stamp: float,
+) -> _StepResult:
+    """The step's pairings in one update, then its ambiguous point sightings against their
+    candidate sets (points.ambiguous_update, slam/ambiguous_sightings.py)."""
+    settling = settling_updates(slam.config)
+    out = _update(state, slam._step, line_assoc, point_assoc, lines, settling)
+    gates = slam._point_gates
+    reloc = gates.relocalizing(state)
+    slam.counts.blended += update_with_ambiguous(
+        state,
+        points,
+        point_assoc,
+        groups,
+        slam.config,
+        gates.pair,
+        reloc,
+        slam.point_repeats,
+        stamp,
+    )
+    return out
 
 
 def _update(

@@ -89,6 +89,9 @@ class AssociationCounts:
     wrong: int = 0
     missed: int = 0
     duplicates: int = 0
+    #: Ambiguous sightings that updated the robot against their candidate set without being
+    #: paired (points.ambiguous_update): neither pairings nor wrong.
+    blended: int = 0
     #: Feature id → how many of its judged pairings carried each observation label.
     labels_by_feature: dict[int, Counter[int]] = field(default_factory=dict)
 
