@@ -286,6 +286,12 @@ class PointsConfig(_Section):
     #: update: no landmark moves), "joint" the whole state; never a pairing or a new landmark.
     ambiguous_update: Literal["off", "robot", "joint"] = "off"
     ambiguous_min_candidates: int = Field(2, ge=1)
+    #: How the candidates weigh: by their likelihood (PDAF) or alike.
+    ambiguous_weights: Literal["likelihood", "uniform"] = "likelihood"
+    #: ... only while the robot's heading σ is at least this (degrees; None: always).
+    ambiguous_min_heading_sigma_deg: float | None = Field(None, ge=0.0)
+    #: ... not for a sighting inside this χ²(2) gate of a tentative point (None: no check).
+    ambiguous_tentative_confidence: float | None = Field(None, gt=0.0, lt=1.0)
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
     #: Tentative points are refined by each of their sightings (a consider update of the point

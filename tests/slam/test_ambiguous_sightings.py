@@ -166,3 +166,27 @@ def test_only_ambiguous_sightings_with_enough_candidates_are_used() -> None:
     )
     assert update_with_ambiguous(state, points, (paired, compat), None, few, gate, False) == 0
     np.testing.assert_array_equal(state.x, before)
+    calm = load_config(
+        None, {"points": {"ambiguous_update": "robot", "ambiguous_min_heading_sigma_deg": 9.0}}
+    )
+    assert update_with_ambiguous(state, points, (paired, compat), None, calm, gate, False) == 0
+
+
+def test_a_sighting_near_a_tentative_point_is_not_blended() -> None:
+    """The landmark seen may be the one the map does not hold yet (a tentative point next to
+    the candidates): then none of the candidates is right."""
+    settings = {"ambiguous_update": "robot", "ambiguous_tentative_confidence": 0.99}
+    config = load_config(None, {"points": settings})
+    gate = chi2_threshold(0.99, 2)
+    state = _mapped(TUBES[:2], np.diag([0.03**2, 0.03**2, np.deg2rad(8.0) ** 2]), np.zeros(3))
+    z = POINT_MODEL.predict(np.zeros(3), TUBES[1:])[0]  # tubes 1 and 2: 2 is not mapped
+    points = PointObservations(0.0, z, np.tile(R_POINT, (2, 1, 1)))
+    compat = _compat(state, z)
+    assoc = Association(pairs=[], ambiguous=[0, 1])
+    with_both = update_with_ambiguous(
+        state.copy(), points, (assoc, compat), None, config, gate, False
+    )
+    assert with_both == 2
+    state.augment(z[1:], np.tile(R_POINT, (1, 1, 1)), FeatureKind.POINT, confirmed=False)
+    # The sighting of tube 2 fits the tentative point and is left out; tube 1's does not.
+    assert update_with_ambiguous(state, points, (assoc, compat), None, config, gate, False) == 1

@@ -7,7 +7,9 @@ same about the robot's pose. So the sighting is used against its candidate set a
 
 - Weights β_c ∝ N(ν_c; 0, S_c) over the confirmed points c inside the pairing gate, as the
   association probabilities of Bar-Shalom & Tse's PDAF (with detection probability 1 and no
-  clutter: the sighting is of one of the candidates).
+  clutter: the sighting is of one of the candidates); or (``points.ambiguous_weights:
+  uniform``) alike: a robot whose heading is off makes the wrong neighbour the likeliest, and
+  likelihood weights then feed it almost as a hard wrong pairing with little spread.
 - The mixture of the candidates' predicted observations is moment-matched to one Gaussian
   observation: its mean ẑ = Σ β_c ẑ_c (so ν = Σ β_c ν_c), Jacobian H = Σ β_c H_c (robot
   part Σ β_c H_r,c, candidate c's part β_c H_f,c), and noise R + Σ β_c (ν_c − ν)(ν_c − ν)ᵀ
@@ -34,7 +36,7 @@ import numpy as np
 
 from lineslam.features.base import FeatureKind, FloatArray
 from lineslam.geometry import wrap_angle
-from lineslam.slam.associate import Association, Compatibility, compatibility
+from lineslam.slam.associate import Association, Compatibility, chi2_threshold, compatibility
 from lineslam.slam.state import MEASUREMENT_LINEARIZATION, POSE_DIM, JointState
 
 if TYPE_CHECKING:
@@ -56,18 +58,25 @@ class BlendedSighting:
 
 
 def blend(
-    compat: Compatibility, row: int, columns: list[int], scales: FloatArray | None = None
+    compat: Compatibility,
+    row: int,
+    columns: list[int],
+    scales: FloatArray | None = None,
+    uniform: bool = False,
 ) -> BlendedSighting:
     """The moment-matched observation of sighting ``row`` against candidate ``columns``;
     ``scales`` (2,): variance scales of its range and bearing noise (a repeated sighting,
-    slam/repeats.py), applied to R before the spread is added."""
+    slam/repeats.py), applied to R before the spread is added. ``uniform``: every candidate
+    weighs alike (the centroid and the whole spread of the set), not by its likelihood."""
     cols = np.asarray(columns, dtype=np.intp)
     nu = compat.innovations[row, cols]  # (k, 2)
-    s = compat.covariances[row, cols]
-    d2 = compat.d2[row, cols]
-    log_w = -0.5 * d2 - 0.5 * np.log(np.linalg.det(s))
-    w = np.exp(log_w - log_w.max())
-    w /= w.sum()
+    if uniform:
+        w = np.full(len(cols), 1.0 / len(cols))
+    else:
+        s = compat.covariances[row, cols]
+        log_w = -0.5 * compat.d2[row, cols] - 0.5 * np.log(np.linalg.det(s))
+        w = np.exp(log_w - log_w.max())
+        w /= w.sum()
     mean = w @ nu
     spread = np.einsum("k,ki,kj->ij", w, nu - mean, nu - mean)
     r = np.einsum("k,kij->ij", w, compat.observation_covariances[row, cols])
@@ -159,13 +168,21 @@ def update_with_ambiguous(
     ``repeats`` (points.repeat_*): a sighting's errors persist for seconds, so its R is scaled
     as a pairing's would be, for the latest sighting (paired or blended) of any candidate,
     and the candidates count as sighted at ``stamp``."""
-    mode = config.points.ambiguous_update
+    mode, cfg = config.points.ambiguous_update, config.points
     if mode == "off" or points is None or item is None or relocalizing or config.association.known:
+        return 0
+    floor = cfg.ambiguous_min_heading_sigma_deg
+    if floor is not None and float(state.pose_covariance[2, 2]) < np.radians(floor) ** 2:
         return 0
     assoc, compat = item
     candidates = _candidates(compat, assoc, groups, gate)
-    minimum = config.points.ambiguous_min_candidates
+    minimum = cfg.ambiguous_min_candidates
     candidates = {i: cols for i, cols in candidates.items() if len(cols) >= minimum}
+    if cfg.ambiguous_tentative_confidence is not None:
+        near = _near_tentative(
+            state, points, sorted(candidates), cfg.ambiguous_tentative_confidence
+        )
+        candidates = {i: cols for i, cols in candidates.items() if i not in near}
     if not candidates:
         return 0
     rows = sorted(candidates)
@@ -188,7 +205,8 @@ def update_with_ambiguous(
         if len(cols) < minimum:
             continue
         ids = [state.features[features[c]].id for c in cols]
-        blended.append(blend(fresh, b, cols, _repeat_scales(repeats, ids, stamp)))
+        scales = _repeat_scales(repeats, ids, stamp)
+        blended.append(blend(fresh, b, cols, scales, config.points.ambiguous_weights == "uniform"))
         sighted.update(ids)
     if not blended:
         return 0
@@ -206,3 +224,23 @@ def _repeat_scales(repeats: PointRepeats | None, ids: list[int], stamp: float) -
     if not last:
         return None
     return repeats.variance_scales(np.array([stamp - max(last)]))[0]
+
+
+def _near_tentative(
+    state: JointState, points: PointObservations, rows: list[int], confidence: float
+) -> set[int]:
+    """The sightings among ``rows`` inside the ``confidence`` χ²(2) gate
+    of a tentative point: the landmark seen may be one the map does not hold yet, and then
+    none of the candidates is right."""
+    tentative = state.indices_of_kind(FeatureKind.POINT, confirmed=False)
+    if not rows or tentative.size == 0:
+        return set()
+    compat = compatibility(
+        state,
+        FeatureKind.POINT,
+        points.measurements[rows],
+        points.covariances[rows],
+        feature_indices=tentative,
+    )
+    gate = chi2_threshold(confidence, 2)
+    return {rows[b] for b in np.flatnonzero((compat.d2 < gate).any(axis=1))}
