@@ -292,6 +292,9 @@ class PointsConfig(_Section):
     ambiguous_min_heading_sigma_deg: float | None = Field(None, ge=0.0)
     #: ... not for a sighting inside this χ²(2) gate of a tentative point (None: no check).
     ambiguous_tentative_confidence: float | None = Field(None, gt=0.0, lt=1.0)
+    #: ... the candidates' spread scaled like a repeated sighting's noise (its largest
+    #: ``repeat_*`` variance scale): the same member of a cluster is seen again and again.
+    ambiguous_spread_repeats: bool = False
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
     #: Tentative points are refined by each of their sightings (a consider update of the point

@@ -111,6 +111,9 @@ def test_two_equal_candidates_weigh_alike_and_their_spread_is_added() -> None:
     a = np.arctan(0.09 / 4.0)
     np.testing.assert_allclose(b.r - R_POINT, np.diag([0.0, a * a]), atol=1e-12)
     np.testing.assert_allclose(b.h_r[1], [0.0, -4.0 / (16.0 + 0.09**2), -1.0], atol=1e-12)
+    # A repeated sighting: R scaled component-wise, the spread by its own factor.
+    again = blend(_compat(state, z), 0, [0, 1], np.array([4.0, 9.0]), spread_scale=5.0)
+    np.testing.assert_allclose(again.r, np.diag([4.0, 9.0]) @ R_POINT + np.diag([0, 5 * a * a]))
 
 
 def test_a_cluster_sighting_improves_the_pose_and_leaves_every_landmark_alone() -> None:

@@ -63,11 +63,14 @@ def blend(
     columns: list[int],
     scales: FloatArray | None = None,
     uniform: bool = False,
+    spread_scale: float = 1.0,
 ) -> BlendedSighting:
     """The moment-matched observation of sighting ``row`` against candidate ``columns``;
     ``scales`` (2,): variance scales of its range and bearing noise (a repeated sighting,
     slam/repeats.py), applied to R before the spread is added. ``uniform``: every candidate
-    weighs alike (the centroid and the whole spread of the set), not by its likelihood."""
+    weighs alike (the centroid and the whole spread of the set), not by its likelihood.
+    ``spread_scale`` multiplies the spread (a repeated sighting of one cluster most likely
+    sees the same member: its offset from the centroid comes back whole)."""
     cols = np.asarray(columns, dtype=np.intp)
     nu = compat.innovations[row, cols]  # (k, 2)
     if uniform:
@@ -83,7 +86,7 @@ def blend(
     if scales is not None:
         d = np.sqrt(scales)
         r = r * d[:, None] * d[None, :]  # D R D: the correlation is kept
-    r = r + spread
+    r = r + spread_scale * spread
     return BlendedSighting(
         [int(c) for c in cols],
         w,
@@ -206,7 +209,9 @@ def update_with_ambiguous(
             continue
         ids = [state.features[features[c]].id for c in cols]
         scales = _repeat_scales(repeats, ids, stamp)
-        blended.append(blend(fresh, b, cols, scales, config.points.ambiguous_weights == "uniform"))
+        uniform = cfg.ambiguous_weights == "uniform"
+        grow = 1.0 if scales is None or not cfg.ambiguous_spread_repeats else float(scales.max())
+        blended.append(blend(fresh, b, cols, scales, uniform, grow))
         sighted.update(ids)
     if not blended:
         return 0
