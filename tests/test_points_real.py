@@ -135,7 +135,9 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     re-localization window keep the path within 2× the known run's ATE and the pairings
     mostly right (0.39 m, 1.1× the known run before its calibrated noise, 1.6× the 0.24 m it
     now reaches; 18% wrong, 15% by majority, when written; with the calibrated noise in both
-    modes, 0.40 m, 1.7×, 21% wrong, 6% by majority)."""
+    modes, 0.40 m, 1.7×, 21% wrong, 6% by majority). The ambiguous sightings blended over
+    their candidates (points.ambiguous_update) bring it within the issue's 1.2× (0.20 m,
+    0.84×; the same profile without them: 0.40 m)."""
     from lineslam.configure import layered_config
 
     robot = {"source": {"robot": 2}}
@@ -155,6 +157,12 @@ def test_mrclam_without_ids_profile_keeps_robot_2_near_its_known_run(mrclam: Pat
     counts = result.associations
     assert counts.wrong < 0.25 * (counts.correct + counts.wrong)
     assert counts.wrong_by_majority < 0.2 * (counts.correct + counts.wrong)
+    assert config.points.ambiguous_update != "off" and counts.blended > 0
+    assert m["ate_rmse_m"] < 1.2 * known["ate_rmse_m"]
+    off = layered_config("mrclam", overrides={**robot, "points": {"ambiguous_update": "off"}})
+    without = run_source(mrclam, "mrclam", off)
+    assert without.associations.blended == 0
+    assert run_metrics(without)["ate_rmse_m"] > 1.2 * known["ate_rmse_m"]
 
 
 def test_mrclam_known_association_is_consistent_on_a_robot_left_out_of_the_calibration(

@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lineslam.errors import ConfigError
 from lineslam.frontend.icp import IcpParams
@@ -284,6 +284,7 @@ class PointsConfig(_Section):
     #: confirmed points, unpaired) update the robot against their candidates' moment-matched
     #: observation (slam/ambiguous_sightings.py): "robot" moves the robot only (a consider
     #: update: no landmark moves), "joint" the whole state; never a pairing or a new landmark.
+    #: (YAML reads a bare ``off`` as false: it is taken as "off".)
     ambiguous_update: Literal["off", "robot", "joint"] = "off"
     ambiguous_min_candidates: int = Field(2, ge=1)
     #: How the candidates weigh: by their likelihood (PDAF) or alike.
@@ -295,6 +296,12 @@ class PointsConfig(_Section):
     #: ... the candidates' spread scaled like a repeated sighting's noise (its largest
     #: ``repeat_*`` variance scale): the same member of a cluster is seen again and again.
     ambiguous_spread_repeats: bool = False
+
+    @field_validator("ambiguous_update", mode="before")
+    @classmethod
+    def _off_from_yaml_false(cls, value: object) -> object:
+        return "off" if value is False else value
+
     #: The new-landmark gate ignores points paired with another sighting of the same scan.
     same_scan_exclusion: bool = False
     #: Tentative points are refined by each of their sightings (a consider update of the point

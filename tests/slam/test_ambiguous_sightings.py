@@ -161,7 +161,8 @@ def test_only_ambiguous_sightings_with_enough_candidates_are_used() -> None:
     assert update_with_ambiguous(state, points, (paired, compat), None, config, gate, False) == 1
     assert not np.allclose(state.x[:3], before[:3])
     state = _mapped(TUBES, np.diag([0.03**2, 0.03**2, np.deg2rad(8.0) ** 2]), pose)
-    off = load_config(None, {})
+    off = load_config(None, {"points": {"ambiguous_update": False}})  # YAML's bare "off"
+    assert off.points.ambiguous_update == "off"
     assert update_with_ambiguous(state, points, (paired, compat), None, off, gate, False) == 0
     assert update_with_ambiguous(state, points, (paired, compat), None, config, gate, True) == 0
     few = load_config(

@@ -396,6 +396,18 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # by the creator's label on robots 1–4 (features made from one tube that stand for its
 # neighbour). Fragile: 12° takes robot 1 back to 0.64 m, 20° (or 1.5 σθ) robot 2 to 0.48 m.
 # Tables: /work/coord/s6/points/.
+# Then (session 6, helper points2): ambiguous sightings (unpaired, inside the pairing gate of
+# two or more mapped points: 45–55% of the sightings without ids) update the state against
+# their candidates' moment-matched observation (slam/ambiguous_sightings.py: the candidates'
+# centroid, their spread added to R, scaled like a repeated sighting's noise since the same
+# member is seen again and again; a full EKF update), never a pairing nor a new landmark.
+# ATE (m) / wrong (by majority), the row above → this: 0.349 → 0.315, 0.400 → 0.200, 0.331 →
+# 0.241, 0.349 → 0.319, 0.320 → 0.309 (Σ× the known runs 8.74 → 6.95); robot 2 is within
+# 1.2× its known run (0.84×), robot 5 stays (1.12×). Without the spread's scaling the filter
+# turns overconfident (robot 5: 18% of steps beyond 3σθ, 0.39 m); PDAF's likelihood weights
+# instead of equal ones feed a robot whose heading is off the wrong neighbour as an almost
+# hard pairing (robot 1 0.375 m); updating the robot alone (a Schmidt update, the map fixed)
+# gives 0.353/0.207/0.245/0.330/0.288 (Tables: /work/coord/s6/points2/).
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
@@ -413,6 +425,9 @@ _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
         "relocalize_min_landmarks": 3,
         "relocalize_max_turn_deg": 15.0,
         "relocalize_max_turn_sigma_fraction": 0.4,
+        "ambiguous_update": "joint",
+        "ambiguous_weights": "uniform",
+        "ambiguous_spread_repeats": True,
     },
 }
 
