@@ -407,7 +407,8 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # turns overconfident (robot 5: 18% of steps beyond 3σθ, 0.39 m); PDAF's likelihood weights
 # instead of equal ones feed a robot whose heading is off the wrong neighbour as an almost
 # hard pairing (robot 1 0.375 m); updating the robot alone (a Schmidt update, the map fixed)
-# gives 0.353/0.207/0.245/0.330/0.288 (Tables: /work/coord/s6/points2/).
+# gives 0.353/0.207/0.245/0.330/0.288. Fragile: blending only sightings with ≥ 3 candidates
+# takes robots 3 and 5 to 0.58 and 0.62 m (Tables: /work/coord/s6/points2/).
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
