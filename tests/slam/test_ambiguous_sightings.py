@@ -147,6 +147,26 @@ def test_a_cluster_sighting_improves_the_pose_and_leaves_every_landmark_alone() 
     assert np.mean(errors_after) < np.deg2rad(2.0)
 
 
+def test_a_joint_cluster_update_moves_the_landmarks_little_and_keeps_their_spacing() -> None:
+    """``joint``: the candidates take their weighted share of the gain, but precisely mapped
+    tubes barely move (< 5 mm) and stay 0.18 m apart (< 1 mm), while the heading improves."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        turn = rng.choice([-1.0, 1.0]) * rng.uniform(5.0, 10.0)  # beyond the row's ±2.6°
+        offset = np.array([0.02, -0.02, np.deg2rad(turn)])
+        state = _mapped(TUBES, np.diag([0.03**2, 0.03**2, np.deg2rad(8.0) ** 2]), offset)
+        seen = int(rng.integers(3))
+        z = POINT_MODEL.predict(np.zeros(3), TUBES[seen : seen + 1])[0]
+        compat = _compat(state, z)
+        blended_update(state, compat, [blend(compat, 0, [0, 1, 2], uniform=True)], joint=True)
+        tubes = state.x[3:].reshape(-1, 2)
+        assert np.max(np.linalg.norm(tubes - TUBES, axis=1)) < 0.005
+        gaps = np.linalg.norm(np.diff(tubes, axis=0), axis=1)
+        np.testing.assert_allclose(gaps, 0.18, atol=0.001)
+        assert abs(state.x[2]) < abs(offset[2])
+        assert np.all(np.linalg.eigvalsh(state.P) > -1e-12)
+
+
 def test_only_ambiguous_sightings_with_enough_candidates_are_used() -> None:
     config = load_config(None, {"points": {"ambiguous_update": "robot"}})
     gate = chi2_threshold(0.99, 2)
