@@ -409,6 +409,12 @@ class EkfConfig(_Section):
     #: ... or whose Jacobian's lever arm error |Δφ|·|ρ − ρ_robot| (m) at the robot's pose
     #: exceeds this.
     reanchor_lever_m: float | None = Field(None, gt=0.0)
+    #: Lines in an anchored chart (ρ_a, φ), ρ_a = ρ − a·n(φ), a the robot's position when the
+    #: line entered the state (slam/state.py ``anchor_correction``): the φ Jacobian's lever arm
+    #: is the robot's distance from the anchor, not from the world origin, so the filter no
+    #: longer depends on where the origin lies. The map is still read and written as global
+    #: (ρ, φ).
+    line_anchors: bool = False
 
 
 class OutputConfig(_Section):

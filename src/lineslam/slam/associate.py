@@ -28,6 +28,7 @@ from lineslam.slam.state import (
     Linearization,
     feature_trace_bounds,
     first_estimates_augmentation_jacobian,
+    line_anchors,
 )
 
 if TYPE_CHECKING:
@@ -163,6 +164,9 @@ def _all_columns(
         at = state.linearization_pose
         if linearization == "first":
             _, h_r, h_f = model.predict(at, first)
+            if state.anchored_lines and kind == FeatureKind.LINE:
+                anchors = line_anchors(state, idx)
+                h_f = anchored_first_estimate_jacobians(anchors, first, current, h_f)
         elif linearization == "constrained":
             h_r, h_f = constrained_jacobians(kind, at, first, h_r, h_f)
         else:
@@ -175,6 +179,22 @@ def _all_columns(
         h_r_gate, h_f_gate = h_r, h_f
     s = predicted_covariances(state, idx, h_r_gate, h_f_gate)[None] + r_aligned
     return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
+
+
+def anchored_first_estimate_jacobians(
+    anchors: FloatArray, first: FloatArray, current: FloatArray, h_f: FloatArray
+) -> FloatArray:
+    """H_f (n, 2, 2) of lines in the anchored chart (state.anchor_correction) at their first
+    estimates, as the global chart's at the current estimate sees it: ∂h/∂(ρ_a, φ) at
+    (ρ_a⁰, φ⁰) with the robot at the linearization pose, times ∂(ρ_a, φ)/∂(ρ, φ) at the
+    current φ. Only the lever arm changes: −r·t(φ⁰) (global) becomes (a − r)·t(φ⁰) −
+    a·t(φ), so a first estimate's φ error Δφ costs |Δφ|·|r − a| (the robot's distance from
+    the anchor), not |Δφ|·|r| (from the world origin)."""
+    out = np.array(h_f, dtype=float)
+    t_first = np.column_stack([-np.sin(first[:, 1]), np.cos(first[:, 1])])
+    t_now = np.column_stack([-np.sin(current[:, 1]), np.cos(current[:, 1])])
+    out[:, 0, 1] += np.einsum("ij,ij->i", anchors, t_first - t_now)
+    return out
 
 
 def _some_columns(
@@ -244,9 +264,10 @@ def _possible_lines(
     # first-estimates state): the larger of the two bounds holds for either.
     at = state.linearization_pose
     x_h, y_h = max((x, y), (float(at[0]), float(at[1])), key=lambda p: p[0] ** 2 + p[1] ** 2)
-    tr_s = (4.0 + x_h * x_h + y_h * y_h) * (
-        np.trace(state.pose_covariance) + feature_trace_bounds(state, idx)
-    )
+    lever2 = x_h * x_h + y_h * y_h
+    if state.anchored_lines:  # |(a − r)·t(φ⁰) − a·t(φ)| ≤ |r| + 2|a| (the anchored FEJ lever)
+        lever2 = np.square(np.hypot(x_h, y_h) + 2.0 * np.hypot(*line_anchors(state, idx).T))
+    tr_s = (4.0 + lever2) * (np.trace(state.pose_covariance) + feature_trace_bounds(state, idx))
     tr_s = np.add.outer(np.trace(r, axis1=1, axis2=2), tr_s)  # (m, n)
     z = np.asarray(z, dtype=float).reshape(-1, 2)
     gap = np.square(np.subtract.outer(np.abs(z[:, 0]), np.abs(rho_hat)))

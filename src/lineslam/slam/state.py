@@ -116,6 +116,7 @@ class JointState:
         covariance: FloatArray | None = None,
         capacity: int = 32,
         jacobians: Jacobians = "standard",
+        anchored_lines: bool = False,
     ) -> None:
         """``jacobians`` (``ekf.jacobians``): where the filter linearizes (docs/theory.md §12;
         all but "standard" propagate and augment at the first estimates)."""
@@ -134,6 +135,7 @@ class JointState:
         self.features: list[FeatureInfo] = []
         self._kinds = np.zeros(0, dtype=int)  # kind of each feature, for vectorized passes
         self._trace_bound = np.zeros(0)  # per feature: see feature_trace_bounds
+        self.anchored_lines, self._anchors = anchored_lines, np.zeros((0, 2))  # line_anchors
         #: The feature indices of each kind, kept up to date by augment (remove resets it).
         self._kind_indices: dict[FeatureKind, NDArray[np.intp]] | None = {}
         self._index_of_id: dict[int, int] = {}
@@ -280,10 +282,8 @@ class JointState:
     # -- augmentation -----------------------------------------------------------------------
 
     def _reserve(self, dim: int) -> None:
-        cap = self._x.shape[0]
-        if dim <= cap:
-            return
-        self._x, self._P = _grown(self._x, self._P, self._dim, max(dim, 2 * cap))
+        if dim > self._x.shape[0]:
+            self._x, self._P = _grown(self._x, self._P, self._dim, max(dim, 2 * self._x.shape[0]))
 
     def augment(
         self,
@@ -323,6 +323,7 @@ class JointState:
         self._P[new, new] = p_new = 0.5 * (p_new + p_new.T)
         traces = np.diagonal(p_new).reshape(k, FEATURE_DIM).sum(axis=1)
         self._trace_bound = np.concatenate([self._trace_bound, traces])
+        self._anchors = _anchors_added(self, kind, k)
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
         self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
@@ -403,8 +404,7 @@ class JointState:
     # -- removal ----------------------------------------------------------------------------
 
     def remove(self, feature_indices: Indices) -> None:
-        """Delete features: their entries of x and their rows and columns of P, in place
-        (:func:`_remove`)."""
+        """Delete features' entries of x and rows and columns of P in place (:func:`_remove`)."""
         _remove(self, sorted(set(int(i) for i in feature_indices)))
 
 
@@ -428,6 +428,7 @@ def _remove(state: JointState, drop: list[int]) -> None:
     state.features = [state.features[i] for i in keep_features]
     state._kinds = state._kinds[keep_features]
     state._trace_bound = state._trace_bound[keep_features]
+    state._anchors = state._anchors[keep_features]
     state._kind_indices = None
     state._index_of_id = {f.id: i for i, f in enumerate(state.features)}
 
@@ -535,14 +536,70 @@ def feature_cross_covariances(state: JointState, first: Indices, second: Indices
 def _apply_update(
     state: JointState, pht: FloatArray, s: FloatArray, innov: FloatArray
 ) -> UpdateReport:
-    """The update's common end: the downdate, then the canonical form (``JointState.update``)."""
+    """The update's common end: the downdate (in the anchored line chart with
+    ``anchored_lines``), then the canonical form (``JointState.update``)."""
+    lines = state.indices_of_kind(FeatureKind.LINE) if state.anchored_lines else None
+    phi_before = None if lines is None else state._x[_feature_rows(lines)[1::2]].copy()
     nis = _kalman_downdate(state._x, state._P, state._dim, pht, s, innov)
     state._upper_stale = state._dim > POSE_DIM
+    if lines is not None and phi_before is not None:
+        anchor_correction(state, lines, phi_before)
     state._canonicalize()
     return UpdateReport(nis, int(s.shape[0]))
 
 
 _COMPONENTS = np.arange(FEATURE_DIM)
+
+
+def _anchors_added(state: JointState, kind: FeatureKind, k: int) -> FloatArray:
+    """The anchors with k new features' (the robot's position, or (0, 0): ``line_anchors``)."""
+    anchored = state.anchored_lines and kind == FeatureKind.LINE
+    new = np.tile(state._x[:2] if anchored else np.zeros(2), (k, 1))
+    return np.concatenate([state._anchors, new])
+
+
+def line_anchors(state: JointState, indices: Indices) -> FloatArray:
+    """Anchors (k, 2) of features ``indices``: with ``anchored_lines`` (``ekf.line_anchors``),
+    each line's is the robot's position when it entered the state; (0, 0) (the world origin)
+    otherwise. The array is never changed in place, so copies of the state share it."""
+    return state._anchors[np.asarray(indices, dtype=int)]
+
+
+def anchor_correction(state: JointState, lines: NDArray[np.intp], phi_before: FloatArray) -> None:
+    """Turn the update just made in the global line chart into the update of the anchored chart.
+
+    A line is stored as its global (ρ, φ), but the filter's chart is (ρ_a, φ) with ρ_a = ρ −
+    a·n(φ), a the line's anchor (a point near where it was first seen; Castellanos' SPmodel,
+    anchored maps): the lever arm of an observation's Jacobian wrt φ is then the robot's
+    distance from the anchor, not from the world origin, and the filter does not depend on
+    where the origin lies. Both charts give the same gain and innovation (the chain rule, at
+    the same point), so the anchored EKF's update is the global one followed by the map from
+    the chart at φ⁻ to the chart at φ⁺: ρ⁺ += a·(n(φ⁺) − n(φ⁻)) − (a·t(φ⁻))(φ⁺ − φ⁻) (the
+    second-order term the global chart leaves out) and P ← M P Mᵀ, M = I except M[ρ_j, φ_j] =
+    a·(t(φ⁺) − t(φ⁻)) (t = dn/dφ: the covariance's pivot on the line stays near the anchor
+    instead of sliding by ρ·Δφ). O(N) per line whose φ moved, plus one mirror of P."""
+    rows = _feature_rows(lines)
+    rho_rows, phi_rows = rows[0::2], rows[1::2]
+    anchors = state._anchors[lines]
+    phi = state._x[phi_rows]
+    n_before = np.column_stack([np.cos(phi_before), np.sin(phi_before)])
+    t_before = np.column_stack([-n_before[:, 1], n_before[:, 0]])
+    n_after = np.column_stack([np.cos(phi), np.sin(phi)])
+    t_after = np.column_stack([-n_after[:, 1], n_after[:, 0]])
+    state._x[rho_rows] += np.einsum("ij,ij->i", anchors, n_after - n_before) - np.einsum(
+        "ij,ij->i", anchors, t_before
+    ) * (phi - phi_before)
+    shear = np.einsum("ij,ij->i", anchors, t_after - t_before)
+    moved = np.flatnonzero(shear != 0.0)
+    if moved.size == 0:
+        return
+    p = state.P  # mirrored once: the row and column operations below keep it whole
+    c, rho_rows, phi_rows = shear[moved], rho_rows[moved], phi_rows[moved]
+    p[rho_rows, :] += c[:, None] * p[phi_rows, :]
+    p[:, rho_rows] += p[:, phi_rows] * c[None, :]
+    traces = p[rho_rows, rho_rows] + p[phi_rows, phi_rows]
+    lines_moved = lines[moved]
+    state._trace_bound[lines_moved] = np.maximum(state._trace_bound[lines_moved], traces)
 
 
 def _feature_rows(idx: NDArray[np.integer]) -> NDArray[np.integer]:

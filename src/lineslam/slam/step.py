@@ -331,7 +331,7 @@ class Slam:
         motion_source = "odometry"
         if self.state is None:
             pose0 = _initial_pose(self._truth, event.stamp, odom)
-            self.state = JointState(pose0, jacobians=self.config.ekf.jacobians)
+            self.state = _new_state(pose0, self.config)
             self._dead_reckoning = pose0.copy()
             self.motion.start(event.scan)
         elif event.stamp > self._last_stamp:
@@ -573,6 +573,11 @@ def _line_repeats(
     error = segment_model_error(lines, cfg, cfg.line_model_error_about == "segment")
     moved = 0.0 if previous is None else float(np.hypot(*(state.pose[:2] - previous.pose[:2])))
     return inflate_repeated_sightings(state, item, lines, error, step, config, moved)
+
+
+def _new_state(pose: FloatArray, config: Config) -> JointState:
+    ekf = config.ekf
+    return JointState(pose, jacobians=ekf.jacobians, anchored_lines=ekf.line_anchors)
 
 
 def _initial_pose(truth: TruthTrack, stamp: float, odom: FloatArray | None) -> FloatArray:

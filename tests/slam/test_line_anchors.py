@@ -1,0 +1,181 @@
+"""The anchored line chart (ekf.line_anchors; slam/state.py anchor_correction): the update equals
+an EKF run in the chart (ρ_a, φ), ρ_a = ρ − a·n(φ); with anchors at the origin it is the global
+filter bit for bit; it does not depend on where the world origin lies; its first-estimate
+Jacobians are the chart's derivatives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lineslam.features.base import FeatureKind
+from lineslam.features.lines import LINE_MODEL
+from lineslam.slam.associate import anchored_first_estimate_jacobians
+from lineslam.slam.state import JointState, line_anchors
+
+
+def _normal(phi: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.cos(phi), np.sin(phi)])
+
+
+def _tangent(phi: np.ndarray) -> np.ndarray:
+    return np.column_stack([-np.sin(phi), np.cos(phi)])
+
+
+def chart_jacobian(state: JointState) -> np.ndarray:
+    """∂(global x)/∂(anchored x) at the current estimate: identity but ∂ρ/∂φ = a·t(φ)."""
+    j = np.eye(state.dim)
+    phi = state.feature_values()[:, 1]
+    lever = np.einsum("ij,ij->i", line_anchors(state, np.arange(state.n_features)), _tangent(phi))
+    for i, c in enumerate(lever):
+        o = state.offset(i)
+        j[o, o + 1] = c
+    return j
+
+
+def to_anchored(state: JointState) -> tuple[np.ndarray, np.ndarray]:
+    """The state in the anchored chart: (ρ − a·n(φ), φ) and J⁻¹ P J⁻ᵀ."""
+    x = state.x.copy()
+    f = state.feature_values()
+    a = line_anchors(state, np.arange(state.n_features))
+    x[3::2] = f[:, 0] - np.einsum("ij,ij->i", a, _normal(f[:, 1]))
+    j_inv = np.linalg.inv(chart_jacobian(state))
+    return x, j_inv @ state.P @ j_inv.T
+
+
+def built(origin: tuple[float, float], anchored: bool, seed: int = 3) -> JointState:
+    """A robot that maps lines at three places and sees them again, all moved by ``origin``."""
+    rng = np.random.default_rng(seed)
+    state = JointState(
+        [origin[0] + 1.0, origin[1] - 2.0, 0.4],
+        covariance=np.diag([1e-3, 1e-3, 1e-4]),
+        anchored_lines=anchored,
+    )
+    u = np.array([2.0, 0.3, 0.25])
+    q = np.diag([4e-3, 4e-3, 3e-4])
+    r = np.array([np.diag([0.02**2, np.deg2rad(1.0) ** 2])] * 4)
+    noise = np.random.default_rng(seed + 1)
+    for _ in range(3):
+        z = np.column_stack([rng.uniform(1.0, 6.0, 4), rng.uniform(-3.0, 3.0, 4)])
+        state.augment(z, r, FeatureKind.LINE)
+        state.predict(u, q)
+        idx = np.arange(state.n_features)
+        pred, h_r, h_f = LINE_MODEL.predict(state.pose, state.feature_values(idx))
+        # Sightings in the robot's frame (ρ ≥ 0 there), so they do not depend on the world.
+        z, _ = LINE_MODEL.canonical(pred)
+        z += noise.normal(size=pred.shape) * [0.05, np.deg2rad(2.0)]
+        rr = np.array([r[0]] * idx.size)
+        v, r_aligned = LINE_MODEL.innovations(z, rr, pred)
+        state.update(idx, v[idx, idx], h_r, h_f, r_aligned[idx, idx])
+    return state
+
+
+def test_the_update_equals_an_ekf_in_the_anchored_chart() -> None:
+    state = built((80.0, -60.0), anchored=True)
+    state.predict(np.array([1.0, 0.0, 0.1]), np.diag([1e-3, 1e-3, 1e-4]))
+    idx = np.array([0, 5, 9])
+    xa, pa = to_anchored(state)
+    a = line_anchors(state, idx)
+    # The EKF in the chart: h_ρ = ρ_a + (a − r)·n(φ), h_φ = φ − θ, linearized at the estimate.
+    _, h_r, h_f = LINE_MODEL.predict(state.pose, state.feature_values(idx))
+    v = np.array([[0.04, 0.01], [-0.03, -0.02], [0.02, 0.015]])
+    r = np.array([np.diag([1e-4, 1e-4])] * 3)
+    h = np.zeros((6, state.dim))
+    for i, j in enumerate(idx):
+        o = state.offset(j)
+        phi = state.feature_values([j])[0, 1]
+        h[2 * i : 2 * i + 2, :3] = h_r[i]
+        h[2 * i : 2 * i + 2, o] = h_f[i][:, 0]
+        h[2 * i, o + 1] = (a[i] - state.pose[:2]) @ _tangent(np.array([phi]))[0]
+        h[2 * i + 1, o + 1] = 1.0
+    s = h @ pa @ h.T + np.kron(np.eye(3), r[0])
+    k = pa @ h.T @ np.linalg.inv(s)
+    xa_new = xa + k @ v.ravel()
+    pa_new = pa - k @ s @ k.T
+    state.update(idx, v, h_r, h_f, r)
+    got_xa, got_pa = to_anchored(state)
+    np.testing.assert_allclose(got_xa, xa_new, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got_pa, pa_new, rtol=0, atol=1e-10)
+    # Premise: the chart matters here (the global filter ends elsewhere).
+    glob = built((80.0, -60.0), anchored=False)
+    assert np.abs(glob.P - state.P).max() > 1e-4
+
+
+def test_anchors_at_the_origin_are_the_global_filter_bit_for_bit() -> None:
+    plain = built((0.0, 0.0), anchored=False)
+    rng = np.random.default_rng(5)
+    anchored = JointState(plain.pose, covariance=plain.pose_covariance, anchored_lines=True)
+    reference = JointState(plain.pose, covariance=plain.pose_covariance)
+    r = np.array([np.diag([4e-4, 3e-4])] * 5)
+    z = np.column_stack([np.arange(1.0, 6.0), np.linspace(-2, 2, 5)])
+    for state in (anchored, reference):
+        state.augment(z, r, FeatureKind.LINE)
+    assert np.abs(line_anchors(anchored, np.arange(5))).min() > 0.5  # at the robot, not 0
+    anchored._anchors = np.zeros_like(anchored._anchors)  # every anchor at the world origin
+    for _ in range(4):
+        v = rng.normal(size=(5, 2)) * 0.03
+        for state in (anchored, reference):
+            state.predict(np.array([0.5, 0.1, 0.2]), np.diag([1e-3, 1e-3, 1e-4]))
+            idx = np.arange(5)
+            _, h_r, h_f = LINE_MODEL.predict(state.pose, state.feature_values(idx))
+            state.update(idx, v, h_r, h_f, r)
+    np.testing.assert_array_equal(anchored.x, reference.x)
+    np.testing.assert_array_equal(anchored.P, reference.P)
+    current = reference.feature_values()
+    first = current + np.array([0.01, 0.02])
+    h_f = LINE_MODEL.predict(reference.pose, first)[2]
+    same = anchored_first_estimate_jacobians(np.zeros((5, 2)), first, current, h_f)
+    np.testing.assert_array_equal(same, h_f)
+
+
+def _in_frame(state: JointState, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The anchored chart's x and P, the robot's position moved back by ``shift``."""
+    x, p = to_anchored(state)
+    x[:2] -= shift
+    for i in range(state.n_features):  # the chart with ρ_a ≥ 0 (a line has two)
+        o = state.offset(i)
+        if x[o] < 0.0:
+            x[o], x[o + 1] = -x[o], x[o + 1] + np.pi
+            p[o, :] *= -1.0
+            p[:, o] *= -1.0
+        x[o + 1] = np.angle(np.exp(1j * x[o + 1]))
+    return x, p
+
+
+@pytest.mark.parametrize("shift", [(300.0, -200.0), (-1000.0, 50.0)])
+def test_the_anchored_filter_does_not_depend_on_where_the_origin_lies(shift: tuple) -> None:
+    d = np.asarray(shift)
+    here, there = built((0.0, 0.0), anchored=True), built(tuple(d), anchored=True)
+    x0, p0 = _in_frame(here, np.zeros(2))
+    x1, p1 = _in_frame(there, d)
+    np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-9)
+    # The global chart does depend on it (the premise of the option).
+    g0, g1 = built((0.0, 0.0), anchored=False), built(tuple(d), anchored=False)
+    assert np.abs(to_anchored(g1)[1] - to_anchored(g0)[1]).max() > 1e-6
+
+
+def test_first_estimate_jacobians_are_the_charts_derivatives() -> None:
+    """H_f at the first estimate in the anchored chart, times ∂(ρ_a, φ)/∂(ρ, φ) at the current
+    estimate, by central differences of h(r, (ρ_a, φ)) = (ρ_a + (a − r)·n(φ), φ − θ)."""
+    rng = np.random.default_rng(9)
+    at = np.array([120.0, -45.0, 0.7])
+    anchors = at[:2] + rng.normal(size=(6, 2)) * 8.0
+    current = np.column_stack([rng.uniform(100, 150, 6), rng.uniform(-3, 3, 6)])
+    first = current + np.column_stack([rng.normal(size=6) * 0.5, rng.normal(size=6) * 0.03])
+    h_f = LINE_MODEL.predict(at, first)[2]
+    got = anchored_first_estimate_jacobians(anchors, first, current, h_f)
+    for i in range(6):
+        a = anchors[i]
+
+        def h(fa: np.ndarray, a: np.ndarray = a) -> np.ndarray:
+            n = np.array([np.cos(fa[1]), np.sin(fa[1])])
+            return np.array([fa[0] + (a - at[:2]) @ n, fa[1] - at[2]])
+
+        fa0 = np.array([first[i, 0] - a @ [np.cos(first[i, 1]), np.sin(first[i, 1])], first[i, 1]])
+        eps = 1e-6
+        d = np.column_stack([(h(fa0 + e) - h(fa0 - e)) / (2 * eps) for e in np.eye(2) * eps])
+        t = np.array([-np.sin(current[i, 1]), np.cos(current[i, 1])])
+        to_chart = np.array([[1.0, -(a @ t)], [0.0, 1.0]])  # ∂(ρ_a, φ)/∂(ρ, φ) at the current φ
+        np.testing.assert_allclose(got[i], d @ to_chart, rtol=0, atol=1e-6)
+        assert abs(got[i][0, 1] - h_f[i][0, 1]) > 1e-3  # the premise: the lever arm changed
