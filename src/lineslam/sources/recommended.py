@@ -252,6 +252,21 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # gating at the current estimate (Infinite Corridor 17.5 m). The pose NEES share stays
     # under 0.9 with every variant: the heading's overconfidence is mostly the error model's,
     # not the linearization's.
+    # The anchored line chart (ekf.line_anchors, docs/theory.md §14; issue 11, session 6) was
+    # measured and not taken. It makes the estimator consistent at building scale on a
+    # simulated 60 × 24 m (150 × 60 m) ring corridor: NEES share 0.79 → 0.99 (0.21 → 0.98,
+    # benchmarks/large_world.py), and frame-independent. On these logs at gates 0.945 / 0.95 /
+    # 0.955 (SLAM ATE m; this default at 0.95): Belgioioso 0.153 / 0.153 / 0.146 (0.126),
+    # CSAIL 0.338 / 0.260 / 0.259 (0.268), Freiburg campus 0.79 / 0.51 / 0.40 (0.994),
+    # Infinite Corridor 3.51 / 3.22 / 3.94 (2.24), Örebro 0.222 / 0.214 / 0.295 (0.224),
+    # Intel relation error 0.0305 / 0.0315 / 0.0327 (0.0315), Freiburg 079 1.07 / 1.00 / 1.83
+    # (0.201: it loses its loop after an 11° heading failure of the motion input at step 1313
+    # that this default recovers); duplicates Infinite Corridor 5.7 → 1.3–2.9%, Freiburg campus
+    # 4.3 → 0.4%. The NEES share does not rise (0.02–0.82 at 0.95): the real data's model
+    # errors remain and the anchored filter is more confident. With first_estimate_sigma_deg
+    # None as well: Belgioioso 0.075 / 0.075 / 0.071 m (NEES share 0.85 / 0.85 / 0.91), CSAIL
+    # 0.389 / 0.268 / 0.264 (0.70 / 0.91 / 0.90), but Infinite Corridor 2.87 / 12.4 / 5.5,
+    # Örebro 0.277 at all three, Freiburg 079 1.24 / 1.30 / 0.362.
     "ekf": {"jacobians": "fej", "first_estimate_sigma_deg": 0.5},
 }
 
