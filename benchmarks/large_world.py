@@ -20,7 +20,11 @@ the median position error and σ (m).
 Measured (session 6, 8 seeds, 60 × 24 m, 1.5 laps, 1,544 steps; median / min share, mean NEES):
 global 0.79 / 0.53, 7.0; anchored 0.99 / 0.96, 3.3; fej 0.82 / 0.50, 7.0; fej+anchored 0.99 /
 0.96, 3.2. With the origin 424 m away (offset 300): global 0.20, 47; fej 0.07, 1,110 (final
-error 0.49 m); anchored and fej+anchored unchanged (0.99, 3.3 / 3.2).
+error 0.49 m); anchored and fej+anchored unchanged (0.99, 3.3 / 3.2). 150 × 60 m (4 seeds):
+global 0.21, 59; anchored 0.98 (one seed 0.28), 3.5; fej 0.11, 547; fej+anchored 0.99 / 0.98,
+2.9. With the lines extracted from simulated scans (``--set sim.scans=true --set
+sim.observations=false``, 60 × 24 m, 4 seeds): global 0.60 / 0.46, 9.6; anchored 0.88 / 0.84,
+4.6; fej 0.70 / 0.35, 29; fej+anchored 0.92 / 0.87, 4.0.
 """
 
 from __future__ import annotations
