@@ -28,6 +28,7 @@ from lineslam.slam.state import (
     Linearization,
     feature_trace_bounds,
     first_estimates_augmentation_jacobian,
+    line_anchors,
 )
 
 if TYPE_CHECKING:
@@ -165,6 +166,9 @@ def _all_columns(
         at = state.linearization_pose
         if linearization == "first":
             _, h_r, h_f = model.predict(at, first)
+            if state.anchored_lines and kind == FeatureKind.LINE:
+                anchors = line_anchors(state, idx)
+                h_f = anchored_first_estimate_jacobians(anchors, first, current, h_f)
         elif linearization == "constrained":
             h_r, h_f = constrained_jacobians(kind, at, first, h_r, h_f)
         else:
@@ -221,6 +225,22 @@ def _line_terms(
     d2 = np.full((m, k), np.inf)
     np.divide(num, det, out=d2, where=det > 0.0)
     return v, s, r_aligned, d2
+
+
+def anchored_first_estimate_jacobians(
+    anchors: FloatArray, first: FloatArray, current: FloatArray, h_f: FloatArray
+) -> FloatArray:
+    """H_f (n, 2, 2) of lines in the anchored chart (state.anchor_correction) at their first
+    estimates, as the global chart's at the current estimate sees it: ∂h/∂(ρ_a, φ) at
+    (ρ_a⁰, φ⁰) with the robot at the linearization pose, times ∂(ρ_a, φ)/∂(ρ, φ) at the
+    current φ. Only the lever arm changes: −r·t(φ⁰) (global) becomes (a − r)·t(φ⁰) −
+    a·t(φ), so a first estimate's φ error Δφ costs |Δφ|·|r − a| (the robot's distance from
+    the anchor), not |Δφ|·|r| (from the world origin)."""
+    out = np.array(h_f, dtype=float)
+    t_first = np.column_stack([-np.sin(first[:, 1]), np.cos(first[:, 1])])
+    t_now = np.column_stack([-np.sin(current[:, 1]), np.cos(current[:, 1])])
+    out[:, 0, 1] += np.einsum("ij,ij->i", anchors, t_first - t_now)
+    return out
 
 
 def _some_columns(
@@ -290,9 +310,14 @@ def _possible_lines(
     # first-estimates state): the larger of the two bounds holds for either.
     at = state.linearization_pose
     x_h, y_h = max((x, y), (float(at[0]), float(at[1])), key=lambda p: p[0] ** 2 + p[1] ** 2)
+    lever_term = 4.0 + x_h * x_h + y_h * y_h
+    if state.anchored_lines:  # |(a − r)·t(φ⁰) − a·t(φ)| ≤ |r| + 2|a| (the anchored FEJ lever)
+        lever_term = 4.0 + np.square(
+            np.hypot(x_h, y_h) + 2.0 * np.hypot(*line_anchors(state, idx).T)
+        )
     p_rr = state.pose_covariance
     trace_rr = p_rr[0, 0] + p_rr[1, 1] + p_rr[2, 2]  # np.trace's sum, without its dispatch
-    tr_s = (4.0 + x_h * x_h + y_h * y_h) * (trace_rr + feature_trace_bounds(state, idx))
+    tr_s = lever_term * (trace_rr + feature_trace_bounds(state, idx))
     tr_s = (r[:, 0, 0] + r[:, 1, 1])[:, None] + tr_s  # (m, n)
     tr_s *= _BOUND_SLACK * judged_below
     z = np.asarray(z, dtype=float).reshape(-1, 2)
