@@ -10,7 +10,9 @@ Columns: SE(2)-aligned ATE (m); RPE over 10 m of reference path (m, deg); the sh
 whose pose NEES against the reference lies inside the 99% χ²(3) bound (unaligned: the
 reference anchored at the run's first pose, which the drift logs share with the reference);
 features; duplicate walls (lines within 2σ of each other whose extents overlap, as a share of
-the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies show too); loop
+the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies show too;
+``dup joint`` takes the σ of the two lines' separation, Pa + Pb − Pab − Pba, instead of the
+marginals' Pa + Pb: two lines placed from nearby poses share the pose's error); loop
 closures (associations to a line last seen more than 30 s before); copies fused into an older
 line (``association.fuse``, slam/fuse.py); run time. Intel adds
 Kümmerle's relation error (m). The references are grid-SLAM results, not truth: on Intel
@@ -196,6 +198,9 @@ def run_one(task: Task) -> dict:
         "duplicates_floor": duplicate_fraction(
             result.map, duplicate_walls(result.map, 2.0, floor=(0.1, np.deg2rad(2.0)))
         ),
+        "duplicates_joint": duplicate_fraction(
+            result.map, duplicate_walls(result.map, 2.0, joint=True)
+        ),
         "loop_closures": counter.closures,
         "loop_closure_steps": counter.steps,
         "fused": len(fused),
@@ -253,7 +258,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES |"
         + ref_head
-        + " features | dup | dup+ | loops | fused | rel m | time s |"
+        + " features | dup | dup+ | dup joint | loops | fused | rel m | time s |"
     )
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
@@ -280,6 +285,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _fmt(r["features"]),
                     _fmt(r["duplicates"], 2),
                     _fmt(r["duplicates_floor"], 2),
+                    _fmt(r.get("duplicates_joint"), 2),
                     _fmt(r["loop_closures"]),
                     _fmt(r.get("fused")),
                     _fmt(r.get("relation_m")),

@@ -117,6 +117,69 @@ def test_an_overconfident_copy_shows_only_with_a_floor() -> None:
     assert duplicate_walls(snap, 2.0, floor=(0.1, np.deg2rad(2.0))) == [(10, 11)]
 
 
+def _correlated(snap: MapSnapshot, shared_sigma: float, own_sigma: float) -> MapSnapshot:
+    """The same lines, each with a shared error (one pose placed them all: σ ``shared_sigma``
+    on ρ, a fifth of it on φ, fully correlated across lines) plus its own (``own_sigma``)."""
+    k = len(snap)
+    shared = np.diag([shared_sigma**2, (shared_sigma / 5.0) ** 2])
+    own = np.diag([own_sigma**2, (own_sigma / 5.0) ** 2])
+    joint = np.kron(np.ones((k, k)), shared) + np.kron(np.eye(k), own)
+    return MapSnapshot(
+        ids=snap.ids,
+        kinds=snap.kinds,
+        values=snap.values,
+        covariances=np.tile(shared + own, (k, 1, 1)),
+        extents=snap.extents,
+        observed=snap.observed,
+        truth_ids=snap.truth_ids,
+        joint_covariance=joint,
+    )
+
+
+def test_two_parallel_walls_placed_by_one_uncertain_pose_are_not_a_duplicate_jointly() -> None:
+    # A corridor's two faces of a recess 0.3 m apart, both 1 m uncertain (far from the
+    # origin) through the same pose error, each known to 2 cm relative to the other's place.
+    snap = _correlated(
+        _lines_map([(20.0, 0.0), (20.3, 0.0)], [(0.0, 4.0), (0.0, 4.0)], sigma=0.0),
+        shared_sigma=1.0,
+        own_sigma=0.02,
+    )
+    assert duplicate_walls(snap, 2.0) == [(10, 11)]  # the marginals cannot tell them apart
+    assert duplicate_walls(snap, 2.0, joint=True) == []  # 0.3 m is ~10σ of the separation
+
+
+def test_a_known_duplicate_is_found_jointly_whatever_the_correlation() -> None:
+    for shared in (0.0, 1.0):
+        snap = _correlated(
+            _lines_map([(20.0, 0.0), (20.02, 0.0)], [(0.0, 4.0), (1.0, 3.0)], sigma=0.0),
+            shared_sigma=shared,
+            own_sigma=0.02,
+        )
+        assert duplicate_walls(snap, 2.0, joint=True) == [(10, 11)]
+        assert duplicate_walls(snap, 2.0) == [(10, 11)]
+
+
+def test_the_joint_test_uses_the_cross_terms_in_the_other_chart_too() -> None:
+    # ρ ≈ 0: one line written (0.01, 0) and (0.005, π). Their shared error enters the two
+    # charts with opposite signs on ρ, so the difference of ρ_a and −ρ_b doubles it.
+    base = _lines_map([(0.01, 0.0), (0.005, np.pi)], [(0.0, 2.0), (-2.0, 0.0)], sigma=0.0)
+    snap = _correlated(base, shared_sigma=1.0, own_sigma=0.002)
+    assert duplicate_walls(snap, 2.0, joint=True) == [(10, 11)]
+    far = _correlated(
+        _lines_map([(0.01, 0.0), (0.2, np.pi)], [(0.0, 2.0), (-2.0, 0.0)], sigma=0.0),
+        shared_sigma=0.05,
+        own_sigma=0.002,
+    )
+    # 0.21 m apart (ρ_a + ρ_b) against a σ of the difference ≈ 2 × 0.05 m: 2.1σ, not a copy.
+    assert duplicate_walls(far, 2.0, joint=True) == []
+
+
+def test_the_joint_test_needs_the_joint_covariance() -> None:
+    snap = _lines_map([(2.0, 0.0), (2.01, 0.0)], [(0.0, 4.0), (0.0, 4.0)], sigma=0.02)
+    with pytest.raises(ValueError, match="joint_covariance"):
+        duplicate_walls(snap, 2.0, joint=True)
+
+
 def test_a_group_of_three_copies_counts_two_redundant_lines() -> None:
     snap = _lines_map([(2.0, 0.0)] * 3 + [(5.0, 0.0)], [(0.0, 4.0)] * 4, sigma=0.02)
     pairs = duplicate_walls(snap, 2.0)

@@ -561,15 +561,21 @@ def duplicate_walls(
     sigmas: float = 2.0,
     min_overlap_m: float = 0.0,
     floor: tuple[float, float] | None = None,
+    joint: bool = False,
 ) -> list[tuple[int, int]]:
     """Pairs of confirmed line features (ids) that look like two copies of one wall.
 
     Two lines are copies when their difference (ρ, φ) is within ``sigmas`` standard deviations
-    of each other — Mahalanobis distance under the sum of their marginal covariances
-    (cross-correlations ignored), optionally plus a per-axis σ ``floor``² (m, rad) so that
-    overconfident features cannot hide an obvious copy — and when their observed extents,
-    projected on the first line, overlap by more than ``min_overlap_m``. Lines whose normals
-    point opposite ways (two faces of a thin wall, or ρ ≈ 0) are compared in one chart."""
+    of zero, and their observed extents, projected on the first line, overlap by more than
+    ``min_overlap_m``. The difference's covariance is the sum of the two marginal
+    covariances, cross-correlations ignored (the default), or with ``joint`` the covariance
+    of the difference itself, Pa + Pb − Pab − Pba (the snapshot's ``joint_covariance``): two
+    lines mapped from nearby poses share the pose's error, so their separation is known far
+    better than either line's place. Optionally a per-axis σ ``floor``² (m, rad) is added so
+    that overconfident features cannot hide an obvious copy. Lines whose normals point
+    opposite ways (two faces of a thin wall, or ρ ≈ 0) are compared in one chart."""
+    if joint and snapshot.joint_covariance is None:
+        raise ValueError("duplicate_walls(joint=True) needs a snapshot with joint_covariance")
     is_line = snapshot.kinds == FeatureKind.LINE
     idx = np.flatnonzero(is_line & np.all(np.isfinite(snapshot.extents), axis=(1, 2)))
     out: list[tuple[int, int]] = []
@@ -582,10 +588,11 @@ def duplicate_walls(
         for b in idx[a_pos + 1 :]:
             rho_b, phi_b = snapshot.values[b]
             dphi = float(wrap_angle(phi_b - phi_a))
+            sign = 1.0
             if abs(dphi) > np.pi / 2:  # the same line in the other chart: (−ρ, φ + π)
-                rho_b, dphi = -rho_b, float(wrap_angle(dphi - np.pi))
+                rho_b, dphi, sign = -rho_b, float(wrap_angle(dphi - np.pi)), -1.0
             diff = np.array([rho_b - rho_a, dphi])
-            s = snapshot.covariances[a] + snapshot.covariances[b] + extra
+            s = _difference_covariance(snapshot, int(a), int(b), sign, joint) + extra
             try:
                 d2 = float(diff @ np.linalg.solve(s, diff))
             except np.linalg.LinAlgError:
@@ -597,6 +604,20 @@ def duplicate_walls(
             if overlap > min_overlap_m:
                 out.append((int(snapshot.ids[a]), int(snapshot.ids[b])))
     return out
+
+
+def _difference_covariance(
+    snapshot: MapSnapshot, a: int, b: int, sign: float, joint: bool
+) -> FloatArray:
+    """Covariance of J·f_b − f_a, J = diag(sign, 1): marginals only, or with the cross terms."""
+    if not joint:  # the metric as it always was (the ρφ term's chart sign ignored too)
+        return snapshot.covariances[a] + snapshot.covariances[b]
+    j = np.diag([sign, 1.0])
+    assert snapshot.joint_covariance is not None
+    p = snapshot.joint_covariance
+    p_ab = p[2 * a : 2 * a + 2, 2 * b : 2 * b + 2]
+    cov = snapshot.covariances[a] + j @ snapshot.covariances[b] @ j - p_ab @ j - j @ p_ab.T
+    return 0.5 * (cov + cov.T)
 
 
 def duplicate_fraction(snapshot: MapSnapshot, pairs: list[tuple[int, int]]) -> float:

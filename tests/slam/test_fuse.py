@@ -283,3 +283,26 @@ def test_axis_neighbours_fall_back_to_all_pairs_on_non_finite_input() -> None:
     fa, fb = axis_neighbours(np.array([0.1, np.nan, 0.2]), np.full(3, 0.01), 0.0)
     ia, ib = np.triu_indices(3, 1)
     assert np.array_equal(fa, ia) and np.array_equal(fb, ib)
+
+
+@pytest.mark.parametrize("offset_rho", [0.0, 1.0])
+def test_the_benchmarks_joint_duplicate_test_is_the_fusions_on_the_final_map(
+    offset_rho: float,
+) -> None:
+    # The final map's joint covariance (snapshot(joint=True)) gives the benchmark's joint
+    # test the same D² as the filter's own pair test: a copy is one, a wall 1 m away (the
+    # drift is 0.2 m) is not.
+    from lineslam.evaluate import duplicate_walls
+    from lineslam.slam.telemetry import snapshot
+
+    state, _ = drifted_copy(offset_rho=offset_rho)
+    snap = snapshot(state, joint=True)
+    assert snap.joint_covariance is not None
+    np.testing.assert_allclose(
+        snap.joint_covariance[2:4, 2:4], snap.covariances[1], rtol=1e-12, atol=1e-15
+    )
+    d2, _ = pair_distances(state, np.array([0]), np.array([1]))
+    found = duplicate_walls(snap, 2.0, joint=True)
+    assert (found == [tuple(int(i) for i in snap.ids)]) == bool(d2[0] <= 4.0)
+    assert bool(d2[0] <= 4.0) == (offset_rho == 0.0)
+    assert snapshot(state).joint_covariance is None

@@ -484,7 +484,7 @@ class Slam:
             self.config,
             source_name,
             self._truth,
-            self.snapshot() if self.state is not None else empty_map(),
+            snapshot(self.state, joint=True) if self.state is not None else empty_map(),
             self.truth_map,
             scored_counts(self.hypotheses, self.counts),
             self._observed_truth,

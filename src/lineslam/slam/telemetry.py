@@ -38,6 +38,9 @@ class MapSnapshot:
     observed: np.ndarray  # (n,) times observed
     truth_ids: np.ndarray  # (n,) true landmark each was created from (−1: unknown)
     tentative: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # (t, 2) lines
+    #: (2n, 2n) joint covariance of the features above, cross terms included (the run's final
+    #: map only: the σ of two lines' separation needs their cross covariance; None: not kept).
+    joint_covariance: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -172,8 +175,9 @@ class Result:
 # -- the map as the outside sees it ---------------------------------------------------------
 
 
-def snapshot(state: JointState) -> MapSnapshot:
-    """The confirmed map of ``state`` now (tentative lines only as their values)."""
+def snapshot(state: JointState, joint: bool = False) -> MapSnapshot:
+    """The confirmed map of ``state`` now (tentative lines only as their values); ``joint``
+    also keeps the confirmed features' joint covariance (O(n²) memory: final maps only)."""
     everything = state.features
     keep = [i for i, f in enumerate(everything) if f.confirmed]
     tentative = (
@@ -205,7 +209,14 @@ def snapshot(state: JointState) -> MapSnapshot:
         observed=table[:, 2].copy(),
         truth_ids=table[:, 3].copy(),
         tentative=state.feature_values(tentative).reshape(-1, 2),
+        joint_covariance=_joint_covariance(state, keep) if joint else None,
     )
+
+
+def _joint_covariance(state: JointState, keep: list[int]) -> FloatArray:
+    idx = np.asarray(keep, dtype=int)
+    rows = (JointState.offset(0) + 2 * idx[:, None] + np.arange(2)).ravel()
+    return state.covariance_block(rows)
 
 
 def empty_map() -> MapSnapshot:
