@@ -12,7 +12,10 @@ reference anchored at the run's first pose, which the drift logs share with the 
 features; duplicate walls (lines within 2σ of each other whose extents overlap, as a share of
 the map's lines; ``dup+`` adds a σ floor of 0.1 m / 2° so overconfident copies show too;
 ``dup joint`` takes the σ of the two lines' separation, Pa + Pb − Pab − Pba, instead of the
-marginals' Pa + Pb: two lines placed from nearby poses share the pose's error); loop
+marginals' Pa + Pb: two lines placed from nearby poses share the pose's error; ``dup ref``
+trusts neither the filter's map nor its σ: each line's own sightings placed by the reference
+poses, two lines within 5 cm and 1° of each other whose placed segments overlap are one wall,
+evaluate.reference_duplicates — the reference's own error is ≤ 2.6 cm / 0.46° per pose); loop
 closures (associations to a line last seen more than 30 s before); copies fused into an older
 line (``association.fuse``, slam/fuse.py); run time. Intel adds
 Kümmerle's relation error (m). The references are grid-SLAM results, not truth: on Intel
@@ -136,6 +139,7 @@ def run_one(task: Task) -> dict:
 
     from lineslam.config import load_config, merge_overrides
     from lineslam.evaluate import (
+        LineSightings,
         LoopClosureCounter,
         anchor_to_start,
         ate_rmse_aligned,
@@ -143,6 +147,7 @@ def run_one(task: Task) -> dict:
         duplicate_walls,
         interpolate_poses,
         nees_inside_fraction,
+        reference_duplicates,
         relation_errors,
         rpe_over_distance,
         truth_at_steps,
@@ -170,10 +175,12 @@ def run_one(task: Task) -> dict:
     config = load_config(None, overrides, base=recommended_config(kind, path))
     counter = LoopClosureCounter(30.0)
     fused: list[int] = []
+    sightings = LineSightings()
 
     def on_step(step: Any) -> None:
         counter.add(step.stamp, step.associations[:, 1])
         fused.extend(step.fused_feature_ids)
+        sightings.add(step)
 
     started = time.perf_counter()
     result, tracks = run_source_tracked(path, kind, config, on_step=on_step)
@@ -200,6 +207,9 @@ def run_one(task: Task) -> dict:
         ),
         "duplicates_joint": duplicate_fraction(
             result.map, duplicate_walls(result.map, 2.0, joint=True)
+        ),
+        "duplicates_ref": duplicate_fraction(
+            result.map, reference_duplicates(result.map, sightings.by_feature, ref)
         ),
         "loop_closures": counter.closures,
         "loop_closure_steps": counter.steps,
@@ -258,7 +268,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| building | way | ATE m | RPE10 m | RPE10 ° | NEES≤99% | mean NEES |"
         + ref_head
-        + " features | dup | dup+ | dup joint | loops | fused | rel m | time s |"
+        + " features | dup | dup+ | dup joint | dup ref | loops | fused | rel m | time s |"
     )
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
@@ -286,6 +296,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _fmt(r["duplicates"], 2),
                     _fmt(r["duplicates_floor"], 2),
                     _fmt(r.get("duplicates_joint"), 2),
+                    _fmt(r.get("duplicates_ref"), 2),
                     _fmt(r["loop_closures"]),
                     _fmt(r.get("fused")),
                     _fmt(r.get("relation_m")),

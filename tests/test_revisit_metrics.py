@@ -8,16 +8,18 @@ import pytest
 from scipy.stats import chi2
 
 from lineslam.evaluate import (
+    LineSightings,
     LoopClosureCounter,
     anchor_to_start,
     duplicate_fraction,
     duplicate_walls,
     nees_inside_fraction,
     path_lengths,
+    reference_duplicates,
     rpe_over_distance,
 )
 from lineslam.features.base import FeatureKind
-from lineslam.geometry import compose
+from lineslam.geometry import compose, inverse, transform_points
 from lineslam.slam.telemetry import MapSnapshot
 
 
@@ -178,6 +180,105 @@ def test_the_joint_test_needs_the_joint_covariance() -> None:
     snap = _lines_map([(2.0, 0.0), (2.01, 0.0)], [(0.0, 4.0), (0.0, 4.0)], sigma=0.02)
     with pytest.raises(ValueError, match="joint_covariance"):
         duplicate_walls(snap, 2.0, joint=True)
+
+
+def _seen_from(pose: np.ndarray, world_segment: np.ndarray) -> np.ndarray:
+    """A world segment's end points in the frame of a robot at ``pose``."""
+    return transform_points(inverse(pose)[0], np.asarray(world_segment, dtype=float))
+
+
+#: Reference poses of three steps (the robot drives along and turns a little).
+REF = np.array([[0.0, 0.0, 0.0], [2.0, 0.5, 0.1], [4.0, -0.3, -0.2]])
+
+
+def test_a_copy_the_filter_placed_two_metres_from_its_twin_is_one_wall_by_the_reference() -> None:
+    # One wall x = 6, y ∈ [0, 4], seen at steps 0 and 1 (feature 10) and at step 2 (feature
+    # 11, a revisit not recognized: the filter put it 2 m away and is sure of both).
+    wall = np.array([[6.0, 0.0], [6.0, 4.0]])
+    snap = _lines_map([(6.0, 0.0), (8.0, 0.0)], [(0.0, 4.0), (0.5, 3.5)], sigma=0.02)
+    sightings = {
+        10: [(0, _seen_from(REF[0], wall)), (1, _seen_from(REF[1], wall))],
+        11: [(2, _seen_from(REF[2], wall[:, :] + [[0.0, 0.5], [0.0, -0.5]]))],
+    }
+    assert duplicate_walls(snap, 2.0) == []  # the filter's map does not show it
+    assert reference_duplicates(snap, sightings, REF) == [(10, 11)]
+
+
+def test_two_parallel_walls_are_not_one_by_the_reference_however_uncertain_the_map() -> None:
+    # Two walls 0.3 m apart (a recess), mapped far from the origin with σ 1 m each: the
+    # marginal test counts them, the reference-placed sightings are 0.3 m apart.
+    near, far = np.array([[6.0, 0.0], [6.0, 4.0]]), np.array([[6.3, 0.0], [6.3, 4.0]])
+    snap = _lines_map([(6.0, 0.0), (6.3, 0.0)], [(0.0, 4.0), (0.0, 4.0)], sigma=1.0)
+    sightings = {10: [(0, _seen_from(REF[0], near))], 11: [(1, _seen_from(REF[1], far))]}
+    assert duplicate_walls(snap, 2.0) == [(10, 11)]
+    assert reference_duplicates(snap, sightings, REF) == []
+    # ... nor are collinear pieces side by side, or a wall and one 3° to it.
+    beside = np.array([[6.0, 4.5], [6.0, 7.0]])
+    sightings[11] = [(1, _seen_from(REF[1], beside))]
+    assert reference_duplicates(snap, sightings, REF) == []
+    turned = np.array([[6.0, 0.0], [6.0 + 4.0 * np.tan(np.deg2rad(3.0)), 4.0]])
+    sightings[11] = [(1, _seen_from(REF[1], turned))]
+    assert reference_duplicates(snap, sightings, REF) == []
+    # A step without a reference pose places nothing.
+    sightings[11] = [(1, _seen_from(REF[1], near))]
+    assert reference_duplicates(snap, sightings, REF) == [(10, 11)]
+    unknown = REF.copy()
+    unknown[1] = np.nan
+    assert reference_duplicates(snap, sightings, unknown) == []
+
+
+def test_line_sightings_keep_updates_creations_and_tentative_sightings_by_feature() -> None:
+    from types import SimpleNamespace
+
+    from lineslam.records import LineObservations
+
+    ends = np.arange(3 * 4, dtype=float).reshape(3, 2, 2)
+    lines = LineObservations(0.0, np.zeros((3, 2)), np.zeros((3, 2, 2)), ends)
+    log = LineSightings()
+    # Observation 3 is a point (lines come first in the associations): not a line sighting.
+    log.add(
+        SimpleNamespace(
+            observations=lines,
+            associations=np.array([[0, 7], [3, 9]]),
+            line_sightings=np.array([[1, 8], [2, 7]]),
+        )
+    )
+    log.add(SimpleNamespace(observations=None, associations=np.zeros((0, 2), dtype=int)))
+    log.add(
+        SimpleNamespace(
+            observations=lines,
+            associations=np.array([[2, 8]]),
+            line_sightings=np.zeros((0, 2), dtype=int),
+        )
+    )
+    assert sorted(log.by_feature) == [7, 8]
+    assert [(k, e.tolist()) for k, e in log.by_feature[7]] == [
+        (0, ends[0].tolist()),
+        (0, ends[2].tolist()),
+    ]
+    assert [k for k, _ in log.by_feature[8]] == [0, 2]
+    assert log.steps == 3
+
+
+def test_every_sighting_of_a_simulated_run_is_kept_and_it_maps_each_wall_once() -> None:
+    from lineslam.config import load_config
+    from lineslam.evaluate import truth_at_steps
+    from lineslam.jobs.runner import run
+    from lineslam.sim import SimulatedSource
+
+    cfg = load_config(None, {"sim": {"laps": 1.0}, "map": {"min_observations": 3}})
+    log = LineSightings()
+    result = run(SimulatedSource(cfg.sim), cfg, source_kind="sim", on_step=log.add)
+    lines = result.map.kinds == FeatureKind.LINE
+    assert lines.sum() > 10 and log.steps == result.steps
+    # Each confirmed line's sightings — the tentative ones included — are all there.
+    kept = [len(log.by_feature.get(int(i), [])) for i in result.map.ids[lines]]
+    assert kept == result.map.observed[lines].tolist()
+    assert reference_duplicates(result.map, log.by_feature, truth_at_steps(result)) == []
+    # Two features standing for one true wall would be found: give one's sightings to another.
+    a, b = (int(i) for i in result.map.ids[lines][:2])
+    log.by_feature[b] = log.by_feature[a]
+    assert (a, b) in reference_duplicates(result.map, log.by_feature, truth_at_steps(result))
 
 
 def test_a_group_of_three_copies_counts_two_redundant_lines() -> None:

@@ -19,7 +19,7 @@ from lineslam.slam.telemetry import nees, pose_errors
 
 if TYPE_CHECKING:
     from lineslam.records import TruthMap
-    from lineslam.slam.telemetry import MapSnapshot, Result
+    from lineslam.slam.telemetry import MapSnapshot, Result, StepOutput
 
 
 # -- trajectories ---------------------------------------------------------------------------
@@ -638,6 +638,84 @@ def duplicate_fraction(snapshot: MapSnapshot, pairs: list[tuple[int, int]]) -> f
     members = set(parent)
     groups = {root(i) for i in members}
     return (len(members) - len(groups)) / n_lines
+
+
+class LineSightings:
+    """Every line sighting of a run, by feature: (step, the segment's end points in the robot
+    frame), from each StepOutput's line associations and ``line_sightings`` (creations and
+    tentative sightings) — what :func:`reference_duplicates` places with the reference."""
+
+    def __init__(self) -> None:
+        self.by_feature: dict[int, list[tuple[int, FloatArray]]] = {}
+        self.steps = 0
+
+    def add(self, step: StepOutput) -> None:
+        lines = step.observations
+        k, self.steps = self.steps, self.steps + 1
+        if lines is None or len(lines) == 0:
+            return
+        pairs = np.concatenate([step.associations.reshape(-1, 2), step.line_sightings])
+        for obs, fid in pairs[pairs[:, 0] < len(lines)].tolist():
+            self.by_feature.setdefault(int(fid), []).append((k, lines.endpoints[obs].copy()))
+
+
+def _placed_fit(
+    seen: list[tuple[int, FloatArray]], reference: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """A line's sightings placed by the reference poses of their steps: the length-weighted
+    total-least-squares line (centroid, unit normal) and the placed end points (2k, 2)."""
+    placed, weights = [], []
+    for k, ends in seen:
+        pose = reference[k] if k < len(reference) else np.full(3, np.nan)
+        length = float(np.linalg.norm(ends[1] - ends[0]))
+        if not np.all(np.isfinite(pose)) or length <= 0.0:
+            continue
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        placed.append(ends @ np.array([[c, s], [-s, c]]) + pose[:2])
+        weights += [length, length]
+    if not placed:
+        return None
+    points, w = np.concatenate(placed), np.array(weights)
+    centre = w @ points / w.sum()
+    q = points - centre
+    _, vectors = np.linalg.eigh((w[:, None] * q).T @ q)
+    return centre, vectors[:, 0], points
+
+
+def reference_duplicates(
+    snapshot: MapSnapshot,
+    sightings: dict[int, list[tuple[int, FloatArray]]],
+    reference: FloatArray,
+    max_separation_m: float = 0.05,
+    max_angle_deg: float = 1.0,
+) -> list[tuple[int, int]]:
+    """Pairs of confirmed lines (ids) that are one physical wall by the reference: each line's
+    own sightings (:class:`LineSightings`), placed by the reference poses of their steps
+    (``reference`` (K, 3), NaN where unknown) rather than the filter's, fitted as a line; two
+    fits within ``max_angle_deg``, whose placed segments overlap along the wall, and less than
+    ``max_separation_m`` apart at the middle of the overlap are copies. Unlike
+    :func:`duplicate_walls` this does not trust the filter's map or covariance: a copy that
+    the filter placed metres from its twin (a revisit not recognized) counts, two walls that
+    its σ cannot tell apart do not. Lines with no placeable sighting are left out."""
+    ids = snapshot.ids[snapshot.kinds == FeatureKind.LINE]
+    fits = {int(i): _placed_fit(sightings.get(int(i), []), reference) for i in ids}
+    kept = [(i, f) for i, f in fits.items() if f is not None]
+    if len(kept) < 2:
+        return []
+    normals = np.array([f[1] for _, f in kept])
+    aligned = np.abs(normals @ normals.T) >= np.cos(np.deg2rad(max_angle_deg))
+    out: list[tuple[int, int]] = []
+    for a, b in zip(*np.nonzero(np.triu(aligned, 1)), strict=True):
+        (id_a, (centre_a, normal_a, pts_a)), (id_b, (centre_b, normal_b, pts_b)) = kept[a], kept[b]
+        along = np.array([-normal_a[1], normal_a[0]])
+        t_a, t_b = (pts_a - centre_a) @ along, (pts_b - centre_a) @ along
+        lo, hi = max(t_a.min(), t_b.min()), min(t_a.max(), t_b.max())
+        if hi <= lo:
+            continue
+        middle = centre_a + 0.5 * (lo + hi) * along
+        if abs(float((middle - centre_b) @ normal_b)) <= max_separation_m:
+            out.append((min(id_a, id_b), max(id_a, id_b)))
+    return out
 
 
 class LoopClosureCounter:

@@ -151,6 +151,15 @@ class MapKeeper:
         self._new_tentative_gate = new_tentative_gate(config)
         self.landmark_feature: dict[int, int] = {}  # known association: landmark id → feature id
         self.deleted: list[int] = []  # ids of the features deleted so far
+        #: (observation, feature id) of the lines created or sighted while tentative since the
+        #: last take_line_sightings (the updates of confirmed lines are the step's pairs).
+        self.line_sightings: list[tuple[int, int]] = []
+
+    def take_line_sightings(self) -> np.ndarray:
+        """The line sightings kept by new_lines since the last call (m, 2), then forgets them."""
+        out = np.array(self.line_sightings, dtype=int).reshape(-1, 2)
+        self.line_sightings = []
+        return out
 
     # -- augmentation -------------------------------------------------------------------------
 
@@ -239,7 +248,9 @@ class MapKeeper:
         """
         min_obs, new = self.config.map.min_observations, still_new(state, lines, new, self.config)
         if min_obs <= 1:
-            return self.add_lines(state, lines, new, step)
+            ids = self.add_lines(state, lines, new, step)
+            self.line_sightings += zip(new, ids, strict=True)
+            return ids
         confirmed_now: list[int] = []
         fresh = list(new)
         tentative = state.indices_of_kind(FeatureKind.LINE, confirmed=False)
@@ -262,6 +273,7 @@ class MapKeeper:
                 j = int(compat.feature_indices[col])
                 info = state.features[j]
                 sightings = info.sighted(step)
+                self.line_sightings.append((fresh[r], info.id))
                 grow_extents(state, lines, [(fresh[r], j)])
                 if sightings >= min_obs:
                     info.confirmed = True
@@ -271,7 +283,8 @@ class MapKeeper:
             # counted): a second, small batch after the scan's main update.
             confirm_with_pairs(state, [(compat, confirming)], self.config)
             fresh = [fresh[r] for r in assoc.new]
-        self.add_lines(state, lines, fresh, step, confirmed=False)
+        ids = self.add_lines(state, lines, fresh, step, confirmed=False)
+        self.line_sightings += zip(fresh, ids, strict=True)
         return confirmed_now
 
     def drop_stale_tentatives(self, state: JointState, step: int) -> None:

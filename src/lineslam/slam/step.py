@@ -255,8 +255,7 @@ class Slam:
 
     @property
     def icp_counts(self) -> Counter[str]:
-        """Scan-matching outcomes: "icp" / "scan_to_map" for used matches, else the reason of
-        the fallback."""
+        """Scan-matching outcomes: "icp" / "scan_to_map" if used, else the fallback's reason."""
         return self.motion.icp.counts + self.motion.scan_to_map.counts
 
     @property
@@ -468,6 +467,7 @@ class Slam:
             timings=timings,
             deleted_feature_ids=list(step.deleted),
             fused_feature_ids=list(step.fused),
+            line_sightings=self.mapper.take_line_sightings(),
             motion_source=motion_source,
         )
         if self.history:

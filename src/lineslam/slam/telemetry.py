@@ -74,6 +74,9 @@ class StepOutput:
     #: Duplicate copies fused into an older line at this step (slam/fuse.py), and deleted.
     fused_feature_ids: list[int] = field(default_factory=list)
     motion_source: str = "odometry"  # "icp" when the step's motion came from scan matching
+    #: (observation, feature id) of line sightings that made a new line or sighted a tentative
+    #: one (``associations`` holds the updates of confirmed features).
+    line_sightings: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
 
 
 @dataclass
