@@ -234,6 +234,16 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # None brings the Infinite Corridor's duplicates under 5%: 20 of the 37 pairs the metric
         # counts there are parallel walls 1–4.5 m apart, 8–250σ apart under the joint covariance
         # (the metric uses the marginals, σρ 1–2 m there; /work/coord/s5/dups).
+        # Counted by the reference instead (benchmarks/buildings.py "dup ref": each line's own
+        # sightings placed by the reference poses; session 6, /work/coord/s6/dups), 3 of those 37
+        # are one wall, and the map holds 49 real copies (7.3%; 10.2–12.5% at the other gates,
+        # Freiburg campus 6.0–9.6%, the other five ≤ 2.1%): 44 made > 100 steps after their twin,
+        # a median 2.06 m from it in the map — returns not recognized, out of reach of the fusion.
+        # Measured at the five gates and not taken (SLAM ATE m, Freiburg campus / Infinite
+        # Corridor / Freiburg 079): fuse_confidence 0.9999: 0.847–1.44 / 1.94–5.53; revisit
+        # search σxy 1.0 m: unchanged / 2.26–7.8 / 1.07 at 0.94; 3.0 m: unchanged / 3.78–15.9 /
+        # 0.775–3.81; with map.keep_unseen_after_steps 50 and σxy 1.0 m: 1.3–3.31 / 2.75–4.57 /
+        # 0.212–1.66 (Freiburg campus's copies 9.6 → 13.0% at 0.95).
         "fuse": True,
     },
     # The first-estimates Jacobian EKF (Huang, Mourikis & Roumeliotis 2010; docs/theory.md
