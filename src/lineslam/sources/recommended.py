@@ -243,7 +243,9 @@ _REAL_ODOMETRY: dict[str, Any] = {
         # Corridor / Freiburg 079): fuse_confidence 0.9999: 0.847–1.44 / 1.94–5.53; revisit
         # search σxy 1.0 m: unchanged / 2.26–7.8 / 1.07 at 0.94; 3.0 m: unchanged / 3.78–15.9 /
         # 0.775–3.81; with map.keep_unseen_after_steps 50 and σxy 1.0 m: 1.3–3.31 / 2.75–4.57 /
-        # 0.212–1.66 (Freiburg campus's copies 9.6 → 13.0% at 0.95).
+        # 0.212–1.66 (Freiburg campus's copies 9.6 → 13.0% at 0.95); revisit_min_pairs 2:
+        # 1.06–1.56 (1.08 at 0.95) / 2.85–4.75 (4.75 at 0.95) / 0.116–0.21, with
+        # revisit_verify_gain_m 3.0 on top: same / 2.24–4.68 / 0.195–0.302.
         "fuse": True,
     },
     # The first-estimates Jacobian EKF (Huang, Mourikis & Roumeliotis 2010; docs/theory.md
