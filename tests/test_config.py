@@ -21,6 +21,10 @@ from lineslam.errors import ConfigError
         ({"stage": "mapping"}, "stage"),
         ({"map": {"min_observations": 0}}, "map.min_observations"),
         ({"motion": {"speed": 1}}, "motion.speed"),
+        # Finite but absurd: it would overflow where the filter squares it (a fuzzed config).
+        ({"ekf": {"first_estimate_lever_m": 1e300}}, "first_estimate_lever_m"),
+        ({"ekf": {"first_estimate_sigma_deg": 1e5}}, "ekf.first_estimate_sigma_deg"),
+        ({"extraction": {"range_sigma_m": 1e200}}, "range_sigma_m"),
     ],
 )
 def test_bad_values_are_rejected_with_one_line(overrides: dict, key: str) -> None:

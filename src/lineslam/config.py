@@ -11,24 +11,21 @@ from typing import Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from lineslam.errors import ConfigError
 from lineslam.frontend.icp import IcpParams
 from lineslam.frontend.icp_failure import IcpRecoveryParams
 from lineslam.frontend.line_extraction import LineExtractionParams
 from lineslam.frontend.scan_to_map import ScanToMapParams
+from lineslam.settings import Settings
 from lineslam.sim.robot import SimConfig
 from lineslam.sources.base import SourceOptions
 
 Stage = Literal["predict", "augment", "slam"]
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-
-class MotionConfig(_Section):
+class MotionConfig(Settings):
     """Odometry noise: σ per step, optionally growing with distance and rotation travelled.
 
     σ_xy = sigma_xy_m + xy_per_m · d,   σ_θ = sigma_theta_deg + theta_per_rad_deg · |Δθ|
@@ -105,7 +102,7 @@ class MotionConfig(_Section):
         return np.diag([var_xy, var_xy, var_th])
 
 
-class AssociationConfig(_Section):
+class AssociationConfig(Settings):
     """Mahalanobis gating at the χ²(2) quantile of ``confidence`` (the lab's chi_thres).
 
     An observation that passes no gate becomes a new feature only when it is also outside the
@@ -204,7 +201,7 @@ class AssociationConfig(_Section):
     known_outlier_confidence: float | None = Field(None, gt=0.0, lt=1.0)
 
 
-class MapConfig(_Section):
+class MapConfig(Settings):
     """Tentative features and deletion.
 
     Lines only: a new line enters the joint state (x and P) at its first sighting, as a
@@ -246,7 +243,7 @@ class MapConfig(_Section):
     occlusion_margin_m: float = Field(0.3, gt=0.0)
 
 
-class PointsConfig(_Section):
+class PointsConfig(Settings):
     """Point landmarks associated without ids (``association.known`` off, or id −1).
 
     Only point code reads this section, so line SLAM is unaffected by it. ``None`` fields fall
@@ -393,7 +390,7 @@ class PointsConfig(_Section):
     hypothesis_view_fov_deg: float = Field(360.0, gt=0.0, le=360.0)
 
 
-class EkfConfig(_Section):
+class EkfConfig(Settings):
     """Where the filter evaluates its measurement Jacobians.
 
     ``standard``: at the current estimate. ``fej``: the first-estimates Jacobian EKF (Huang,
@@ -425,7 +422,7 @@ class EkfConfig(_Section):
     gate_jacobians: Literal["same", "current"] = "same"
     #: Not ``standard``: ... and through every update while its φ's σ exceeds this (degrees), so
     #: that the fixed point's error is small (its Jacobian's lever error is |Δφ|·|ρ − ρ_robot|).
-    first_estimate_sigma_deg: float | None = Field(None, gt=0.0)
+    first_estimate_sigma_deg: float | None = Field(None, gt=0.0, le=180.0)
     #: ... and (lines) while σφ·|ρ − ρ_robot| at the update exceeds this (m): the lever arm
     #: error a 1σ error of the fixed point would give at the robot's distance from the origin.
     first_estimate_lever_m: float | None = Field(None, gt=0.0)
@@ -443,11 +440,11 @@ class EkfConfig(_Section):
     line_anchors: bool = False
 
 
-class OutputConfig(_Section):
+class OutputConfig(Settings):
     plots: bool = True
 
 
-class EvaluationConfig(_Section):
+class EvaluationConfig(Settings):
     """What a run is compared with (recorded so that a run's config.yaml repeats it)."""
 
     #: Reference trajectory (TUM) for the SE(2)-aligned ATE.
@@ -458,7 +455,7 @@ class EvaluationConfig(_Section):
     t_max_diff_s: float = Field(5e-4, ge=0.0)
 
 
-class Config(_Section):
+class Config(Settings):
     """Everything a run needs. ``Config()`` runs SLAM on the built-in simulated world."""
 
     stage: Stage = "slam"

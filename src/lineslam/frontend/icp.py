@@ -49,21 +49,20 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from scipy.linalg.lapack import dgesv as _dgesv
 from scipy.spatial import cKDTree
 
 from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import wrap_angle
+from lineslam.settings import Settings
 
 #: The correspondence count at which ``correspondence_exponent`` leaves the covariance as is.
 REFERENCE_CORRESPONDENCES = 200.0
 
 
-class IcpParams(BaseModel):
+class IcpParams(Settings):
     """Parameters of :func:`icp`; the defaults suit indoor lidars at ≈ 0.1–1 m between scans."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     max_iterations: int = Field(40, ge=1, description="Gauss–Newton iterations at most")
     initial_max_distance_m: float = Field(

@@ -35,18 +35,17 @@ from dataclasses import replace
 from functools import cache
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 import lineslam.frontend.icp as icp_module
 from lineslam.arrays import FloatArray
 from lineslam.frontend.icp import IcpParams, IcpResult, ReferenceScan
 from lineslam.geometry import transform_points, wrap_angle
+from lineslam.settings import Settings
 
 
-class IcpRecoveryParams(BaseModel):
+class IcpRecoveryParams(Settings):
     """Extra seeds, the robust score that chooses between them, and the low-support inflation."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     reseed_deg: tuple[float, ...] = Field(
         (), description="heading offsets (deg) of the extra seeds, e.g. (-10, 10); (): off"

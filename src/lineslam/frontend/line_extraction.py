@@ -47,10 +47,11 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from lineslam.arrays import FloatArray, IntArray
 from lineslam.records import LineObservations, ScanRecord
+from lineslam.settings import Settings
 
 #: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
 #: a point almost along the wall, so the model would trust it without bound; real beams get a
@@ -62,14 +63,12 @@ _FULL_TURN = 2.0 * math.pi
 _atan2, _cos, _sin, _hypot = math.atan2, math.cos, math.sin, math.hypot
 
 
-class LineExtractionParams(BaseModel):
+class LineExtractionParams(Settings):
     """Parameters of :func:`extract_lines`; the defaults suit indoor lidars (SICK, Hokuyo).
 
     Frozen and strict (unknown keys are errors) so a typo in a YAML config fails loudly instead
     of silently running with a default.
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     range_sigma_m: float = Field(
         0.02, gt=0.0, description="standard deviation of one range reading (m)"

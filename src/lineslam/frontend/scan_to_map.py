@@ -43,18 +43,17 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from lineslam.errors import require
 from lineslam.geometry import between, compose, wrap_angle
+from lineslam.settings import Settings
 
 FloatArray = NDArray[np.float64]
 
 
-class ScanToMapParams(BaseModel):
+class ScanToMapParams(Settings):
     """Parameters of :class:`ScanToMapMatcher`; defaults chosen on the development buildings."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     voxel_m: float = Field(0.3, gt=0.0, description="local map voxel size (m)")
     downsampling_m: float = Field(0.05, ge=0.0, description="scan voxel downsampling (m)")

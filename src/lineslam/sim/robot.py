@@ -25,7 +25,7 @@ from typing import Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from lineslam.arrays import FloatArray, IntArray
 from lineslam.geometry import (
@@ -47,13 +47,12 @@ from lineslam.records import (
     ScanRecord,
     TruthRecord,
 )
+from lineslam.settings import Settings
 from lineslam.sim.world import World
 
 
-class SimConfig(BaseModel):
+class SimConfig(Settings):
     """Everything that defines a simulated run. Frozen and validated: no negative noise."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     seed: int = Field(
         default=0, ge=0, description="seed of all noise (the true route never depends on it)"

@@ -17,7 +17,7 @@ from types import TracebackType
 from typing import Annotated, Literal, Protocol, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from lineslam.errors import SourceError
 from lineslam.records import (
@@ -28,6 +28,7 @@ from lineslam.records import (
     ScanRecord,
     TruthMap,
 )
+from lineslam.settings import Settings
 from lineslam.sources.validate import validated
 
 SourceKind = Literal["auto", "carmen", "rosbag", "mrclam", "victoria", "sim"]
@@ -64,17 +65,15 @@ class Source(Protocol):
     def __iter__(self) -> Iterator[Record]: ...
 
 
-class OdometryNoise(BaseModel):
+class OdometryNoise(Settings):
     """Noise added to each odometry increment (σ per increment; degrees for the angle)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     sigma_xy_m: Annotated[float, Field(ge=0.0)] = 0.02
     sigma_theta_deg: Annotated[float, Field(ge=0.0)] = 1.0
     seed: int = 0
 
 
-class SourceOptions(BaseModel):
+class SourceOptions(Settings):
     """How to open and window a source. Every field has a default that works for the shared data.
 
     ``laser_frame`` None means "the frame_id in the scan headers". ``start``/``end`` are a window
@@ -84,8 +83,6 @@ class SourceOptions(BaseModel):
     FLASER logs have no range_max field; there the default threshold is 81.0 m, just below the
     81.83 / 81.91 m no-return codes of the SICK LMS).
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     kind: SourceKind = "auto"
     #: The data source (log, bag or folder) a run read; recorded in a run's config.yaml so that
