@@ -10,7 +10,13 @@ import pytest
 
 from lineslam.features.base import FeatureKind
 from lineslam.features.lines import LINE_MODEL
-from lineslam.slam.associate import anchored_first_estimate_jacobians
+from lineslam.slam.associate import (
+    _JUDGED_FROM,
+    _all_columns,
+    _possible_lines,
+    anchored_first_estimate_jacobians,
+    chi2_threshold,
+)
 from lineslam.slam.state import JointState, line_anchors
 
 
@@ -179,3 +185,38 @@ def test_first_estimate_jacobians_are_the_charts_derivatives() -> None:
         to_chart = np.array([[1.0, -(a @ t)], [0.0, 1.0]])  # ∂(ρ_a, φ)/∂(ρ, φ) at the current φ
         np.testing.assert_allclose(got[i], d @ to_chart, rtol=0, atol=1e-6)
         assert abs(got[i][0, 1] - h_f[i][0, 1]) > 1e-3  # the premise: the lever arm changed
+
+
+def test_the_exclusion_bound_keeps_every_anchored_line_under_the_gate() -> None:
+    """``_possible_lines`` (used from 384 candidate lines on) may skip a line only when its D²
+    is over the gate for every observation. Lines anchored 300 m down their normal, seen again
+    from near the origin with first estimates 5° off their current φ, have an anchored FEJ
+    lever −r·t(φ⁰) + a·(t(φ⁰) − t(φ)) ≈ |a|·5° ≈ 26 m while their stored (global) ρ has only
+    the variance of a sighting (a·t(φ) ≈ 0): the bound must hold for the anchored lever (with
+    the global chart's, |r|, it drops lines that are compatible)."""
+    rng = np.random.default_rng(5)
+    n = _JUDGED_FROM + 16
+    state = JointState(
+        [300.0, 0.0, 0.0],
+        covariance=np.diag([1e-4, 1e-4, 1e-8]),
+        jacobians="fej",
+        anchored_lines=True,
+    )
+    r_line = np.diag([0.03**2, np.deg2rad(1.0) ** 2])
+    z = np.column_stack([rng.uniform(1.0, 1000.0, n), rng.uniform(-0.01, 0.01, n)])
+    state.augment(z, np.array([r_line] * n), FeatureKind.LINE)
+    for j in range(n):  # settled 5° off the current estimate: the anchored lever grows
+        state.features[j].first_estimate = state.feature_values([j])[0] + [0.0, np.deg2rad(5.0)]
+    state.predict(np.array([-299.0, 0.5, 0.0]), np.diag([1e-4, 1e-4, 1e-8]))
+    idx = np.arange(n)
+    current = state.feature_values(idx)
+    obs, _ = LINE_MODEL.canonical(LINE_MODEL.predict(state.pose, current)[0])
+    obs[:, 0] += rng.normal(size=n) * 0.8
+    r = np.array([r_line] * n)
+    gate = chi2_threshold(0.95, 2)
+    every = _all_columns(state, FeatureKind.LINE, idx, obs, r, current, "first")
+    needed = np.flatnonzero((every.d2 < gate).any(axis=0))
+    assert needed.size > 10
+    assert np.isin(needed, _possible_lines(state, idx, obs, r, current, gate)).all()
+    state.anchored_lines = False  # the premise: the global chart's lever would drop some
+    assert not np.isin(needed, _possible_lines(state, idx, obs, r, current, gate)).all()
