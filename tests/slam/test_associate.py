@@ -199,39 +199,6 @@ def test_robot_feature_blocks_are_the_blocks_of_p() -> None:
     assert np.array_equal(state.robot_feature_blocks(idx), expected)
 
 
-def test_fused_line_terms_have_the_bits_of_the_model_and_mahalanobis2() -> None:
-    """Innovations, S, aligned R and D² of lines from the fused pass are those of
-    LineModel.innovations, H P Hᵀ + R_aligned and mahalanobis2, bit for bit, including
-    flipped alignments, a singular or indefinite S and NaN observations."""
-    from lineslam.features.lines import LINE_MODEL
-    from lineslam.slam.associate import _line_terms
-
-    rng = np.random.default_rng(3)
-    flipped = 0
-    for trial in range(300):
-        m, k = int(rng.integers(1, 9)), int(rng.integers(1, 120))
-        z = np.column_stack([rng.uniform(0.0, 30.0, m), rng.uniform(-np.pi, np.pi, m)])
-        predicted = np.column_stack([rng.uniform(-30.0, 30.0, k), rng.uniform(-np.pi, np.pi, k)])
-        a = rng.normal(size=(m, 2, 2)) * 0.03
-        r = a @ a.transpose(0, 2, 1) + 1e-6 * np.eye(2)
-        b = rng.normal(size=(k, 2, 2)) * rng.choice([0.01, 1.0, 10.0])
-        hph = b @ b.transpose(0, 2, 1)
-        if trial % 5 == 0:
-            hph[rng.integers(k)] = [[1.0, 2.0], [2.0, 1.0]]  # indefinite: D² = ∞
-            hph[rng.integers(k)] = -r[0]  # S = 0 in row 0
-        if trial % 7 == 0:
-            z[rng.integers(m), 1] = np.nan
-        v, r_aligned = LINE_MODEL.innovations(z, r, predicted)
-        s = hph[None] + r_aligned
-        expected = (v, s, r_aligned, mahalanobis2(v, s))
-        fused = _line_terms(z, r, predicted, hph)
-        flipped += int((r_aligned[..., 0, 1] != r[:, None, 0, 1]).sum())
-        for want, got in zip(expected, fused, strict=True):
-            assert got.shape == want.shape
-            assert np.array_equal(got, want, equal_nan=True)
-    assert flipped > 0  # the (−ρ, φ + π) alignment was exercised
-
-
 def test_state_columns_are_those_of_the_whole_covariance() -> None:
     """JointState._columns gives P[:, cols] whether P's upper triangle or robot rows are
     stale (after an update, after a predict) or not."""

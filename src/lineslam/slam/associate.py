@@ -179,52 +179,9 @@ def _all_columns(
     else:
         h_r_gate, h_f_gate = h_r, h_f
     hph = predicted_covariances(state, idx, h_r_gate, h_f_gate)
-    if kind == FeatureKind.LINE:
-        v, s, r_aligned, d2 = _line_terms(z, r, predicted, hph)
-        return Compatibility(idx, v, s, r_aligned, d2, h_r, h_f)
     v, r_aligned = model.innovations(z, r, predicted)
     s = hph[None] + r_aligned
     return Compatibility(idx, v, s, r_aligned, mahalanobis2(v, s), h_r, h_f)
-
-
-def _line_terms(
-    z: FloatArray, r: FloatArray, predicted: FloatArray, hph: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Innovations (m, k, 2), S (m, k, 2, 2), aligned R and D² (m, k) of m lines against k
-    predictions: ``LineModel.innovations``, ``hph + R_aligned`` and :func:`mahalanobis2` in
-    one pass — the same operations on the same numbers (the same bits), with the components
-    kept as contiguous (m, k) arrays in between and no errstate context."""
-    z = np.asarray(z, dtype=float).reshape(-1, 2)
-    m, k = z.shape[0], predicted.shape[0]
-    dphi = wrap_angle(z[:, 1, None] - predicted[:, 1])  # (m, k)
-    flip = np.abs(dphi) > np.pi / 2
-    sign = np.where(flip, -1.0, 1.0)
-    v_rho = sign * z[:, 0, None]
-    v_rho -= predicted[:, 0]
-    v_phi = wrap_angle(np.where(flip, dphi - np.pi, dphi))
-    v = np.empty((m, k, 2))
-    v[..., 0] = v_rho
-    v[..., 1] = v_phi
-    # (−ρ, φ+π) has Jacobian D = diag(−1, 1): only the ρ–φ cross terms of R change sign.
-    r_aligned = np.repeat(r[:, None], k, axis=1)
-    r_aligned[..., 0, 1] *= sign
-    r_aligned[..., 1, 0] *= sign
-    s = hph[None] + r_aligned
-    a, b, d = s[..., 0, 0], s[..., 0, 1], s[..., 1, 1]
-    det = a * d
-    det -= b * b
-    num = v_rho**2
-    num *= d
-    cross = 2.0 * v_rho
-    cross *= v_phi
-    cross *= b
-    num -= cross
-    cross = v_phi**2
-    cross *= a
-    num += cross
-    d2 = np.full((m, k), np.inf)
-    np.divide(num, det, out=d2, where=det > 0.0)
-    return v, s, r_aligned, d2
 
 
 def anchored_first_estimate_jacobians(
