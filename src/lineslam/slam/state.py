@@ -549,13 +549,10 @@ def _apply_update(
     lines = state.indices_of_kind(FeatureKind.LINE) if state.anchored_lines else None
     phi_before = None if lines is None else state._x[_feature_rows(lines)[1::2]].copy()
     w, nis = _kalman_gain(state._x, n, pht, s, innov)
-    if lines is None or phi_before is None:
-        flipped = state._canonicalize()
-        _downdate(state._P, n, w)
-        state._upper_stale = n > POSE_DIM
-    else:
-        _downdate(state._P, n, w)
-        state._upper_stale = n > POSE_DIM
+    flipped = state._canonicalize() if phi_before is None else None
+    _downdate(state._P, n, w)
+    state._upper_stale = n > POSE_DIM
+    if lines is not None and phi_before is not None:
         anchor_correction(state, lines, phi_before)
         flipped = state._canonicalize()
     if flipped is not None:
