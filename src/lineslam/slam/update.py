@@ -92,14 +92,14 @@ class Settling:
     def unsettled_line(self, state: JointState, j: int) -> bool:
         """Line ``j``'s φ still too uncertain to fix its linearization point."""
         var = float(state.feature_covariances([j])[0, 1, 1])
-        if self.sigma_rad is not None and var > self.sigma_rad * self.sigma_rad:
+        if self.sigma_rad is not None and var > self.sigma_rad**2:
             return True
         if self.lever_m is None:
             return False
         x, y = state.pose[:2].tolist()
         phi = float(state.feature_values([j])[0, 1])
         lever = abs(x * np.cos(phi) + y * np.sin(phi))  # ρ − ρ_robot
-        return var * lever * lever > self.lever_m * self.lever_m
+        return var * lever * lever > self.lever_m**2
 
 
 def settling_updates(config: Config) -> Settling:
