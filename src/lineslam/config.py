@@ -316,6 +316,11 @@ class PointsConfig(Settings):
     #: sightings become confirmed points (both members of the cluster, from the scan that sees
     #: them together).
     split_contested: bool = False
+    #: ... and the split point's map information is kept: before it leaves, the statement
+    #: "it lay between its two successors" (its offset from their midpoint ~ N(0, ¼ d dᵀ) for
+    #: their separation d) updates the state. Without it the successors start from the robot's
+    #: pose alone, and a point mapped early (the anchor) is lost when its cluster splits.
+    split_contested_constraint: bool = False
     #: Re-localization after a gap: while the robot's heading σ exceeds this (degrees), point
     #: scans are held (up to ``relocalize_window_scans``) and decided together, and the window's
     #: JCBB hypothesis is applied only when it is unique: it pairs at least two landmarks and

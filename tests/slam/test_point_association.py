@@ -567,3 +567,74 @@ def test_repeated_sightings_count_by_their_effective_sample_size() -> None:
     # Long after (Δt ≫ τ) a sighting is nearly independent again: two of them ≈ two sightings.
     apart = _static_sightings([1.0, 101.0], repeat_range_correlation=0.9, repeat_range_time_s=5.0)
     assert apart == pytest.approx(var_r / 2, rel=0.02)
+
+
+def _lost_between_two_tubes() -> tuple[JointState, PointObservations, Any]:
+    """One point mapped precisely between two tubes 0.2 m apart, 3 m ahead; then the robot's
+    heading σ grows to 8° (a gap without sightings), and a scan sees both tubes from where
+    the robot believes it is."""
+    tubes = np.array([[3.0, 0.1], [3.0, -0.1]])
+    state = _mapped(np.array([[3.0, 0.0]]), np.diag([1e-4, 1e-4, np.deg2rad(8.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), tubes)[0]
+    r = np.tile(R_POINT, (2, 1, 1))
+    compat = compatibility(state, FeatureKind.POINT, z, r)
+    return state, PointObservations(0.0, z, r), compat
+
+
+def test_a_split_point_constrains_its_successors_and_keeps_the_heading() -> None:
+    """Without the constraint the two successors start from the robot's pose alone and the
+    split point's information (the map's frame, an 8° heading σ re-anchored) leaves with it;
+    with it, "the point lay between them" re-anchors the heading."""
+    from lineslam.slam.point_association import remove_features, split_contested
+
+    sigma_after = {}
+    for constrained in (False, True):
+        gates = _gates(
+            "jcbb",
+            unique_pairings=True,
+            break_ties=True,
+            split_contested=True,
+            split_contested_constraint=constrained,
+        )
+        state, obs, compat = _lost_between_two_tubes()
+        assoc = associate_points(compat, state, gates)
+        assert assoc.pairs == [] and assoc.ambiguous == [0, 1]
+        new, contested = split_contested(state, obs, (assoc, compat), None, 1, gates)
+        assert len(new) == 2 and contested == [state.features[0].id]
+        remove_features(state, contested)
+        assert [f.id for f in state.features] == new
+        np.testing.assert_allclose(
+            state.feature_values([0, 1]), [[3.0, 0.1], [3.0, -0.1]], atol=1e-6
+        )
+        sigma_after[constrained] = float(np.degrees(np.sqrt(state.pose_covariance[2, 2])))
+    assert sigma_after[False] > 7.9  # the successors said nothing about the heading
+    # The point was known to 1 mm and ±0.1 m along the segment at 3 m: a ~2° heading σ.
+    assert sigma_after[True] < 2.5
+
+
+def test_constrain_between_is_the_ekf_update_and_skips_a_point_far_off() -> None:
+    from lineslam.slam.point_association import constrain_between
+
+    rng = np.random.default_rng(3)
+    state = _mapped(
+        np.array([[3.03, 0.04], [3.0, 0.1], [3.1, -0.1], [5.0, 1.0]]),  # on the segment
+        np.diag([0.01, 0.02, np.deg2rad(5.0) ** 2]),
+    )
+    a = rng.normal(size=(state.dim, state.dim)) * 0.01
+    state.predict(np.zeros(3), a[:3, :3] @ a[:3, :3].T)
+    x, p = state.x.copy(), state.P.copy()
+    n = state.dim
+    h = np.zeros((2, n))
+    h[:, 3:5], h[:, 5:7], h[:, 7:9] = np.eye(2), -0.5 * np.eye(2), -0.5 * np.eye(2)
+    d = x[5:7] - x[7:9]
+    r = 0.25 * np.outer(d, d) + 1e-6 * np.eye(2)
+    nu = 0.5 * (x[5:7] + x[7:9]) - x[3:5]
+    s = h @ p @ h.T + r
+    k = p @ h.T @ np.linalg.inv(s)
+    assert constrain_between(state, [0], [1], [2], 9.21) == 1
+    np.testing.assert_allclose(state.x, x + k @ nu, atol=1e-12)
+    np.testing.assert_allclose(state.P, p - k @ s @ k.T, atol=1e-12)
+    # A point 2 m from the pair's midpoint did not lie between them: nothing is applied.
+    before = state.x.copy()
+    assert constrain_between(state, [3], [1], [2], 9.21) == 0
+    np.testing.assert_array_equal(state.x, before)

@@ -58,7 +58,7 @@ from lineslam.slam.associate import (
     jcbb_search,
     nearest_neighbour,
 )
-from lineslam.slam.state import JointState, consider_update
+from lineslam.slam.state import JointState, consider_update, constrain_features
 
 if TYPE_CHECKING:
     from lineslam.config import Config
@@ -85,6 +85,7 @@ class PointGates:
     lone_max_bearing_sigma: float | None = None  # radians
     lone_rival_confidence: float | None = None
     split_contested: bool = False
+    split_contested_constraint: bool = False
     relocalize_heading_sigma: float | None = None  # radians
     relocalize_margin: int = 2
     relocalize_min_landmarks: int = 1
@@ -123,6 +124,7 @@ class PointGates:
             lone_max_bearing_sigma=_radians_or_none(p.lone_pairing_max_bearing_sigma_deg),
             lone_rival_confidence=p.lone_pairing_rival_confidence,
             split_contested=p.split_contested,
+            split_contested_constraint=p.split_contested_constraint,
             relocalize_heading_sigma=_radians_or_none(p.relocalize_heading_sigma_deg),
             relocalize_margin=p.relocalize_margin,
             relocalize_min_landmarks=p.relocalize_min_landmarks,
@@ -445,7 +447,44 @@ def split_contested(
     new = state.augment(
         points.measurements[rows], points.covariances[rows], FeatureKind.POINT, step, None, ids
     )
-    return new, [state.features[int(compat.feature_indices[c])].id for c, _ in found]
+    contested = [int(compat.feature_indices[c]) for c, _ in found]
+    if gates.split_contested_constraint:
+        successors = [state.index_of(f) for f in new]
+        constrain_between(state, contested, successors[0::2], successors[1::2], gates.pair)
+    return new, [state.features[j].id for j in contested]
+
+
+def constrain_between(
+    state: JointState, points: list[int], first: list[int], second: list[int], gate: float
+) -> int:
+    """Each point ``points[k]`` lay between ``first[k]`` and ``second[k]`` (a contested point
+    and its two successors, split_contested): one EKF update of the whole state with
+    h = p − (a + b)/2 = 0, noise ¼ d dᵀ along their separation d = a − b (a point fitted to
+    sightings of both lies on the segment, at an end at worst: 1σ) and a floor of 1 mm. The
+    successors then hold what the map knew of the point, not only the robot's pose of this
+    scan. Constraints outside the χ²(2) ``gate`` are skipped; returns how many were applied."""
+    p, a, b = (np.asarray(v, dtype=int) for v in (points, first, second))
+    xp, xa, xb = (state.feature_values(v).reshape(-1, 2) for v in (p, a, b))
+    d = xa - xb
+    r = 0.25 * np.einsum("ki,kj->kij", d, d) + 1e-6 * np.eye(2)
+    innovations = 0.5 * (xa + xb) - xp  # −h
+    eye = np.broadcast_to(np.eye(2), (len(p), 2, 2))
+    jacobians = np.stack([eye, -0.5 * eye, -0.5 * eye])
+    keep = []
+    for k in range(len(p)):
+        rows = [int(j) for j in (p[k], a[k], b[k])]
+        block = state.covariance_block(
+            np.concatenate([np.arange(2) + state.offset(j) for j in rows])
+        )
+        hk = np.hstack(list(jacobians[:, k]))
+        s = hk @ block @ hk.T + r[k]
+        if float(innovations[k] @ np.linalg.solve(s, innovations[k])) < gate:
+            keep.append(k)
+    if keep:
+        constrain_features(
+            state, (p[keep], a[keep], b[keep]), innovations[keep], jacobians[:, keep], r[keep]
+        )
+    return len(keep)
 
 
 def remove_features(state: JointState, feature_ids: list[int]) -> None:

@@ -503,21 +503,26 @@ def consider_update(
 
 def constrain_features(
     state: JointState,
-    pairs: tuple[Indices, Indices],
+    pairs: tuple[Indices, ...],
     innovations: FloatArray,
     jacobians: FloatArray,
     r: FloatArray,
 ) -> UpdateReport:
-    """One batched EKF update of ``state`` with m measurements that each relate two features,
-    not the robot (duplicate fusion, slam/fuse.py): ``pairs`` the two features' indices (m
-    each), ``jacobians`` (2, m, 2, 2) ∂h/∂ of each, innovations (m, 2), noise r (m, 2, 2).
-    O(m·N²) like ``JointState.update``. (This and the helpers below are functions beside the
-    class that owns x and P only to keep the class short.)"""
+    """One batched EKF update of ``state`` with m measurements that each relate two (or more)
+    features, not the robot (duplicate fusion, slam/fuse.py; a split point,
+    slam/point_association.py): ``pairs`` the features' indices (m each, one tuple entry per
+    feature of a measurement), ``jacobians`` (len(pairs), m, 2, 2) ∂h/∂ of each, innovations
+    (m, 2), noise r (m, 2, 2). O(m·N²) like ``JointState.update``. (This and the helpers below
+    are functions beside the class that owns x and P only to keep the class short.)"""
     cols = [_feature_rows(np.asarray(f, dtype=int)) for f in pairs]
     h = [_block_diagonal(np.asarray(j, dtype=float)) for j in jacobians]
-    pht = state._columns(cols[0]) @ h[0].T + state._columns(cols[1]) @ h[1].T  # (N, 2m)
-    s = h[0] @ pht[cols[0]] + h[1] @ pht[cols[1]] + _block_diagonal(np.asarray(r))
-    return _apply_update(state, pht, s, innovations)
+    pht = state._columns(cols[0]) @ h[0].T  # (N, 2m)
+    for c, hj in zip(cols[1:], h[1:], strict=True):
+        pht = pht + state._columns(c) @ hj.T
+    s = h[0] @ pht[cols[0]]
+    for c, hj in zip(cols[1:], h[1:], strict=True):
+        s = s + hj @ pht[c]
+    return _apply_update(state, pht, s + _block_diagonal(np.asarray(r)), innovations)
 
 
 def feature_trace_bounds(state: JointState, indices: Indices) -> FloatArray:

@@ -436,6 +436,15 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # hard pairing (robot 1 0.375 m); updating the robot alone (a Schmidt update, the map fixed)
 # gives 0.353/0.207/0.245/0.330/0.288. Fragile: blending only sightings with ≥ 3 candidates
 # takes robots 3 and 5 to 0.58 and 0.62 m (Tables: /work/coord/s6/points2/).
+# Then (session 7, helper points3): the turn bound is tied to the heading σ alone, 1.5 σθ (a
+# correction beyond 1.5 σ of the filter's own heading is not believed from < 3 landmarks),
+# instead of 15° or 0.4 σθ. Identical results (re-localizing means σθ > 10°, so 1.5 σθ > 15°):
+# the same on robots 1–5 for 1.1–3 σθ (robot 3 0.241 → 0.243 m at 3 σθ); only 1.0 σθ sends
+# robot 1 to 0.51 m, while a fixed bound of 12° does (and robot 2 to 0.23 m). Not adopted:
+# ``points.split_contested_constraint`` (the split point lay between its successors): it
+# keeps robot 4's first anchor (σθ 8.4° → 1.6° at 47.8 s, as with ids), but robot 4 ends at
+# 0.339 m, not better, and robots 1 and 5 lose (0.368, 0.380 m; Σ× 6.93 → 7.60). Tables:
+# /work/coord/s7/points3/.
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
@@ -451,8 +460,7 @@ _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
         "relocalize_window_scans": 6,
         "relocalize_margin": 2,
         "relocalize_min_landmarks": 3,
-        "relocalize_max_turn_deg": 15.0,
-        "relocalize_max_turn_sigma_fraction": 0.4,
+        "relocalize_max_turn_sigma_fraction": 1.5,
         "ambiguous_update": "joint",
         "ambiguous_weights": "uniform",
         "ambiguous_spread_repeats": True,
