@@ -43,6 +43,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import repeat
 from typing import NamedTuple
 
 import numpy as np
@@ -194,15 +195,20 @@ def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     if not math.isfinite(cap):
         valid &= np.isfinite(ranges)
     beams = valid.nonzero()[0]
-    lx, ly, lt = np.asarray(scan.laser_pose, dtype=np.float64).tolist()
-    table = _beam_directions(ranges.shape[0], scan.angle_min, scan.angle_increment, lt)
-    rows = np.empty((5, beams.shape[0]))
-    # The methods, not np.take: the module function's dispatch costs as much as the gather.
-    table.take(beams, axis=1, out=rows[3:5])
-    ranges.take(beams, out=rows[2])
-    np.multiply(rows[3:5], rows[2], out=rows[0:2])
-    rows[0] += lx
-    rows[1] += ly
+    laser = np.asarray(scan.laser_pose, dtype=np.float64)
+    n, m = ranges.shape[0], beams.shape[0]
+    table = _beam_directions(n, scan.angle_min, scan.angle_increment, laser.item(2))
+    rows = np.empty((5, m))
+    if m == n:  # every reading valid: copies instead of gathers
+        rows[3:5] = table
+        rows[2] = ranges
+    else:
+        # The methods, not np.take: the module function's dispatch costs as much as the gather.
+        table.take(beams, axis=1, out=rows[3:5])
+        ranges.take(beams, out=rows[2])
+    xy = rows[0:2]
+    np.multiply(rows[3:5], rows[2], out=xy)
+    xy += laser[0:2, None]
     return _Points(beams, rows)
 
 
@@ -226,6 +232,11 @@ class _Cluster(NamedTuple):  # a tuple: built a few times a scan, where a datacl
     end: int  # exclusive
     ring: bool  # the cluster closes on itself around the robot (a full scan of one room)
 
+
+#: ``_Cluster`` from one tuple, without the keyword-capable ``__new__``.
+_new_cluster: Callable[[tuple[int, int, bool]], _Cluster] = functools.partial(
+    tuple.__new__, _Cluster
+)
 
 def _is_full_turn(n: int, increment: float) -> bool:
     """A scan whose beams cover the whole circle (the last beam may repeat the first)."""
@@ -287,10 +298,13 @@ def _clusters(
     allowed *= allowed
     far = step_xy[0]
     far += step_xy[1]  # as .sum(axis=0) adds
-    cut = far > allowed
+    # starts[i] is True where a cluster starts: point 0, and i + 1 for a cut after point i.
+    starts_at = np.empty(m, dtype=bool)
+    starts_at[0] = True
+    cut = np.greater(far, allowed, out=starts_at[1:])
     if missing:
         cut |= gaps > max_step
-    starts = [0, *(i + 1 for i in cut.nonzero()[0].tolist())]
+    starts: list[int] = starts_at.nonzero()[0].tolist()
 
     joined = False
     n = scan.ranges.shape[0]
@@ -307,7 +321,7 @@ def _clusters(
 
     if not joined:
         ends = [*starts[1:], m]
-        return pts, [_Cluster(s, e, False) for s, e in zip(starts, ends, strict=True)]
+        return pts, list(map(_new_cluster, zip(starts, ends, repeat(False))))
     if len(starts) == 1:
         # One closed contour around the robot. Start it at the point farthest from the first
         # point: the farthest point of a polygon from any point is a vertex, so the artificial
@@ -319,7 +333,7 @@ def _clusters(
     shift = starts[-1]
     new_starts = [0, *(s + m - shift for s in starts[1:-1])]
     ends = [*new_starts[1:], m]
-    return pts.rotate(shift), [_Cluster(s, e, False) for s, e in zip(new_starts, ends, strict=True)]
+    return pts.rotate(shift), list(map(_new_cluster, zip(new_starts, ends, repeat(False))))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,7 +354,7 @@ def _prefix_sums(x: FloatArray, y: FloatArray) -> NDArray[np.complex128]:
     z.imag = y
     np.multiply(z, z, out=f[1, 1:])
     np.multiply(z, z.conj(), out=f[2, 1:])  # x² + y², imaginary part exactly 0
-    return f.cumsum(axis=1, out=f)
+    return np.add.accumulate(f, axis=1, out=f)  # cumsum's additions, with less dispatch
 
 
 def _tls(prefix: NDArray[np.complex128], s: int, e: int) -> tuple[float, float]:
@@ -385,11 +399,8 @@ def _split(
     threshold2 = threshold * threshold
     within = threshold2 - guard
     # (start, end, cluster, ring); the stack top is the next segment in scan order.
-    stack = [
-        (c.start, c.end, i, c.ring)
-        for i, c in reversed(list(enumerate(clusters)))
-        if c.end - c.start >= min_points
-    ]
+    stack = [(s, e, i, ring) for i, (s, e, ring) in enumerate(clusters) if e - s >= min_points]
+    stack.reverse()
     starts: list[int] = []
     ends: list[int] = []
     owner: list[int] = []
@@ -513,9 +524,12 @@ def _moments(
     c2 = spread[0]
     c2 += spread[1]  # the same sum as .sum(axis=0), without a reduction
     c2 *= c2
-    f = np.empty((6, m + 1))  # every row is written up to m; the last column ends reduceat
-    f[:, m] = 0.0
-    w = f[0, :m]
+    # reduceat sums its last range up to the end of the array: a final bound at m is dropped.
+    bounds = segments.bounds
+    if bounds[-1] == m:
+        bounds = bounds[:-1]
+    f = np.empty((6, m))
+    w = f[0]
     np.maximum(c2, COS2_INCIDENCE_FLOOR, out=w)
     w *= range_var
     if bearing_term is not None:
@@ -524,11 +538,11 @@ def _moments(
         w += c2
     np.divide(1.0, w, out=w)
     xy = rows[0:2]
-    np.multiply(w, xy, out=f[1:3, :m])  # w x, w y
-    np.multiply(f[1, :m], xy, out=f[3:5, :m])  # w x², w x y
-    np.multiply(f[2, :m], xy[1], out=f[5, :m])  # w y²
+    np.multiply(w, xy, out=f[1:3])  # w x, w y
+    np.multiply(f[1], xy, out=f[3:5])  # w x², w x y
+    np.multiply(f[2], xy[1], out=f[5])  # w y²
     # reduceat also sums the gaps between segments (odd slots); they are dropped.
-    return np.add.reduceat(f, segments.bounds, axis=1)[:, ::2]
+    return np.add.reduceat(f, bounds, axis=1)[:, ::2]
 
 
 class _Line(NamedTuple):
@@ -779,8 +793,10 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
     moments = _moments(pts, segments, np.array(seg_normal), range_var, bearing_term)
     first, fits = _merge(moments.T.tolist(), seg_owner, params)
     n_groups = len(first)
-    last = [*(f - 1 for f in first[1:]), k - 1]  # each group's last segment
-    if n_groups < k:
+    if n_groups == k:  # nothing merged: every group is one segment
+        last = first
+    else:
+        last = [*(f - 1 for f in first[1:]), k - 1]  # each group's last segment
         phi = np.array([fit.phi for fit in fits]).repeat(np.subtract(last, first) + 1)
         rows = _moments(pts, segments, phi, range_var, bearing_term).T.tolist()
         fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
@@ -832,10 +848,12 @@ def _observations(
         group_of_point = segments.spread(np.arange(n_groups).repeat(sizes), fill=n_groups)
         truth_ids = _majority_labels(labels, group_of_point.astype(np.int64), n_groups)[keep]
     k = len(keep)
+    # One array for the three, each a contiguous slice of it.
+    values = np.array(lines + covs + endpoints)
     return LineObservations(
         scan.stamp,
-        np.array(lines).reshape(k, 2),
-        np.array(covs).reshape(k, 2, 2),
-        np.array(endpoints).reshape(k, 2, 2),
+        values[: 2 * k].reshape(k, 2),
+        values[2 * k : 6 * k].reshape(k, 2, 2),
+        values[6 * k :].reshape(k, 2, 2),
         truth_ids,
     )
