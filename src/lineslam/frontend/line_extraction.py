@@ -60,6 +60,7 @@ from lineslam.settings import Settings
 COS2_INCIDENCE_FLOOR = 0.01
 
 _FULL_TURN = 2.0 * math.pi
+_FLOAT64 = np.dtype(np.float64)
 # Module-level names for the math functions of the per-segment code (no attribute lookup).
 _atan2, _cos, _sin, _hypot = math.atan2, math.cos, math.sin, math.hypot
 
@@ -183,7 +184,9 @@ def _beam_directions(n: int, angle_min: float, increment: float, laser_theta: fl
 def _valid_points(scan: ScanRecord, params: LineExtractionParams) -> _Points:
     """The valid readings as base-frame points; see :func:`scan_points`."""
     ranges = scan.ranges
-    if not (type(ranges) is np.ndarray and ranges.dtype == np.float64 and ranges.ndim == 1):
+    # `is` on the dtype: comparing with the type np.float64 converts it first. Another float64
+    # dtype object only takes the (no-copy) asarray path.
+    if not (type(ranges) is np.ndarray and ranges.dtype is _FLOAT64 and ranges.ndim == 1):
         ranges = np.asarray(ranges, dtype=np.float64).reshape(-1)
     cap = float(scan.range_max)
     if params.max_valid_range_m is not None:
@@ -272,7 +275,7 @@ def _clusters(
     Returns the points (rotated when the wrap-around was joined, so that every cluster is a
     contiguous slice) and the clusters.
     """
-    m = pts.x.shape[0]
+    m = pts.rows.shape[1]
     step = abs(scan.angle_increment)
     grazing = math.radians(params.cluster_grazing_deg)
     noise = 3.0 * params.range_sigma_m
