@@ -241,6 +241,7 @@ _new_cluster: Callable[[tuple[int, int, bool]], _Cluster] = functools.partial(
     tuple.__new__, _Cluster
 )
 
+
 def _is_full_turn(n: int, increment: float) -> bool:
     """A scan whose beams cover the whole circle (the last beam may repeat the first)."""
     step = abs(increment)

@@ -25,10 +25,10 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dpotrf, dtrtri
 
 from lineslam.arrays import FloatArray
@@ -322,11 +322,11 @@ class JointState:
         p_new = cross[:, :POSE_DIM] @ g_r.T + noise
         self._P[new, new] = p_new = 0.5 * (p_new + p_new.T)
         traces = p_new.diagonal()[0::2] + p_new.diagonal()[1::2]  # each feature's two variances
-        self._trace_bound = np.concatenate([self._trace_bound, traces])
+        self._trace_bound = _appended(self._trace_bound, traces, k)
         self._anchors = _anchors_added(self, kind, k)
         self._dim = n + FEATURE_DIM * k
         first_new = self._kinds.shape[0]
-        self._kinds = np.concatenate([self._kinds, np.full(k, int(kind))])
+        self._kinds = _appended(self._kinds, int(kind), k)
         if self._kind_indices is not None:  # a new dict: copies of the state share the old one
             added = np.arange(first_new, first_new + k, dtype=np.intp)
             old = self._kind_indices.get(kind, added[:0])
@@ -566,8 +566,16 @@ _COMPONENTS = np.arange(FEATURE_DIM)
 def _anchors_added(state: JointState, kind: FeatureKind, k: int) -> FloatArray:
     """The anchors with k new features' (the robot's position, or (0, 0): ``line_anchors``)."""
     anchored = state.anchored_lines and kind == FeatureKind.LINE
-    new = np.tile(state._x[:2] if anchored else np.zeros(2), (k, 1))
-    return np.concatenate([state._anchors, new])
+    return _appended(state._anchors, state._x[:2] if anchored else 0.0, k)
+
+
+def _appended(a: NDArray[Any], new: ArrayLike, k: int) -> NDArray[Any]:
+    """A new array: ``a`` followed by k rows ``new`` (broadcast). Fewer calls than np.tile,
+    np.full and np.concatenate make, which matters with caches cold after the downdate."""
+    out = np.empty((a.shape[0] + k, *a.shape[1:]), dtype=a.dtype)
+    out[: a.shape[0]] = a
+    out[a.shape[0] :] = new
+    return out
 
 
 def line_anchors(state: JointState, indices: Indices) -> FloatArray:
