@@ -178,6 +178,45 @@ def test_judged_compatibility_has_the_bits_of_the_full_one_where_it_matters(
     assert excluded_total > 0  # the bound did leave columns out
 
 
+def test_held_columns_are_the_whole_compatibility_and_update_alike() -> None:
+    """With ``held_only`` the term arrays hold the bound's columns only: spread out they are
+    the whole compatibility's (NaN elsewhere), pairs read through ``slots`` carry the same
+    bits, a column not held is refused, and an update from either form gives the same x, P."""
+    rng = np.random.default_rng(11)
+    gate = chi2_threshold(0.99)
+    partial = 0
+    for n in (3, 400, 700):
+        state = _random_line_state(rng, n)
+        seen = rng.choice(n, size=min(n, 5), replace=False)
+        z = np.array([[abs(rho), phi] for rho, phi in state.feature_values(seen)])
+        z = np.vstack([z + rng.normal(size=z.shape) * [0.05, 0.01], [[35.0, 1.0]]])
+        r = np.tile(np.diag([2e-3, 3e-4]), (z.shape[0], 1, 1))
+        whole = compatibility(state, FeatureKind.LINE, z, r, judged_below=gate)
+        held = compatibility(state, FeatureKind.LINE, z, r, judged_below=gate, held_only=True)
+        assert np.array_equal(held.d2, whole.d2)
+        spread = held.whole()
+        for name in ("innovations", "covariances", "observation_covariances", "h_r", "h_f"):
+            assert np.array_equal(getattr(spread, name), getattr(whole, name), equal_nan=True)
+        if held.held is None:
+            assert whole.held is None and held.innovations.shape == whole.innovations.shape
+            continue
+        partial += 1
+        k = held.held.size
+        assert held.innovations.shape[1] == held.h_r.shape[0] == k < n
+        assert np.array_equal(held.slots(held.held), np.arange(k))
+        outside = np.setdiff1d(np.arange(n), held.held)
+        assert np.all(np.isinf(held.d2[:, outside]))
+        with pytest.raises(ValueError, match="not computed"):
+            held.slots(outside[:1])
+        pairs = nearest_neighbour(held, gate).pairs
+        assert pairs and pairs == nearest_neighbour(whole, gate).pairs
+        a, b = state.copy(), state.copy()
+        update_with_pairs(a, [(held, pairs)])
+        update_with_pairs(b, [(whole, pairs)])
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
+    assert partial > 0  # the bound did leave columns out somewhere
+
+
 def test_trace_bounds_stay_above_each_features_variance() -> None:
     rng = np.random.default_rng(3)
     state = _random_line_state(rng, 30)

@@ -47,7 +47,13 @@ def chi2_threshold(confidence: float, dof: int = 2) -> float:
 
 @dataclass(frozen=True)
 class Compatibility:
-    """Innovations, their covariances and Mahalanobis distances for all (obs, feature) pairs."""
+    """Innovations, their covariances and Mahalanobis distances for all (obs, feature) pairs.
+
+    ``held`` (``compatibility(..., held_only=True)``): None, or the columns (increasing) whose
+    terms were computed, the others having been proved out of every gate (D² = ∞). The five
+    term arrays then hold those k columns only, in that order (k in place of n below): read a
+    pair's terms at :meth:`slots`, or take :meth:`whole`. ``d2`` always has every column.
+    """
 
     feature_indices: IntArray  # (n,) state indices of the candidate features
     innovations: FloatArray  # (m, n, 2)
@@ -56,10 +62,44 @@ class Compatibility:
     d2: FloatArray  # (m, n)
     h_r: FloatArray  # (n, 2, 3)
     h_f: FloatArray  # (n, 2, 2)
+    held: IntArray | None = None  # (k,) the columns the five term arrays hold; None: all
 
     @property
     def shape(self) -> tuple[int, int]:
         return (int(self.d2.shape[0]), int(self.d2.shape[1]))
+
+    def slots(self, cols: IntArray) -> IntArray:
+        """Where columns ``cols`` sit in the term arrays (``cols`` itself when all are held).
+
+        Raises ValueError for a column not held (its terms were never computed)."""
+        if self.held is None:
+            return cols
+        at = np.searchsorted(self.held, cols)
+        if at.size and (at.max() >= self.held.size or (self.held[at] != cols).any()):
+            raise ValueError("a column whose terms were not computed (its D² is ∞)")
+        return at
+
+    def whole(self) -> Compatibility:
+        """This compatibility with the term arrays of every column: NaN where not held."""
+        held = self.held
+        if held is None:
+            return self
+        m, n = self.shape
+        out = Compatibility(
+            self.feature_indices,
+            np.full((m, n, 2), np.nan),
+            np.full((m, n, 2, 2), np.nan),
+            np.full((m, n, 2, 2), np.nan),
+            self.d2,
+            np.full((n, 2, 3), np.nan),
+            np.full((n, 2, 2), np.nan),
+        )
+        out.innovations[:, held] = self.innovations
+        out.covariances[:, held] = self.covariances
+        out.observation_covariances[:, held] = self.observation_covariances
+        out.h_r[held] = self.h_r
+        out.h_f[held] = self.h_f
+        return out
 
 
 def predicted_covariances(
@@ -92,6 +132,7 @@ def compatibility(
     linearization: Linearization | None = None,
     judged_below: float | None = None,
     gate_at_current: bool = False,
+    held_only: bool = False,
 ) -> Compatibility:
     """Individual compatibility of observations z (m, 2) of one kind with that kind's features.
 
@@ -110,6 +151,8 @@ def compatibility(
     ``judged_below``: a caller whose every gate on D² is at most this may let features that
     provably have D² ≥ it for every observation skip S (their D² is ∞, their S NaN): the
     gather of P's blocks and the products are then made only for the rest (same bits).
+    ``held_only``: the terms of those are then not spread over every column either
+    (``Compatibility.held``; for callers that read pairs through ``slots``).
 
     ``gate_at_current`` (``ekf.gate_jacobians: current``): S and D² from the current-estimate
     Jacobians, the innovation's own linearization, while H_r, H_f (the update's) follow
@@ -140,9 +183,10 @@ def compatibility(
     if judged_below is not None and kind == FeatureKind.LINE and idx.size >= _JUDGED_FROM:
         cols = _possible_lines(state, idx, z, r, current, judged_below)
         if cols.size < idx.size:
-            return _some_columns(
+            held = _some_columns(
                 state, kind, idx, z, r, current, linearization, cols, gate_at_current
             )
+            return held if held_only else held.whole()
     return _all_columns(state, kind, idx, z, r, current, linearization, gate_at_current)
 
 
@@ -212,28 +256,25 @@ def _some_columns(
     gate_at_current: bool = False,
 ) -> Compatibility:
     """:func:`compatibility` computed for columns ``cols`` only (elementwise and per-feature
-    work: the same bits as all columns); the others hold NaN and D² = ∞."""
+    work: the same bits as all columns), held as such (``Compatibility.held``); the others'
+    D² is ∞."""
     m, n = int(np.asarray(z).reshape(-1, 2).shape[0]), int(idx.size)
-    out = Compatibility(
-        idx,
-        np.full((m, n, 2), np.nan),
-        np.full((m, n, 2, 2), np.nan),
-        np.full((m, n, 2, 2), np.nan),
-        np.full((m, n), np.inf),
-        np.full((n, 2, 3), np.nan),
-        np.full((n, 2, 2), np.nan),
-    )
-    if cols.size:
-        some = _all_columns(
-            state, kind, idx[cols], z, r, current[cols], linearization, gate_at_current
+    d2 = np.full((m, n), np.inf)
+    held = np.asarray(cols, dtype=np.intp)
+    if held.size == 0:
+        return Compatibility(
+            idx,
+            np.zeros((m, 0, 2)),
+            np.zeros((m, 0, 2, 2)),
+            np.zeros((m, 0, 2, 2)),
+            d2,
+            np.zeros((0, 2, 3)),
+            np.zeros((0, 2, 2)),
+            held,
         )
-        out.innovations[:, cols] = some.innovations
-        out.covariances[:, cols] = some.covariances
-        out.observation_covariances[:, cols] = some.observation_covariances
-        out.d2[:, cols] = some.d2
-        out.h_r[cols] = some.h_r
-        out.h_f[cols] = some.h_f
-    return out
+    some = _all_columns(state, kind, idx[held], z, r, current[held], linearization, gate_at_current)
+    d2[:, held] = some.d2
+    return replace(some, feature_indices=idx, d2=d2, held=held)
 
 
 #: Slack on the exclusion bound, far above the rounding of its few operations.
@@ -446,9 +487,10 @@ def joint_predicted_covariance(
     idx = compat.feature_indices[cols]
     p_sub = state.robot_and_features_covariance(idx)
     h = np.zeros((2 * k, 3 + 2 * k))
-    h[:, :3] = compat.h_r[cols].reshape(2 * k, 3)
+    at = compat.slots(cols)
+    h[:, :3] = compat.h_r[at].reshape(2 * k, 3)
     for a in range(k):
-        h[2 * a : 2 * a + 2, 3 + 2 * a : 5 + 2 * a] = compat.h_f[cols[a]]
+        h[2 * a : 2 * a + 2, 3 + 2 * a : 5 + 2 * a] = compat.h_f[at[a]]
     c = h @ p_sub @ h.T
     return np.asarray(0.5 * (c + c.T))
 
@@ -500,6 +542,7 @@ def jcbb_search(
     pairings as the best (the smallest joint D² among them wins, not the first found) and
     returns them all (``ties``), so that a caller can keep only the pairings they share.
     """
+    compat = compat.whole()  # the tree reads the terms of any column
     m, _ = compat.shape
     gate = chi2_threshold(confidence, 2)
     ok = compat.d2 < gate
@@ -744,6 +787,7 @@ def gate_by_extent(
 
 def sub_compatibility(compat: Compatibility, rows: np.ndarray, cols: np.ndarray) -> Compatibility:
     """The compatibility of a subset of observations (rows) and candidate features (cols)."""
+    compat = compat.whole()
     return Compatibility(
         compat.feature_indices[cols],
         compat.innovations[np.ix_(rows, cols)],
@@ -838,6 +882,7 @@ def associate_observations(
         linearization=MEASUREMENT_LINEARIZATION[config.ekf.jacobians],
         judged_below=widest if is_lines else None,
         gate_at_current=config.ekf.gate_jacobians == "current",
+        held_only=is_lines,  # the step reads line pairs through slots (JCBB: associate)
     )
     max_gap = config.association.max_segment_gap_m
     if isinstance(obs, LineObservations) and max_gap is not None:

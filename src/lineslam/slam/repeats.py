@@ -89,15 +89,15 @@ def inflate_repeated_sightings(
     if not which:
         return item
     rows = np.array([assoc.pairs[k][0] for k in which], dtype=np.intp)
-    cols = np.array([assoc.pairs[k][1] for k in which], dtype=np.intp)
+    at = compat.slots(np.array([assoc.pairs[k][1] for k in which], dtype=np.intp))
     extra = (repeat_inflation(rho) - 1.0) * model_error[rows]
     # The aligned covariance is D R D, D = diag(±1, 1): the sign of its cross term says D.
-    aligned = compat.observation_covariances[rows, cols]
+    aligned = compat.observation_covariances[rows, at]
     flipped = aligned[:, 0, 1] * lines.covariances[rows, 0, 1] < 0.0
     extra[flipped, 0, 1] *= -1.0
     extra[flipped, 1, 0] *= -1.0
     r = compat.observation_covariances.copy()
-    r[rows, cols] = aligned + extra
+    r[rows, at] = aligned + extra
     return assoc, replace(compat, observation_covariances=r)
 
 
@@ -166,10 +166,10 @@ class PointRepeats:
         if not which:
             return item
         rows = np.array([assoc.pairs[k][0] for k in which], dtype=np.intp)
-        cols = np.array([assoc.pairs[k][1] for k in which], dtype=np.intp)
+        at = compat.slots(np.array([assoc.pairs[k][1] for k in which], dtype=np.intp))
         d = np.sqrt(self.variance_scales(np.array(elapsed)))
         r = compat.observation_covariances.copy()
-        r[rows, cols] *= d[:, :, None] * d[:, None, :]  # D R D: the correlation is kept
+        r[rows, at] *= d[:, :, None] * d[:, None, :]  # D R D: the correlation is kept
         return assoc, replace(compat, observation_covariances=r)
 
 

@@ -36,10 +36,11 @@ def update_with_pairs(
         rows = np.fromiter((i for i, _ in pairs), dtype=np.intp, count=len(pairs))
         cols = np.fromiter((c for _, c in pairs), dtype=np.intp, count=len(pairs))
         feat += compat.feature_indices[cols].tolist()
-        v.append(compat.innovations[rows, cols])
-        h_r.append(compat.h_r[cols])
-        h_f.append(compat.h_f[cols])
-        r.append(compat.observation_covariances[rows, cols])
+        at = compat.slots(cols)  # the columns' places in the term arrays
+        v.append(compat.innovations[rows, at])
+        h_r.append(compat.h_r[at])
+        h_f.append(compat.h_f[at])
+        r.append(compat.observation_covariances[rows, at])
     if not feat:
         return feat, None
     if len(v) == 1:
