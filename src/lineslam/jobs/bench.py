@@ -85,12 +85,12 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
 
     predicted = base.copy()
     predicted.predict(u, q)
-    compat = compatibility(predicted, FeatureKind.LINE, z, r_obs, judged_below=gate)
+    compat = compatibility(predicted, FeatureKind.LINE, z, r_obs, judged_below=gate, held_only=True)
     assoc = nearest_neighbour(compat, gate)
 
     def whole_step(state: JointState) -> None:
         state.predict(u, q)
-        c = compatibility(state, FeatureKind.LINE, z, r_obs, judged_below=gate)
+        c = compatibility(state, FeatureKind.LINE, z, r_obs, judged_below=gate, held_only=True)
         a = nearest_neighbour(c, gate)
         update_with_pairs(state, [(c, a.pairs)])
         state.augment(z[a.new], r_obs[a.new], FeatureKind.LINE)
@@ -100,7 +100,8 @@ def filter_step_row(n: int, m: int = 5, repeats: int = 30, seed: int = 0) -> dic
     row["associate_ms"] = _median_ms(
         predicted,
         lambda s: nearest_neighbour(
-            compatibility(s, FeatureKind.LINE, z, r_obs, judged_below=gate), gate
+            compatibility(s, FeatureKind.LINE, z, r_obs, judged_below=gate, held_only=True),
+            gate,
         ),
         repeats,
     )
@@ -226,7 +227,7 @@ def memory_probe(n: int, steps: int = 20, seed: int = 0) -> dict[str, Any]:
         z = LINE_MODEL.predict(state.pose, state.feature_values(seen))[0]
         z[:, 0] = np.abs(z[:, 0])
         z = np.vstack([z + rng.normal(size=(5, 2)) * [0.005, 0.002], [[40.0, 0.5]]])
-        c = compatibility(state, FeatureKind.LINE, z, r_obs, judged_below=gate)
+        c = compatibility(state, FeatureKind.LINE, z, r_obs, judged_below=gate, held_only=True)
         a = nearest_neighbour(c, gate)
         update_with_pairs(state, [(c, a.pairs)])
         state.augment(z[a.new], r_obs[a.new], FeatureKind.LINE)
