@@ -325,13 +325,14 @@ def _possible_lines(
     gap = np.abs(z[:, 0])[:, None] - np.abs(rho_hat)
     gap *= gap
     turn = z[:, 1][:, None] - (current[:, 1] - theta)
-    nearest = np.rint(turn / np.pi)
+    nearest = turn / np.pi
+    np.rint(nearest, out=nearest)
     nearest *= np.pi
     turn -= nearest
     turn *= turn
     gap += turn
     excluded = (gap > tr_s).all(axis=0)
-    return np.flatnonzero(~excluded)
+    return (~excluded).nonzero()[0]
 
 
 def constrained_jacobians(
@@ -415,8 +416,8 @@ def nearest_neighbour(
         return result
     d2 = compat.d2
     gated = d2 < threshold
-    obs_idx, feat_idx = np.nonzero(gated)
-    order = np.argsort(d2[obs_idx, feat_idx], kind="stable")
+    obs_idx, feat_idx = gated.nonzero()  # the methods: no Python-level wrapper a call
+    order = d2[obs_idx, feat_idx].argsort(kind="stable")
     taken_obs: set[int] = set()
     taken_feat: set[int] = set()
     for k in order:
@@ -427,7 +428,7 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near: list[bool] = np.any(d2 < new_threshold, axis=1).tolist()  # one call, not m
+    near: list[bool] = (d2 < new_threshold).any(axis=1).tolist()  # one call, not m
     for i in range(m):
         if i in taken_obs:
             continue

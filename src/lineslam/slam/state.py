@@ -242,7 +242,7 @@ class JointState:
 
     def indices_of_kind(self, kind: FeatureKind, confirmed: bool | None = None) -> NDArray[np.intp]:
         """Indices of the features of one kind (only confirmed or tentative ones if asked)."""
-        idx = np.flatnonzero(self._kinds == int(kind))
+        idx = self._indices_by_kind().get(kind, _NO_INDICES).copy()  # kept until features change
         if confirmed is None:
             return idx
         return idx[[self.features[i].confirmed == confirmed for i in idx.tolist()]].astype(np.intp)
@@ -561,6 +561,7 @@ def _apply_update(
 
 
 _COMPONENTS = np.arange(FEATURE_DIM)
+_NO_INDICES = np.zeros(0, dtype=np.intp)
 
 
 def _anchors_added(state: JointState, kind: FeatureKind, k: int) -> FloatArray:
