@@ -428,7 +428,7 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near: list[bool] = (d2 < new_threshold).any(axis=1).tolist()  # one call, not m
+    near: list[bool] = np.any(d2 < new_threshold, axis=1).tolist()  # one call, not m
     for i in range(m):
         if i in taken_obs:
             continue
