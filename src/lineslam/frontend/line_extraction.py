@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -494,7 +495,7 @@ class _Segments:
         bounds = [0] * (2 * len(starts))
         bounds[0::2] = starts
         bounds[1::2] = ends
-        runs = [b - a for a, b in zip([0, *bounds], [*bounds, m], strict=True)]
+        runs = list(map(operator.sub, [*bounds, m], [0, *bounds]))  # b − a of each run
         return _Segments(starts, ends, bounds, runs)
 
     def spread(self, values: FloatArray | IntArray, fill: float = 0.0) -> FloatArray:
@@ -789,7 +790,10 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
     range_var = params.range_sigma_m**2
     bearing_var = params.bearing_sigma_rad**2
     ranges = pts.rows[2]
-    bearing_term = bearing_var * ranges * ranges if bearing_var > 0.0 else None
+    bearing_term = None
+    if bearing_var > 0.0:
+        bearing_term = ranges * bearing_var  # (σθ² r) r, in place
+        bearing_term *= ranges
 
     # Fit every segment with weights at its total-least-squares normal (as fit_line does) and
     # merge. A merged group's parts were weighted at their own normals, so when any merge
