@@ -259,7 +259,8 @@ def _some_columns(
     work: the same bits as all columns), held as such (``Compatibility.held``); the others'
     D² is ∞."""
     m, n = int(np.asarray(z).reshape(-1, 2).shape[0]), int(idx.size)
-    d2 = np.full((m, n), np.inf)
+    d2 = np.empty((m, n))
+    d2.fill(np.inf)
     held = np.asarray(cols, dtype=np.intp)
     if held.size == 0:
         return Compatibility(
@@ -274,7 +275,16 @@ def _some_columns(
         )
     some = _all_columns(state, kind, idx[held], z, r, current[held], linearization, gate_at_current)
     d2[:, held] = some.d2
-    return replace(some, feature_indices=idx, d2=d2, held=held)
+    return Compatibility(
+        idx,
+        some.innovations,
+        some.covariances,
+        some.observation_covariances,
+        d2,
+        some.h_r,
+        some.h_f,
+        held,
+    )
 
 
 #: Slack on the exclusion bound, far above the rounding of its few operations.
@@ -428,7 +438,8 @@ def nearest_neighbour(
         taken_feat.add(j)
         result.pairs.append((i, j))
     result.pairs.sort()
-    near: list[bool] = np.any(d2 < new_threshold, axis=1).tolist()  # one call, not m
+    near_new = gated if new_threshold == threshold else d2 < new_threshold
+    near: list[bool] = np.any(near_new, axis=1).tolist()  # one call, not m
     for i in range(m):
         if i in taken_obs:
             continue
