@@ -334,6 +334,11 @@ class PointsConfig(Settings):
     #: ... or, when larger, this fraction of the heading σ (a lost robot's true correction
     #: grows with its σ; a fixed bound would refuse it for good).
     relocalize_max_turn_sigma_fraction: float | None = Field(None, gt=0.0)
+    #: Re-localization windows compare hypotheses by joint D² + this cost × their unpaired
+    #: sightings (a fixed new-landmark / clutter charge, −2 log of a likelihood ratio) instead
+    #: of by the number of pairings first; uniqueness then asks the best disjoint rival to
+    #: score worse by cost × ``relocalize_margin``. None: most pairings first (JCBB).
+    relocalize_unpaired_cost: float | None = Field(None, gt=0.0)
     #: Repeated sightings of one point have correlated errors (MRCLAM against Vicon: a
     #: landmark's range residuals at consecutive sightings correlate by 0.97 at 0.15 s, 0.74 at
     #: 1.8 s, 0.5 at 15 s; bearing by 0.6–0.67 up to 5 s). A pairing of a point that took a
@@ -344,6 +349,12 @@ class PointsConfig(Settings):
     repeat_range_time_s: float = Field(10.0, gt=0.0)
     repeat_bearing_correlation: float = Field(0.0, ge=0.0, lt=1.0)
     repeat_bearing_time_s: float = Field(10.0, gt=0.0)
+    #: Repeats inside a released window of held scans (points.window_scans, the
+    #: re-localization window): a point paired with sightings of several of the window's scans
+    #: takes the first as a sighting after its previous one and each later one as a repeat of
+    #: the window's earlier scan (Δt between the scans' stamps), not all as fresh sightings at
+    #: the newest scan's stamp. Off: the window's sightings count as independent.
+    repeat_within_window: bool = False
     #: Short-term sighting tracks (slam/sighting_tracks.py): each sighting is linked to the
     #: last sighting of a track (carried with the odometry) inside the ``track_confidence``
     #: χ²(2) gate of their difference, whose variance is 2σ²(1 − ρ), ρ = ``track_*_correlation``

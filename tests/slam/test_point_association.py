@@ -638,3 +638,75 @@ def test_constrain_between_is_the_ekf_update_and_skips_a_point_far_off() -> None
     before = state.x.copy()
     assert constrain_between(state, [3], [1], [2], 9.21) == 0
     np.testing.assert_array_equal(state.x, before)
+
+
+def _row_with_unmapped_end() -> tuple[JointState, Any]:
+    """Five landmarks 0.5 m apart along the line of sight (x = 2 … 4 m at y = 0.2 m), the
+    farthest not mapped, a robot lost in heading (15°) and 0.25 m in position, and the
+    sightings of the far four from the true pose (the origin). Moved back 0.5 m, the robot
+    would see every mapped landmark where the next one stands: that shifted hypothesis pairs
+    all four sightings, the true one three (the far end is new)."""
+    row = np.column_stack([2.0 + 0.5 * np.arange(5), np.full(5, 0.2)])
+    state = _mapped(row[:4], np.diag([0.25**2, 0.25**2, np.deg2rad(15.0) ** 2]))
+    z = POINT_MODEL.predict(np.zeros(3), row[1:])[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (4, 1, 1)))
+    return state, compat
+
+
+def test_a_row_with_an_unmapped_end_is_not_paired_shifted_by_one_place() -> None:
+    true_pairs = [(0, 1), (1, 2), (2, 3)]
+    shifted = [(0, 0), (1, 1), (2, 2), (3, 3)]
+    state, compat = _row_with_unmapped_end()
+    # Most pairings first (JCBB) prefers the shifted row; charging the unpaired far end a
+    # new-landmark cost (D² + c × unpaired) prefers the true one, whose fit needs no shift.
+    assert jcbb_search(compat, state, 0.95).pairs == shifted
+    assert jcbb_search(compat, state, 0.95, unpaired_cost=1.0).pairs == true_pairs
+    # The shift is a translation along the row: its joint D² is the prior's alone, (0.5/0.25)².
+    assert jcbb_search(compat, state, 0.95).d2 == pytest.approx(4.0, rel=0.05)
+    # A cost above that D² pays for the extra pairing: the shifted row wins again.
+    assert jcbb_search(compat, state, 0.95, unpaired_cost=5.0).pairs == shifted
+    reloc = {"relocalize_heading_sigma_deg": 10.0, "relocalize_margin": 1}
+    old = associate_points(compat, state, _gates("jcbb", **reloc))
+    new = associate_points(compat, state, _gates("jcbb", relocalize_unpaired_cost=1.0, **reloc))
+    assert old.pairs == shifted
+    assert new.pairs == true_pairs and new.new == [] and new.ambiguous == [3]
+
+
+def test_a_window_is_held_when_a_shifted_rival_scores_almost_as_well() -> None:
+    """With the cost, uniqueness asks the disjoint rival (here the shifted row) to score
+    worse by cost × margin: at margin 2 (c = 1) the shifted row's D² of 4 is 3 above the true
+    hypothesis's score of 1, enough; at margin 4 it is not, and nothing is paired."""
+    state, compat = _row_with_unmapped_end()
+    for margin, applied in ((2, True), (4, False)):
+        gates = _gates(
+            "jcbb",
+            relocalize_heading_sigma_deg=10.0,
+            relocalize_margin=margin,
+            relocalize_unpaired_cost=1.0,
+        )
+        assert bool(associate_points(compat, state, gates).pairs) is applied
+
+
+def test_repeats_inside_a_released_window_are_inflated_as_repeats() -> None:
+    """One landmark sighted in three held scans 0.2 s apart: with
+    ``points.repeat_within_window`` the second and third pairings get their R scaled by
+    (1 + ρ)/(1 − ρ), ρ = ρ₀ exp(−0.2 s / τ) (each repeats the scan before); without it the
+    three count as fresh sightings (the point was never seen before the window)."""
+    from lineslam.slam.repeats import PointRepeats, repeat_inflation
+
+    state = _mapped(np.array([[3.0, 0.0]]), np.diag([1e-4, 1e-4, 1e-6]))
+    z = POINT_MODEL.predict(np.zeros(3), np.array([[3.0, 0.0]] * 3))[0]
+    compat = compatibility(state, FeatureKind.POINT, z, np.tile(R_POINT, (3, 1, 1)))
+    item = (Association(pairs=[(0, 0), (1, 0), (2, 0)]), compat)
+    stamps = np.array([10.0, 10.2, 10.4])
+    rho = {"repeat_range_correlation": 0.9, "repeat_bearing_correlation": 0.5}
+    for within in (False, True):
+        points = load_config(None, {"points": {**rho, "repeat_within_window": within}}).points
+        repeats = PointRepeats(points)
+        _, out = repeats.inflate(state, item, 1, 10.4, stamps)  # type: ignore[misc]
+        scale = out.observation_covariances[:, 0, 0, 0] / R_POINT[0, 0]
+        expected = repeat_inflation(0.9 * np.exp(-0.2 / points.repeat_range_time_s))
+        if within:
+            np.testing.assert_allclose(scale, [1.0, expected, expected])
+        else:
+            np.testing.assert_allclose(scale, [1.0, 1.0, 1.0])

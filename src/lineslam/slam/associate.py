@@ -475,6 +475,7 @@ def jcbb_search(
     conditional: bool = True,
     groups: np.ndarray | None = None,
     keep_ties: bool = False,
+    unpaired_cost: float | None = None,
 ) -> JcbbSearch:
     """Branch and bound over the interpretation tree of the individually compatible pairs.
 
@@ -499,6 +500,14 @@ def jcbb_search(
     scan instead of once overall. ``keep_ties`` also explores every hypothesis with as many
     pairings as the best (the smallest joint D² among them wins, not the first found) and
     returns them all (``ties``), so that a caller can keep only the pairings they share.
+
+    ``unpaired_cost`` c: the best hypothesis is instead the one of least joint D² + c × its
+    unpaired sightings (of those with a compatible feature), the jointly compatible ones only:
+    a sighting left unpaired is charged a fixed new-landmark (clutter) cost, as in a
+    likelihood ratio of hypotheses (−2 log), instead of "most pairings first". A row of evenly
+    spaced landmarks one of whose ends is not mapped is the case: shifted by one place it
+    pairs one sighting more, at the price of a pose that the prior and the sightings fit worse.
+    ``keep_ties`` is not used with it.
     """
     m, _ = compat.shape
     gate = chi2_threshold(confidence, 2)
@@ -506,6 +515,8 @@ def jcbb_search(
     levels = [i for i in range(m) if ok[i].any()]
     if not levels:
         return JcbbSearch([], 0.0, 0, False, [[]] if keep_ties else [], [0.0] if keep_ties else [])
+    if unpaired_cost is not None:
+        keep_ties = False
     cand_cols = np.flatnonzero(ok.any(axis=0))
     options: list[list[int]] = []
     for i in levels:
@@ -522,6 +533,7 @@ def jcbb_search(
         max_nodes,
         groups,
         keep_ties,
+        unpaired_cost,
     )
     tree.recurse(0, [], [], set(), np.zeros((0, 0)), np.zeros(0), 0.0)
     best = tree.best_pairs
@@ -550,6 +562,7 @@ class _InterpretationTree:
         max_nodes: int,
         groups: np.ndarray | None = None,
         keep_ties: bool = False,
+        unpaired_cost: float | None = None,
     ) -> None:
         self.compat = compat
         self.c_full = c_full  # H P Hᵀ of the candidate features, cross blocks included
@@ -567,6 +580,9 @@ class _InterpretationTree:
         self.keep_ties = keep_ties
         self.ties: list[list[tuple[int, int]]] = []
         self.tie_d2: list[float] = []
+        self.unpaired_cost = unpaired_cost
+        # With unpaired_cost: the best's score; the empty hypothesis (all unpaired) to beat.
+        self.best_score = np.inf if unpaired_cost is None else unpaired_cost * len(levels)
 
     def _key(self, level: int, col: int) -> object:
         """What ``used`` holds for pairing this level's observation with ``col``."""
@@ -582,19 +598,15 @@ class _InterpretationTree:
         white: FloatArray,
         d2: float,
     ) -> None:
+        if self.unpaired_cost is not None:
+            self._recurse_scored(level, pairs, rows, used, l_inv, white, d2)
+            return
         s = len(pairs)
         n_levels = len(self.levels)
         if self.exhausted or s + (n_levels - level) < len(self.best_pairs):
             return
         if level == n_levels:
-            if self.keep_ties:
-                if s > len(self.best_pairs):
-                    self.ties, self.tie_d2 = [], []
-                if s >= len(self.best_pairs):
-                    self.ties.append(list(pairs))
-                    self.tie_d2.append(d2)
-            if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
-                self.best_pairs, self.best_d2 = list(pairs), d2
+            self._leaf(pairs, d2)
             return
         for col in self.options[level]:
             if self._key(level, col) in used:
@@ -608,6 +620,51 @@ class _InterpretationTree:
                 return
         # The unpaired branch, only if it can still beat the best hypothesis.
         if s + (n_levels - level - 1) > len(self.best_pairs) - (1 if self.keep_ties else 0):
+            self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
+
+    def _leaf(self, pairs: list[tuple[int, int]], d2: float) -> None:
+        """A complete hypothesis: the best so far if it pairs more, or as many at a smaller
+        D²; with ``keep_ties`` also kept among the ties."""
+        s = len(pairs)
+        if self.keep_ties:
+            if s > len(self.best_pairs):
+                self.ties, self.tie_d2 = [], []
+            if s >= len(self.best_pairs):
+                self.ties.append(list(pairs))
+                self.tie_d2.append(d2)
+        if s > len(self.best_pairs) or (s == len(self.best_pairs) and d2 < self.best_d2):
+            self.best_pairs, self.best_d2 = list(pairs), d2
+
+    def _recurse_scored(
+        self,
+        level: int,
+        pairs: list[tuple[int, int]],
+        rows: list[int],
+        used: set[object],
+        l_inv: FloatArray,
+        white: FloatArray,
+        d2: float,
+    ) -> None:
+        """:meth:`recurse` for ``unpaired_cost``: least D² + cost × unpaired, cut as soon as
+        the partial score (which only grows) reaches the best's."""
+        cost = float(self.unpaired_cost or 0.0)
+        score = d2 + cost * (level - len(pairs))
+        if self.exhausted or score >= self.best_score:
+            return
+        if level == len(self.levels):
+            self.best_pairs, self.best_d2, self.best_score = list(pairs), d2, score
+            return
+        for col in self.options[level]:
+            if self._key(level, col) in used:
+                continue
+            self.nodes += 1
+            if self.nodes > self.max_nodes:
+                self.exhausted = True
+                return
+            self._pair(level, col, pairs, rows, used, l_inv, white, d2)
+            if self.exhausted:
+                return
+        if score + cost < self.best_score:
             self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
     def _pair(

@@ -91,6 +91,7 @@ class PointGates:
     relocalize_min_landmarks: int = 1
     relocalize_max_turn: float | None = None  # radians
     relocalize_turn_sigma_fraction: float | None = None
+    relocalize_unpaired_cost: float | None = None
     track_rival_confidence: float | None = None
     track_yield_to_nearer: bool = False
 
@@ -130,6 +131,7 @@ class PointGates:
             relocalize_min_landmarks=p.relocalize_min_landmarks,
             relocalize_max_turn=_radians_or_none(p.relocalize_max_turn_deg),
             relocalize_turn_sigma_fraction=p.relocalize_max_turn_sigma_fraction,
+            relocalize_unpaired_cost=p.relocalize_unpaired_cost,
             track_rival_confidence=p.track_unbound_rival_confidence,
             track_yield_to_nearer=p.track_yield_to_nearer,
         )
@@ -271,15 +273,20 @@ def _relocalization(
     sightings as well as the true one; then nothing is decided: every sighting is ambiguous
     (neither paired nor added), as is a search that ran out of nodes."""
     held = _with_new_and_ambiguous(compat, [], gates.new, groups, gates.same_scan_exclusion)
-    search = jcbb_search(compat, state, gates.confidence, gates.max_nodes, groups=groups)
+    cost = gates.relocalize_unpaired_cost
+    search = jcbb_search(
+        compat, state, gates.confidence, gates.max_nodes, groups=groups, unpaired_cost=cost
+    )
     pairs = list(search.pairs)
     if search.exhausted or not pairs:
         return held
     masked = replace(compat, d2=compat.d2.copy())
     for i, c in pairs:
         masked.d2[i, c] = np.inf
-    rival = jcbb_search(masked, state, gates.confidence, gates.max_nodes, groups=groups)
-    if rival.exhausted or len(rival.pairs) > len(pairs) - gates.relocalize_margin:
+    rival = jcbb_search(
+        masked, state, gates.confidence, gates.max_nodes, groups=groups, unpaired_cost=cost
+    )
+    if rival.exhausted or not _unique(search, rival, gates, compat):
         return held
     if len({c for _, c in pairs}) < gates.relocalize_min_landmarks:
         # Few landmarks fit many poses under this heading σ: only a small turn is believed.
@@ -287,6 +294,23 @@ def _relocalization(
         if turn is None or abs(implied_pose_correction(compat, state, pairs)[2]) > turn:
             return held
     return _with_new_and_ambiguous(compat, pairs, gates.new, groups, gates.same_scan_exclusion)
+
+
+def _unique(
+    search: JcbbSearch, rival: JcbbSearch, gates: PointGates, compat: Compatibility
+) -> bool:
+    """Whether the window's best hypothesis beats the best one disjoint from it clearly: by
+    ``gates.relocalize_margin`` pairings, or (``gates.relocalize_unpaired_cost`` c) by c ×
+    that margin in D² + c × unpaired, counted over the same sightings (a hypothesis shifted
+    one place along a row is as plausible as the true one when the shift costs the fit less
+    than the sighting it leaves unpaired would)."""
+    cost = gates.relocalize_unpaired_cost
+    if cost is None:
+        return len(rival.pairs) <= len(search.pairs) - gates.relocalize_margin
+    levels = int((compat.d2 < gates.pair).any(axis=1).sum())
+    best = search.d2 + cost * (levels - len(search.pairs))
+    other = rival.d2 + cost * (levels - len(rival.pairs))
+    return other >= best + cost * gates.relocalize_margin
 
 
 def _turn_limit(state: JointState, gates: PointGates) -> float | None:
@@ -629,6 +653,7 @@ class ReleasedSightings:
 
     observations: PointObservations
     groups: np.ndarray  # (m,) index of the scan each sighting came from (0: oldest)
+    stamps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (m,) their scans' stamps
 
 
 class SightingWindow:
@@ -642,6 +667,8 @@ class SightingWindow:
         self.scans = scans
         self.min_sightings = min_sightings
         self._held: list[_Held] = []
+        #: Each sighting's scan stamp in the last released window (None: not a window).
+        self.released_stamps: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self._held)
@@ -672,7 +699,7 @@ class SightingWindow:
             return None
         held, self._held = self._held, []
         newest = held[-1].observations
-        z, r, ids, groups = [], [], [], []
+        z, r, ids, groups, stamps = [], [], [], [], []
         for g, h in enumerate(held):
             obs = h.observations
             if not len(obs):
@@ -685,6 +712,7 @@ class SightingWindow:
             r.append(ri)
             ids.append(np.full(len(obs), -1) if obs.ids is None else np.asarray(obs.ids))
             groups.append(np.full(len(obs), g))
+            stamps.append(np.full(len(obs), obs.stamp, dtype=float))
         has_ids = any(h.observations.ids is not None for h in held)
         if not z:
             return ReleasedSightings(newest, np.zeros(0, dtype=int))
@@ -694,7 +722,7 @@ class SightingWindow:
             covariances=np.concatenate(r),
             ids=np.concatenate(ids).astype(np.int64) if has_ids else None,
         )
-        return ReleasedSightings(merged, np.concatenate(groups).astype(int))
+        return ReleasedSightings(merged, np.concatenate(groups).astype(int), np.concatenate(stamps))
 
 
 def sightings_to_decide(
@@ -706,6 +734,7 @@ def sightings_to_decide(
     """The sightings to associate at this step: this scan's, or (``points.window_scans`` > 1,
     or ``relocalizing``: association by geometry under a large heading σ) the held window's
     once it is released; None while held."""
+    window.released_stamps = None
     if points is None or (config.association.known and points.ids is not None):
         return points, None
     if relocalizing:
@@ -716,4 +745,5 @@ def sightings_to_decide(
         return points, None
     if released is None:
         return None, None
+    window.released_stamps = released.stamps
     return released.observations, released.groups

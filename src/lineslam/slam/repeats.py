@@ -112,6 +112,7 @@ class PointRepeats:
         self.range = (points.repeat_range_correlation, points.repeat_range_time_s)
         self.bearing = (points.repeat_bearing_correlation, points.repeat_bearing_time_s)
         self.enabled = self.range[0] > 0.0 or self.bearing[0] > 0.0
+        self.within_window = points.repeat_within_window
         self._last: dict[int, float] = {}
         self._previous: tuple[int, float] | None = None
 
@@ -146,10 +147,17 @@ class PointRepeats:
             self._last[feature_id] = stamp
 
     def inflate(
-        self, state: JointState, item: AssociationItem | None, step: int, stamp: float
+        self,
+        state: JointState,
+        item: AssociationItem | None,
+        step: int,
+        stamp: float,
+        sighting_stamps: FloatArray | None = None,
     ) -> AssociationItem | None:
         """``item`` with each pair's R scaled for its point's previous sighting (unchanged, the
-        same object, when off or when no pair's point was seen before)."""
+        same object, when off or when no pair's point was seen before). ``sighting_stamps``
+        (m,): each sighting's own scan stamp, for a released window (with
+        ``points.repeat_within_window``; else every sighting is taken at ``stamp``)."""
         if not self.enabled:
             return item
         self._learn(state)
@@ -157,12 +165,16 @@ class PointRepeats:
         if item is None:
             return item
         assoc, compat = item
-        which, elapsed = [], []
-        for k, (_, c) in enumerate(assoc.pairs):
-            last = self._last.get(state.features[int(compat.feature_indices[c])].id)
-            if last is not None and stamp > last:
-                which.append(k)
-                elapsed.append(stamp - last)
+        ids = [state.features[int(compat.feature_indices[c])].id for _, c in assoc.pairs]
+        if self.within_window and sighting_stamps is not None:
+            which, elapsed = self._window_elapsed(assoc, ids, np.asarray(sighting_stamps))
+        else:
+            which, elapsed = [], []
+            for k, feature in enumerate(ids):
+                last = self._last.get(feature)
+                if last is not None and stamp > last:
+                    which.append(k)
+                    elapsed.append(stamp - last)
         if not which:
             return item
         rows = np.array([assoc.pairs[k][0] for k in which], dtype=np.intp)
@@ -171,6 +183,24 @@ class PointRepeats:
         r = compat.observation_covariances.copy()
         r[rows, cols] *= d[:, :, None] * d[:, None, :]  # D R D: the correlation is kept
         return assoc, replace(compat, observation_covariances=r)
+
+    def _window_elapsed(
+        self, assoc: Association, ids: list[int], stamps: FloatArray
+    ) -> tuple[list[int], list[float]]:
+        """(positions in ``assoc.pairs``, Δt) of the window's pairs that repeat a sighting:
+        taken in the order of their scans, a point's sighting follows its previous one in the
+        window, or before the window."""
+        last = dict(self._last)
+        which, elapsed = [], []
+        order = sorted(range(len(ids)), key=lambda k: float(stamps[assoc.pairs[k][0]]))
+        for k in order:
+            when = float(stamps[assoc.pairs[k][0]])
+            before = last.get(ids[k])
+            if before is not None and when > before:
+                which.append(k)
+                elapsed.append(when - before)
+            last[ids[k]] = when
+        return which, elapsed
 
 
 def repeat_inflation_array(correlation: FloatArray) -> FloatArray:

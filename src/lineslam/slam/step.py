@@ -388,7 +388,7 @@ class Slam:
         line_assoc = _associate(state, lines, self.config, landmarks, gates)
         line_assoc = _line_repeats(state, line_assoc, lines, self._step, self.config, self.latest)
         point_assoc = _associate(state, points, self.config, landmarks, gates, point_groups, tracks)
-        point_assoc = self.point_repeats.inflate(state, point_assoc, self._step, event.stamp)
+        point_assoc = _point_repeats(self, state, point_assoc, event.stamp)
         timings["associate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = _update_and_blend(
@@ -535,6 +535,15 @@ def _associate(
     if tracks is not None and isinstance(obs, PointObservations):
         tracks.bind_pairs(state, (assoc, compat))
     return assoc, compat
+
+
+def _point_repeats(
+    slam: Slam, state: JointState, item: AssociationItem | None, stamp: float
+) -> AssociationItem | None:
+    """The point pairs with repeated sightings' R inflated (slam/repeats.py); a released
+    window's sightings at their own scans' stamps."""
+    stamps = slam.point_window.released_stamps
+    return slam.point_repeats.inflate(state, item, slam._step, stamp, stamps)
 
 
 def _update_and_blend(
