@@ -37,7 +37,10 @@ of a landmark already mapped. What this module adds, for points only (lines keep
   robot little (``relocalize_max_turn_deg``, or a fraction of the heading σ when larger: a lost
   robot's true correction grows with its σ); otherwise nothing is paired (cf. Neira &
   Tardós 2001 on the risk of one scan's hypothesis when the robot is lost, Bailey 2002 on
-  batch validation).
+  batch validation). With ``points.relocalize_unpaired_cost`` the window's hypotheses are
+  ranked by joint D² + c × unpaired sightings (a new-landmark charge) instead of by their
+  pairings first, so a row of evenly spaced landmarks whose far end is not mapped is not
+  paired shifted by one place merely because the shift pairs one sighting more.
 """
 
 from __future__ import annotations

@@ -445,6 +445,14 @@ _VICTORIA_WITHOUT_IDS: dict[str, Any] = {
 # keeps robot 4's first anchor (σθ 8.4° → 1.6° at 47.8 s, as with ids), but robot 4 ends at
 # 0.339 m, not better, and robots 1 and 5 lose (0.368, 0.380 m; Σ× 6.93 → 7.60). Tables:
 # /work/coord/s7/points3/.
+# Not adopted either (session 7, helper points4; Σ× 6.93 in the profile): scoring the
+# re-localization window's hypotheses by D² + c × unpaired sightings instead of most pairings
+# first (``points.relocalize_unpaired_cost``; c = 2 / 6 / 10 / 20 / ≥ 40: Σ× 24.1 / 7.9 /
+# 10.0 / 7.2 / 7.2; robot 3 reaches 1.32× at c ≥ 20, robot 4 2.0×), repeats counted inside
+# the window (``points.repeat_within_window``: 11.4, robot 4 1.09 m), a wider window gate
+# (confidence 0.99 / 0.999: 9.5 / 15.3), a D² margin for equal-sized rivals (8.6–8.8), and
+# the re-localization threshold (9 / 11 / 12 / 12.5 / 13°: 9.8 / 7.2 / 6.7 / 7.5 / 9.4 — a
+# spike at 12°, not a plateau). Tables: /work/coord/s7/points4/.
 _MRCLAM_WITHOUT_IDS: dict[str, Any] = {
     "points": {
         "method": "jcbb",
