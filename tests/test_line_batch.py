@@ -120,6 +120,8 @@ def test_batches_of_random_scans_give_the_scan_at_a_time_lines(
         {"min_length_m": 0.0, "cluster_jump_m": 0.05, "max_gap_beams": 0},
         {"max_segments": 8},  # the budget can bind: those scans take the scan-at-a-time split
         {"max_segments": 60},  # some scans of a batch bind, others not
+        {"end_trim_sigmas": 3.0},  # end beams trimmed, noise pooled per scan
+        {"end_trim_sigmas": 1.0, "end_trim_beams": 4, "min_points": 4},  # many trims, lost lines
     ],
 )
 def test_parameters_change_nothing_between_batch_and_single_scans(overrides: dict) -> None:

@@ -51,6 +51,7 @@ from lineslam.frontend.line_extraction import (
     _Segments,
     _split,
     _valid_points,
+    trim_line_ends,
 )
 from lineslam.records import LineObservations, ScanRecord
 
@@ -686,6 +687,32 @@ def _fitted_groups(
     return first, fits
 
 
+def _trimmed_batch(
+    prep: _Prepared,
+    segments: _Segments,
+    first: IntArray,
+    fits: _Fits,
+    params: LineExtractionParams,
+) -> tuple[_Segments, _Fits]:
+    """``trim_line_ends`` on every group of the batch (noise pooled per scan), refitted."""
+    layout = prep.layout
+    pts = layout.points()
+    starts, ends = np.asarray(segments.starts), np.asarray(segments.ends)
+    row = starts[first] // layout.width
+    phi = np.asarray(fits.phi, dtype=np.float64)
+    starts, ends, spoilt = trim_line_ends(pts, starts, ends, first, phi, row, params)
+    bounds = _interleave(starts, ends)
+    segments = _Segments(starts, ends, bounds, _runs(bounds, layout.size))
+    count = starts.shape[0]
+    bearing_var = params.bearing_sigma_rad**2
+    bearing_term = bearing_var * pts.ranges * pts.ranges if bearing_var > 0.0 else None
+    spread = phi.repeat(np.diff(first, append=count))
+    again = _moments(pts, segments, spread, params.range_sigma_m**2, bearing_term)
+    fits = _Fits(_sum_groups(again, first, count))
+    fits.ok &= ~spoilt
+    return segments, fits
+
+
 def _columns(values: Sequence[FloatArray], keep: IntArray) -> FloatArray:
     """The kept entries of each array as the columns of one (kept, len(values)) array."""
     out = np.empty((keep.shape[0], len(values)))
@@ -816,6 +843,8 @@ def extract_lines_batch(
             bounds = _interleave(start, end)
             segments = _Segments(start, end, bounds, _runs(bounds, prep.layout.size))
             first, fits = _fitted_groups(prep, segments, owner, normals, params)
+            if params.end_trim_sigmas is not None:
+                segments, fits = _trimmed_batch(prep, segments, first, fits, params)
             found = _observations_batch(prep, segments, first, fits, params)
             for i, obs in zip(prep.index, found, strict=True):
                 out[i] = obs

@@ -53,6 +53,8 @@ from lineslam.arrays import FloatArray, IntArray
 from lineslam.records import LineObservations, ScanRecord
 from lineslam.settings import Settings
 
+BoolArray = NDArray[np.bool_]
+
 #: Floor of cos²(incidence) in the per-beam variance. At grazing incidence the range noise moves
 #: a point almost along the wall, so the model would trust it without bound; real beams get a
 #: wide footprint there instead. The floor caps a beam's weight at that of an 84° incidence.
@@ -107,6 +109,15 @@ class LineExtractionParams(Settings):
     )
     max_segments: int = Field(
         200, ge=1, description="splitting stops once a scan has this many segments"
+    )
+    end_trim_sigmas: float | None = Field(
+        None,
+        gt=0.0,
+        description="drop a line's end beam whose residual to the line fitted without its end "
+        "beams exceeds this many σ, σ the scan's own residual scale (None: off)",
+    )
+    end_trim_beams: int = Field(
+        2, ge=1, description="most beams the end trim drops at each end of a line"
     )
 
     @property
@@ -719,6 +730,140 @@ def _merge(
 
 
 # ---------------------------------------------------------------------------------------------
+# End trim
+# ---------------------------------------------------------------------------------------------
+
+
+def _scatter_lines(sums: FloatArray) -> tuple[FloatArray, ...]:
+    """The weighted lines of (6, g) moment sums as arrays, ρ unflipped: cos φ, sin φ, ρ, the
+    centroid's coordinate ā along the line, S_aa, Σw, and the weighted residual sum of squares
+    Σ w d² (the scatter's smaller eigenvalue).
+    """
+    w, sx, sy, sxx_0, sxy_0, syy_0 = sums
+    mx, my = sx / w, sy / w
+    sxx = sxx_0 - sx * mx
+    syy = syy_0 - sy * my
+    dyx = syy - sxx
+    sxy2 = -2.0 * (sxy_0 - sx * my)
+    phi = 0.5 * np.arctan2(sxy2, dyx)
+    c, s = np.cos(phi), np.sin(phi)
+    root = np.hypot(dyx, sxy2)
+    rss = np.maximum(0.5 * (sxx + syy - root), 0.0)
+    return c, s, mx * c + my * s, my * c - mx * s, 0.5 * (root + sxx + syy), w, rss
+
+
+def _beam_terms(
+    pts: _Points, idx: IntArray, c: FloatArray, s: FloatArray, params: LineExtractionParams
+) -> FloatArray:
+    """The moment terms w (1, x, y, x², xy, y²) of beams ``idx`` (6, g), weighted as
+    :func:`_moments` weights them on the line of normal (c, s).
+    """
+    rows = pts.rows
+    x, y, r = rows[0, idx], rows[1, idx], rows[2, idx]
+    cos_incidence = rows[3, idx] * c + rows[4, idx] * s
+    c2 = cos_incidence * cos_incidence
+    var = np.maximum(c2, COS2_INCIDENCE_FLOOR) * params.range_sigma_m**2
+    var += (1.0 - c2) * params.bearing_sigma_rad**2 * r * r
+    w = 1.0 / var
+    return np.stack((w, w * x, w * y, w * x * x, w * x * y, w * y * y))
+
+
+def _end_outliers(
+    pts: _Points,
+    sums: FloatArray,
+    n_points: IntArray,
+    ends: tuple[IntArray, IntArray],
+    phi: FloatArray,
+    row: IntArray,
+    params: LineExtractionParams,
+) -> tuple[BoolArray, BoolArray]:
+    """Which groups' first and last beams lie off the line fitted through the group's other
+    beams by more than ``end_trim_sigmas`` σ.
+
+    σ² is the beam's own variance plus the inner line's at that point, both scaled by the
+    residual variance factor Σ w d² / dof pooled over the inner lines of each scan (``row``):
+    the configured range σ of real logs also covers the walls' unevenness between sightings,
+    so the scan's own scatter measures the beams' noise instead, without a setting per sensor.
+    """
+    c, s = np.cos(phi), np.sin(phi)
+    terms = [_beam_terms(pts, e, c, s, params) for e in ends]
+    inner = sums - terms[0] - terms[1]
+    c_i, s_i, rho_i, a_bar, saa, w_sum, rss = _scatter_lines(inner)
+    dof = (n_points - 4).astype(np.float64)
+    fitted = (dof > 0) & (saa > 0.0)
+    rows = int(row.max()) + 1
+    pooled_rss = np.bincount(row[fitted], rss[fitted], minlength=rows)
+    pooled_dof = np.bincount(row[fitted], dof[fitted], minlength=rows)
+    factor = (pooled_rss / np.maximum(pooled_dof, 1.0))[row]
+    limit2 = params.end_trim_sigmas**2 if params.end_trim_sigmas is not None else math.inf
+    out = []
+    for e, t in zip(ends, terms, strict=True):
+        x, y = pts.rows[0, e], pts.rows[1, e]
+        d = x * c_i + y * s_i - rho_i
+        along = y * c_i - x * s_i - a_bar
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = 1.0 / t[0] + 1.0 / w_sum + along * along / saa
+            out.append(fitted & (factor > 0.0) & (d * d > limit2 * factor * var))
+    return out[0], out[1]
+
+
+def trim_line_ends(
+    pts: _Points,
+    starts: IntArray,
+    ends: IntArray,
+    first: IntArray,
+    phi: FloatArray,
+    row: IntArray,
+    params: LineExtractionParams,
+) -> tuple[IntArray, IntArray, BoolArray]:
+    """The segments' bounds with the outlying end beams of each group of segments dropped
+    (``end_trim_sigmas``; up to ``end_trim_beams`` rounds, one beam per end and round), and
+    which groups hold an outlying end beam that could not be dropped (they are not reported).
+
+    At a corner the split keeps the neighbouring wall's beams within ``split_distance_m`` of a
+    segment's line at its end, where their lever arm on φ is largest; whether a beam belongs is
+    decided against the line through the other beams, in the scan's own noise, not a fixed
+    distance. ``first``: each group's first segment; ``phi``: each group's normal (for the
+    weights); ``row``: each group's scan (the noise is pooled per scan). No group is cut below
+    ``min_points`` beams, nor a segment below two: a short segment whose end is another
+    wall's beam is rather lost than reported with an error of many σ.
+    """
+    starts, ends = starts.copy(), ends.copy()
+    count, m = starts.shape[0], pts.rows.shape[1]
+    spoilt = np.zeros(first.shape[0], dtype=bool)
+    last = np.append(first[1:] - 1, count - 1)
+    sizes = np.diff(first, append=count)
+    single = sizes == 1
+    range_var = params.range_sigma_m**2
+    bearing_var = params.bearing_sigma_rad**2
+    ranges = pts.rows[2]
+    bearing_term = bearing_var * ranges * ranges if bearing_var > 0.0 else None
+    bounds = np.empty(2 * count, dtype=np.int64)
+    for _ in range(params.end_trim_beams):
+        bounds[0::2], bounds[1::2] = starts, ends
+        runs = np.diff(bounds, prepend=0, append=m)
+        segments = _Segments(starts, ends, bounds, runs)
+        moments = _moments(pts, segments, phi.repeat(sizes), range_var, bearing_term)
+        sums = np.add.reduceat(moments, first, axis=1)
+        n_points = np.add.reduceat(ends - starts, first)
+        cut_first, cut_last = _end_outliers(
+            pts, sums, n_points, (starts[first], ends[last] - 1), phi, row, params
+        )
+        both = cut_first & cut_last
+        room = n_points - cut_first - cut_last >= params.min_points
+        room &= ends[first] - starts[first] - cut_first - (both & single) >= 2
+        room &= ends[last] - starts[last] - cut_last - (both & single) >= 2
+        spoilt |= (cut_first | cut_last) & ~room
+        cut_first &= room
+        cut_last &= room
+        if not (cut_first.any() or cut_last.any()):
+            break
+        starts[first[cut_first]] += 1
+        ends[last[cut_last]] -= 1
+    return starts, ends, spoilt
+
+
+# ---------------------------------------------------------------------------------------------
 # The whole front end
 # ---------------------------------------------------------------------------------------------
 
@@ -784,7 +929,40 @@ def extract_lines(scan: ScanRecord, params: LineExtractionParams) -> LineObserva
         phi = np.array([fit.phi for fit in fits]).repeat(np.subtract(last, first) + 1)
         rows = _moments(pts, segments, phi, range_var, bearing_term).T.tolist()
         fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
+    if params.end_trim_sigmas is not None:
+        segments, fits = _trimmed(pts, segments, first, last, fits, params)
     return _observations(scan, pts, segments, first, last, fits, params)
+
+
+def _trimmed(
+    pts: _Points,
+    segments: _Segments,
+    first: list[int],
+    last: list[int],
+    fits: list[_Line],
+    params: LineExtractionParams,
+) -> tuple[_Segments, list[_Line]]:
+    """:func:`trim_line_ends` on one scan's groups, and the groups refitted."""
+    phi = np.array([fit.phi for fit in fits])
+    starts, ends, spoilt = trim_line_ends(
+        pts,
+        np.asarray(segments.starts, dtype=np.int64),
+        np.asarray(segments.ends, dtype=np.int64),
+        np.asarray(first, dtype=np.int64),
+        phi,
+        np.zeros(len(first), dtype=np.int64),
+        params,
+    )
+    segments = _Segments.of(starts.tolist(), ends.tolist(), pts.rows.shape[1])
+    ranges = pts.rows[2]
+    bearing_var = params.bearing_sigma_rad**2
+    bearing_term = bearing_var * ranges * ranges if bearing_var > 0.0 else None
+    spread = phi.repeat(np.subtract(last, first) + 1)
+    rows = _moments(pts, segments, spread, params.range_sigma_m**2, bearing_term).T.tolist()
+    fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
+    for g in np.flatnonzero(spoilt).tolist():
+        fits[g] = fits[g]._replace(ok=False)
+    return segments, fits
 
 
 def _observations(
