@@ -700,7 +700,7 @@ def _trimmed_batch(
     starts, ends = np.asarray(segments.starts), np.asarray(segments.ends)
     row = starts[first] // layout.width
     phi = np.asarray(fits.phi, dtype=np.float64)
-    starts, ends, spoilt = trim_line_ends(pts, starts, ends, first, phi, row, params)
+    starts, ends, pull, lost = trim_line_ends(pts, starts, ends, first, phi, row, params)
     bounds = _interleave(starts, ends)
     segments = _Segments(starts, ends, bounds, _runs(bounds, layout.size))
     count = starts.shape[0]
@@ -709,7 +709,11 @@ def _trimmed_batch(
     spread = phi.repeat(np.diff(first, append=count))
     again = _moments(pts, segments, spread, params.range_sigma_m**2, bearing_term)
     fits = _Fits(_sum_groups(again, first, count))
-    fits.ok &= ~spoilt
+    d_rho, d_phi = pull[:, 0], pull[:, 1]
+    fits.var_rho = fits.var_rho + d_rho * d_rho
+    fits.cov_rho_phi = fits.cov_rho_phi + d_rho * d_phi
+    fits.var_phi = fits.var_phi + d_phi * d_phi
+    fits.ok &= ~lost
     return segments, fits
 
 

@@ -48,6 +48,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
+from scipy.special import chdtri
 
 from lineslam.arrays import FloatArray, IntArray
 from lineslam.records import LineObservations, ScanRecord
@@ -776,9 +777,10 @@ def _end_outliers(
     phi: FloatArray,
     row: IntArray,
     params: LineExtractionParams,
-) -> tuple[BoolArray, BoolArray]:
+) -> tuple[BoolArray, BoolArray, list[FloatArray], FloatArray]:
     """Which groups' first and last beams lie off the line fitted through the group's other
-    beams by more than ``end_trim_sigmas`` σ.
+    beams by more than ``end_trim_sigmas`` σ, the two ends' moment terms, and the groups'
+    pooled residual variance factor.
 
     σ² is the beam's own variance plus the inner line's at that point, both scaled by the
     residual variance factor Σ w d² / dof pooled over the inner lines of each scan (``row``):
@@ -804,7 +806,21 @@ def _end_outliers(
         with np.errstate(divide="ignore", invalid="ignore"):
             var = 1.0 / t[0] + 1.0 / w_sum + along * along / saa
             out.append(fitted & (factor > 0.0) & (d * d > limit2 * factor * var))
-    return out[0], out[1]
+    return out[0], out[1], terms, factor
+
+
+def _pull(sums: FloatArray, without: FloatArray) -> FloatArray:
+    """(g, 2): how far the beams whose moment terms are ``without`` pull each line in (ρ, φ),
+    in the convention the line is reported in (ρ ≥ 0): the line of ``sums`` minus the line of
+    ``sums − without``.
+    """
+    c, s, rho = _scatter_lines(sums)[:3]
+    c_i, s_i, rho_i = _scatter_lines(sums - without)[:3]
+    turn = c * c_i + s * s_i < 0.0  # the other normal of the same line
+    rho_i = np.where(turn, -rho_i, rho_i)
+    c_i, s_i = np.where(turn, -c_i, c_i), np.where(turn, -s_i, s_i)
+    d_phi = np.arctan2(s * c_i - c * s_i, c * c_i + s * s_i)
+    return np.stack((np.where(rho < 0.0, -1.0, 1.0) * (rho - rho_i), d_phi), axis=1)
 
 
 def trim_line_ends(
@@ -815,10 +831,13 @@ def trim_line_ends(
     phi: FloatArray,
     row: IntArray,
     params: LineExtractionParams,
-) -> tuple[IntArray, IntArray, BoolArray]:
+) -> tuple[IntArray, IntArray, FloatArray, BoolArray]:
     """The segments' bounds with the outlying end beams of each group of segments dropped
     (``end_trim_sigmas``; up to ``end_trim_beams`` rounds, one beam per end and round), and
-    which groups hold an outlying end beam that could not be dropped (they are not reported).
+    (g, 2) the pull on (ρ, φ) of the outlying end beams that could not be dropped (0 for the
+    other groups): the caller adds its outer product to the line's covariance, and which
+    groups are no line even without that beam (χ²(n − 2) of their scatter past 99.9% in the
+    scan's noise: the caller drops them).
 
     At a corner the split keeps the neighbouring wall's beams within ``split_distance_m`` of a
     segment's line at its end, where their lever arm on φ is largest; whether a beam belongs is
@@ -826,11 +845,12 @@ def trim_line_ends(
     distance. ``first``: each group's first segment; ``phi``: each group's normal (for the
     weights); ``row``: each group's scan (the noise is pooled per scan). No group is cut below
     ``min_points`` beams, nor a segment below two: a short segment whose end is another
-    wall's beam is rather lost than reported with an error of many σ.
+    wall's beam keeps it, with a covariance that covers what the beam may have done to it.
     """
     starts, ends = starts.copy(), ends.copy()
     count, m = starts.shape[0], pts.rows.shape[1]
-    spoilt = np.zeros(first.shape[0], dtype=bool)
+    pull = np.zeros((first.shape[0], 2))
+    lost = np.zeros(first.shape[0], dtype=bool)
     last = np.append(first[1:] - 1, count - 1)
     sizes = np.diff(first, append=count)
     single = sizes == 1
@@ -846,21 +866,28 @@ def trim_line_ends(
         moments = _moments(pts, segments, phi.repeat(sizes), range_var, bearing_term)
         sums = np.add.reduceat(moments, first, axis=1)
         n_points = np.add.reduceat(ends - starts, first)
-        cut_first, cut_last = _end_outliers(
+        cut_first, cut_last, terms, factor = _end_outliers(
             pts, sums, n_points, (starts[first], ends[last] - 1), phi, row, params
         )
         both = cut_first & cut_last
         room = n_points - cut_first - cut_last >= params.min_points
         room &= ends[first] - starts[first] - cut_first - (both & single) >= 2
         room &= ends[last] - starts[last] - cut_last - (both & single) >= 2
-        spoilt |= (cut_first | cut_last) & ~room
+        stuck = np.flatnonzero((cut_first | cut_last) & ~room)
+        if stuck.shape[0]:
+            without = terms[0][:, stuck] * cut_first[stuck] + terms[1][:, stuck] * cut_last[stuck]
+            pull[stuck] = _pull(sums[:, stuck], without)
+            # Still no line without the outlier (a piece straddling a corner): not reported.
+            rss = _scatter_lines(sums[:, stuck] - without)[6]
+            dof = n_points[stuck] - cut_first[stuck] - cut_last[stuck] - 2
+            lost[stuck] = rss > factor[stuck] * chdtri(np.maximum(dof, 1), 0.001)
         cut_first &= room
         cut_last &= room
         if not (cut_first.any() or cut_last.any()):
             break
         starts[first[cut_first]] += 1
         ends[last[cut_last]] -= 1
-    return starts, ends, spoilt
+    return starts, ends, pull, lost
 
 
 # ---------------------------------------------------------------------------------------------
@@ -944,7 +971,7 @@ def _trimmed(
 ) -> tuple[_Segments, list[_Line]]:
     """:func:`trim_line_ends` on one scan's groups, and the groups refitted."""
     phi = np.array([fit.phi for fit in fits])
-    starts, ends, spoilt = trim_line_ends(
+    starts, ends, pull, lost = trim_line_ends(
         pts,
         np.asarray(segments.starts, dtype=np.int64),
         np.asarray(segments.ends, dtype=np.int64),
@@ -960,8 +987,15 @@ def _trimmed(
     spread = phi.repeat(np.subtract(last, first) + 1)
     rows = _moments(pts, segments, spread, params.range_sigma_m**2, bearing_term).T.tolist()
     fits = [_fit_sums(_sum_rows(rows[f : t + 1])) for f, t in zip(first, last, strict=True)]
-    for g in np.flatnonzero(spoilt).tolist():
-        fits[g] = fits[g]._replace(ok=False)
+    for g in np.flatnonzero(pull.any(axis=1) | lost).tolist():
+        d_rho, d_phi = pull[g].tolist()
+        fit = fits[g]
+        fits[g] = fit._replace(
+            var_rho=fit.var_rho + d_rho * d_rho,
+            cov_rho_phi=fit.cov_rho_phi + d_rho * d_phi,
+            var_phi=fit.var_phi + d_phi * d_phi,
+            ok=fit.ok and not lost[g],
+        )
     return segments, fits
 
 
