@@ -122,3 +122,39 @@ def test_the_batch_trims_as_one_scan_at_a_time() -> None:
         np.testing.assert_allclose(got.lines, want.lines, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got.covariances, want.covariances, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got.endpoints, want.endpoints, rtol=1e-12, atol=1e-12)
+
+
+def test_a_stub_too_short_to_trim_keeps_its_end_beam_with_its_pull_in_the_covariance() -> None:
+    """With min_points at the stub's beam count no beam can go: the line stays, and its
+    covariance grows by the junction beam's pull, so that it covers the error again."""
+    plain, kept = [], []
+    for i, x0 in enumerate(np.linspace(-2.5, 1.5, 81)):
+        scan, truth = stub_scan(float(x0), 0.01, i)
+        for trim, out in ((None, plain), (3.0, kept)):
+            p = LineExtractionParams(
+                range_sigma_m=0.01, bearing_sigma_deg=0.0, min_points=16, end_trim_sigmas=trim
+            )
+            obs = extract_lines(scan, p)
+            assert obs.truth_ids is not None
+            for k in np.flatnonzero(obs.truth_ids == 1).tolist():
+                out.append(mahalanobis2(obs.lines[k], obs.covariances[k], truth[1]))
+    assert max(plain) > CHI2_2_999
+    assert kept and max(kept) < CHI2_2_999
+
+
+def test_a_bump_that_is_no_line_is_not_reported_when_it_cannot_be_trimmed() -> None:
+    """A 4 cm V within the split distance is one segment; when min_points leaves no beam to
+    trim, its scatter against the scan's noise (pooled with a clean wall) says it is no line."""
+    walls = [((2.0, -0.3), (2.04, 0.0)), ((2.04, 0.0), (2.0, 0.3)), ((-3.0, -4.0), (-3.0, 4.0))]
+    scan = cast_scan(
+        walls, range_sigma=0.002, rng=np.random.default_rng(1),
+        beams=360, increment=math.pi / 180, angle_min=-math.pi,
+    )  # fmt: skip
+    assert scan.beam_labels is not None
+    n_bump = int(np.count_nonzero(scan.beam_labels <= 1) - np.count_nonzero(scan.beam_labels < 0))
+    p = LineExtractionParams(min_points=n_bump)
+    plain = extract_lines(scan, p)
+    trimmed = extract_lines(scan, p.model_copy(update={"end_trim_sigmas": 3.0}))
+    assert plain.truth_ids is not None and trimmed.truth_ids is not None
+    assert sorted(plain.truth_ids.tolist()) == [0, 2]
+    assert trimmed.truth_ids.tolist() == [2]
