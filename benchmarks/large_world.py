@@ -114,6 +114,8 @@ def run_seed(task: tuple[dict[str, Any], float, float, float, float, int]) -> di
         "error_m": float(np.nanmedian(np.hypot(err[:, 0], err[:, 1]))),
         "sigma_m": float(np.median(np.sqrt(cov[:, 0, 0] + cov[:, 1, 1]))),
         "steps": float(result.steps),
+        # Pairings of a sighting with a feature of another wall (the simulator's labels).
+        "wrong": float(result.associations.wrong) if result.associations is not None else 0.0,
     }
 
 
@@ -137,8 +139,11 @@ def main() -> None:
     args = parser.parse_args()
     extra = _parse_set(args.set)
     rows: list[dict[str, Any]] = []
-    print("| variant | offset m | steps | NEES≤99% median | min | mean NEES | error m | σ m |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| variant | offset m | steps | NEES≤99% median | min | mean NEES | error m | σ m "
+        "| wrong pairings |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for offset in (float(v) for v in args.offsets.split(",")):
         for name in args.variants.split(","):
             overrides = merge_overrides(VARIANTS[name], extra)
@@ -162,12 +167,13 @@ def main() -> None:
                 "mean_nees_median": float(np.median([r["mean_nees"] for r in runs])),
                 "error_m": float(np.median([r["error_m"] for r in runs])),
                 "sigma_m": float(np.median([r["sigma_m"] for r in runs])),
+                "wrong_pairings": int(sum(r["wrong"] for r in runs)),
             }
             rows.append(row)
             print(
                 f"| {name} | {offset:g} | {row['steps']} | {row['inside_median']:.3f} | "
                 f"{row['inside_min']:.3f} | {row['mean_nees_median']:.2f} | "
-                f"{row['error_m']:.3f} | {row['sigma_m']:.3f} |",
+                f"{row['error_m']:.3f} | {row['sigma_m']:.3f} | {row['wrong_pairings']} |",
                 flush=True,
             )
     if args.json is not None:
