@@ -25,6 +25,12 @@ global 0.21, 59; anchored 0.98 (one seed 0.28), 3.5; fej 0.11, 547; fej+anchored
 2.9. With the lines extracted from simulated scans (``--set sim.scans=true --set
 sim.observations=false``, 60 × 24 m, 4 seeds): global 0.60 / 0.46, 9.6; anchored 0.88 / 0.84,
 4.6; fej 0.70 / 0.35, 29; fej+anchored 0.92 / 0.87, 4.0.
+
+The end-beam trim (session 7, 8 seeds, extracted lines, ``--offsets 0``; median / min share,
+mean NEES, wrong pairings summed over the seeds), without → with ``--set
+extraction.end_trim_sigmas=3``: global 0.758 / 0.464, 7.05, 137 → 0.833 / 0.525, 5.74, 4;
+anchored 0.990 / 0.837, 2.96, 256 → 0.981 / 0.889, 3.00, 2; fej+anchored 0.993 / 0.872, 2.55,
+340 → 0.985 / 0.898, 3.16, 2.
 """
 
 from __future__ import annotations
