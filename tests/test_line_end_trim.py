@@ -144,7 +144,7 @@ def test_a_stub_too_short_to_trim_keeps_its_end_beam_with_its_pull_in_the_covari
 
 def test_a_bump_that_is_no_line_is_not_reported_when_it_cannot_be_trimmed() -> None:
     """A 4 cm V within the split distance is one segment; when min_points leaves no beam to
-    trim, its scatter against the scan's noise (pooled with a clean wall) says it is no line."""
+    trim, its scatter says it is no line even under the configured beam σ (5 mm here)."""
     walls = [((2.0, -0.3), (2.04, 0.0)), ((2.04, 0.0), (2.0, 0.3)), ((-3.0, -4.0), (-3.0, 4.0))]
     scan = cast_scan(
         walls, range_sigma=0.002, rng=np.random.default_rng(1),
@@ -152,7 +152,7 @@ def test_a_bump_that_is_no_line_is_not_reported_when_it_cannot_be_trimmed() -> N
     )  # fmt: skip
     assert scan.beam_labels is not None
     n_bump = int(np.count_nonzero(scan.beam_labels <= 1) - np.count_nonzero(scan.beam_labels < 0))
-    p = LineExtractionParams(min_points=n_bump)
+    p = LineExtractionParams(min_points=n_bump, range_sigma_m=0.005)
     plain = extract_lines(scan, p)
     trimmed = extract_lines(scan, p.model_copy(update={"end_trim_sigmas": 3.0}))
     assert plain.truth_ids is not None and trimmed.truth_ids is not None

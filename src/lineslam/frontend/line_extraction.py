@@ -777,10 +777,9 @@ def _end_outliers(
     phi: FloatArray,
     row: IntArray,
     params: LineExtractionParams,
-) -> tuple[BoolArray, BoolArray, list[FloatArray], FloatArray]:
+) -> tuple[BoolArray, BoolArray, list[FloatArray]]:
     """Which groups' first and last beams lie off the line fitted through the group's other
-    beams by more than ``end_trim_sigmas`` σ, the two ends' moment terms, and the groups'
-    pooled residual variance factor.
+    beams by more than ``end_trim_sigmas`` σ, and the two ends' moment terms.
 
     σ² is the beam's own variance plus the inner line's at that point, both scaled by the
     residual variance factor Σ w d² / dof pooled over the inner lines of each scan (``row``):
@@ -806,7 +805,7 @@ def _end_outliers(
         with np.errstate(divide="ignore", invalid="ignore"):
             var = 1.0 / t[0] + 1.0 / w_sum + along * along / saa
             out.append(fitted & (factor > 0.0) & (d * d > limit2 * factor * var))
-    return out[0], out[1], terms, factor
+    return out[0], out[1], terms
 
 
 def _pull(sums: FloatArray, without: FloatArray) -> FloatArray:
@@ -837,7 +836,7 @@ def trim_line_ends(
     (g, 2) the pull on (ρ, φ) of the outlying end beams that could not be dropped (0 for the
     other groups): the caller adds its outer product to the line's covariance, and which
     groups are no line even without that beam (χ²(n − 2) of their scatter past 99.9% in the
-    scan's noise: the caller drops them).
+    configured σ: the caller drops them).
 
     At a corner the split keeps the neighbouring wall's beams within ``split_distance_m`` of a
     segment's line at its end, where their lever arm on φ is largest; whether a beam belongs is
@@ -866,7 +865,7 @@ def trim_line_ends(
         moments = _moments(pts, segments, phi.repeat(sizes), range_var, bearing_term)
         sums = np.add.reduceat(moments, first, axis=1)
         n_points = np.add.reduceat(ends - starts, first)
-        cut_first, cut_last, terms, factor = _end_outliers(
+        cut_first, cut_last, terms = _end_outliers(
             pts, sums, n_points, (starts[first], ends[last] - 1), phi, row, params
         )
         both = cut_first & cut_last
@@ -877,10 +876,11 @@ def trim_line_ends(
         if stuck.shape[0]:
             without = terms[0][:, stuck] * cut_first[stuck] + terms[1][:, stuck] * cut_last[stuck]
             pull[stuck] = _pull(sums[:, stuck], without)
-            # Still no line without the outlier (a piece straddling a corner): not reported.
+            # Still no line without the outlier, even in the configured σ (which covers the
+            # walls' unevenness; a piece straddling a corner): not reported.
             rss = _scatter_lines(sums[:, stuck] - without)[6]
             dof = n_points[stuck] - cut_first[stuck] - cut_last[stuck] - 2
-            lost[stuck] = rss > factor[stuck] * chdtri(np.maximum(dof, 1), 0.001)
+            lost[stuck] = rss > chdtri(np.maximum(dof, 1), 0.001)
         cut_first &= room
         cut_last &= room
         if not (cut_first.any() or cut_last.any()):
