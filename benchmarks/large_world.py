@@ -28,9 +28,9 @@ sim.observations=false``, 60 × 24 m, 4 seeds): global 0.60 / 0.46, 9.6; anchore
 
 The end-beam trim (session 7, 8 seeds, extracted lines, ``--offsets 0``; median / min share,
 mean NEES, wrong pairings summed over the seeds), without → with ``--set
-extraction.end_trim_sigmas=3``: global 0.758 / 0.464, 7.05, 137 → 0.833 / 0.525, 5.74, 4;
-anchored 0.990 / 0.837, 2.96, 256 → 0.981 / 0.889, 3.00, 2; fej+anchored 0.993 / 0.872, 2.55,
-340 → 0.985 / 0.898, 3.16, 2.
+extraction.end_trim_sigmas=3``: global 0.758 / 0.464, 7.05, 137 → 0.833 / 0.521, 5.74, 4;
+anchored 0.990 / 0.837, 2.96, 256 → 0.982 / 0.889, 2.99, 2; fej+anchored 0.993 / 0.872, 2.55,
+340 → 0.984 / 0.898, 3.16, 2.
 """
 
 from __future__ import annotations

@@ -140,19 +140,22 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # Walls are not perfect planes and SICK ranges are quantized: 4 cm per beam, not 2 cm,
     # makes the fitted line covariances match the innovations (median NIS/dof ≈ 1).
     # The end-beam trim (extraction.end_trim_sigmas 3: an end beam > 3σ of the scan's own scatter
-    # off the line through the other beams is dropped; issue 11, session 7) was measured and not
-    # taken. In simulation it removes the corner beams that made the wrong pairings
-    # (benchmarks/large_world.py, lines extracted from scans, 8 seeds, anchored chart: wrong
-    # pairings 256 → 2, least NEES share 0.837 → 0.889). On these logs 20–25% of lines lose an
-    # end beam (the scans' own beam σ is 14–24 mm against 4 cm here) and 2–3% are dropped. SLAM
-    # ATE m / NEES share (+ref) at 0.95, this default → trim: Belgioioso 0.126 / 0.84 → 0.280 /
-    # 0.81, CSAIL 0.268 / 0.88 → 0.283 / 0.89, Freiburg campus 0.994 / 0.25 → 1.03 / 0.48,
-    # Infinite Corridor 2.24 / 0.15 → 1.60 / 0.19, Örebro 0.224 / 0.65 → 0.947 / 0.27, Intel
-    # relation error 0.0315 → 0.0362 m, Freiburg 079 0.201 / 0.66 → 0.252 / 0.50; at 0.94 and
-    # 0.945 Freiburg 079 loses its loop (2.03, 1.57 m) while Freiburg campus (0.908, 0.825) and
-    # the corridor (4.19, 3.65) gain. Variants (dropping short lines that cannot lose the beam,
-    # keeping them untrimmed, k 4 or 5, trimmed ends kept in the extents, anchors on top) each
-    # move single buildings both ways and none keeps every bound (/work/coord/s7/corners).
+    # off the line through the other beams is dropped; a short line that cannot lose it keeps it
+    # with its pull added to the covariance; issue 11, session 7) was measured and not taken. In
+    # simulation it removes the corner beams behind the wrong pairings (benchmarks/large_world.py,
+    # lines extracted from scans, 8 seeds, anchored chart: wrong pairings 256 → 2, least NEES
+    # share 0.837 → 0.889). On these logs 11–25% of lines lose an end beam (the scans' own beam σ
+    # is 14–24 mm against 4 cm here). SLAM ATE m / NEES share (+ref) at 0.95, this default →
+    # trim: Belgioioso 0.126 / 0.84 → 0.167 / 0.84, CSAIL 0.268 / 0.88 → 0.299 / 0.85, Freiburg
+    # campus 0.994 / 0.25 → 1.15 / 0.46, Infinite Corridor 2.24 / 0.15 → 1.76 / 0.13 (duplicates
+    # by the reference 7.3 → 4.7%), Örebro 0.224 / 0.65 → 0.221 / 0.73, Intel relation error
+    # 0.0315 → 0.0347 m, Freiburg 079 0.201 / 0.66 → 0.347 / 0.51. At the five gates 0.94 …
+    # 0.96: the corridor ≤ 3 m at three (this default: one), Freiburg campus ≤ 1 m at two (two),
+    # but Freiburg 079 over 0.3 m at four (one): at 0.94 / 0.945 it loses its loop (1.99 / 2.13
+    # m) at step 1313, the motion input's 11° heading failure that the anchored chart does not
+    # survive either. Variants (short lines that cannot lose the beam dropped, or kept as they
+    # are, k 4 or 5, the trimmed ends kept in the extents, anchors on top) move single buildings
+    # both ways and none keeps every bound (/work/coord/s7/corners).
     "extraction": {"range_sigma_m": 0.04},
     # Real lines have outliers the simulator's do not: the tighter 95% gate (Intel: relation
     # error 0.039 m at 0.95, 0.060 m at 0.999).
