@@ -25,6 +25,12 @@ global 0.21, 59; anchored 0.98 (one seed 0.28), 3.5; fej 0.11, 547; fej+anchored
 2.9. With the lines extracted from simulated scans (``--set sim.scans=true --set
 sim.observations=false``, 60 × 24 m, 4 seeds): global 0.60 / 0.46, 9.6; anchored 0.88 / 0.84,
 4.6; fej 0.70 / 0.35, 29; fej+anchored 0.92 / 0.87, 4.0.
+
+The end-beam trim (session 7, 8 seeds, extracted lines, ``--offsets 0``; median / min share,
+mean NEES, wrong pairings summed over the seeds), without → with ``--set
+extraction.end_trim_sigmas=3``: global 0.758 / 0.464, 7.05, 137 → 0.833 / 0.521, 5.74, 4;
+anchored 0.990 / 0.837, 2.96, 256 → 0.982 / 0.889, 2.99, 2; fej+anchored 0.993 / 0.872, 2.55,
+340 → 0.984 / 0.898, 3.16, 2.
 """
 
 from __future__ import annotations
@@ -114,6 +120,8 @@ def run_seed(task: tuple[dict[str, Any], float, float, float, float, int]) -> di
         "error_m": float(np.nanmedian(np.hypot(err[:, 0], err[:, 1]))),
         "sigma_m": float(np.median(np.sqrt(cov[:, 0, 0] + cov[:, 1, 1]))),
         "steps": float(result.steps),
+        # Pairings of a sighting with a feature of another wall (the simulator's labels).
+        "wrong": float(result.associations.wrong) if result.associations is not None else 0.0,
     }
 
 
@@ -137,8 +145,11 @@ def main() -> None:
     args = parser.parse_args()
     extra = _parse_set(args.set)
     rows: list[dict[str, Any]] = []
-    print("| variant | offset m | steps | NEES≤99% median | min | mean NEES | error m | σ m |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| variant | offset m | steps | NEES≤99% median | min | mean NEES | error m | σ m "
+        "| wrong pairings |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for offset in (float(v) for v in args.offsets.split(",")):
         for name in args.variants.split(","):
             overrides = merge_overrides(VARIANTS[name], extra)
@@ -162,12 +173,13 @@ def main() -> None:
                 "mean_nees_median": float(np.median([r["mean_nees"] for r in runs])),
                 "error_m": float(np.median([r["error_m"] for r in runs])),
                 "sigma_m": float(np.median([r["sigma_m"] for r in runs])),
+                "wrong_pairings": int(sum(r["wrong"] for r in runs)),
             }
             rows.append(row)
             print(
                 f"| {name} | {offset:g} | {row['steps']} | {row['inside_median']:.3f} | "
                 f"{row['inside_min']:.3f} | {row['mean_nees_median']:.2f} | "
-                f"{row['error_m']:.3f} | {row['sigma_m']:.3f} |",
+                f"{row['error_m']:.3f} | {row['sigma_m']:.3f} | {row['wrong_pairings']} |",
                 flush=True,
             )
     if args.json is not None:
