@@ -15,6 +15,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 
 from lineslam.errors import ConfigError
 from lineslam.frontend.icp import IcpParams
+from lineslam.frontend.heading_check import HeadingCheckParams
 from lineslam.frontend.icp_failure import IcpRecoveryParams
 from lineslam.frontend.line_extraction import LineExtractionParams
 from lineslam.frontend.scan_to_map import ScanToMapParams
@@ -54,6 +55,9 @@ class MotionConfig(Settings):
     #: ICP's gross-failure recovery: extra seeds chosen by a robust score, and a covariance
     #: widened at low overlap (lineslam.frontend.icp_failure; off unless configured).
     icp_recovery: IcpRecoveryParams = IcpRecoveryParams()
+    #: A second opinion on a match's heading from the odometry and the scans' lines; a doubted
+    #: heading gets a wider Q (lineslam.frontend.heading_check; off unless configured).
+    heading_check: HeadingCheckParams = HeadingCheckParams()
     #: Scan-to-map matching when ``model`` is "scan_to_map" (lineslam.frontend.scan_to_map).
     scan_to_map: ScanToMapParams = ScanToMapParams()
     #: ICP: use the odometry increment and its Q (above) as a prior, not only as the seed, so

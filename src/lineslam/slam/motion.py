@@ -164,6 +164,10 @@ class IcpMotion:
         #: fallback. ``reseeded``: matches won by a seed other than the odometry's.
         self._last_match: FloatArray | None = None
         self.reseeded = 0
+        #: The previous step's scan (the heading check's line vote); matches whose heading the
+        #: check doubted (frontend/heading_check.py).
+        self._previous_scan: ScanRecord | None = None
+        self.heading_doubted = 0
         if motion.icp.local_map_m > 0.0:
             from lineslam.frontend.local_map import LocalPointMap
 
@@ -182,6 +186,7 @@ class IcpMotion:
         map, the target is the map, which this scan joins ``increment`` after the last one."""
         if not self.enabled:
             return
+        self._previous_scan = scan
         if scan is None:
             self._reference = None
             if self._local_map is not None:
@@ -259,11 +264,43 @@ class IcpMotion:
             self.counts[result.reason] += 1
             self._last_match = None
             return u_odom, q_odom, "odometry"
+        previous = self._previous_scan
         self.keep_reference(scan, points, result.delta)
         self.counts["icp"] += 1
         self._last_match = result.delta
         self.reseeded += seed_index > 0
+        if has_odometry and self.motion.heading_check.enabled:
+            return (*self._checked_heading(result.delta, result.covariance, u_odom, q_odom,
+                                           previous, scan), "icp")
         return result.delta, result.covariance, "icp"
+
+    def _checked_heading(
+        self,
+        u: FloatArray,
+        q: FloatArray,
+        u_odom: FloatArray,
+        q_odom: FloatArray,
+        previous: ScanRecord | None,
+        scan: ScanRecord,
+    ) -> tuple[FloatArray, FloatArray]:
+        """(u, Q) of a used match after the heading check (frontend/heading_check.py): the
+        lines are extracted only when ICP and the odometry disagree enough to ask them."""
+        from lineslam.frontend import heading_check as hc
+        from lineslam.frontend.line_extraction import extract_lines
+
+        params = self.motion.heading_check
+        if previous is None or not hc.needs_lines(u, q, u_odom, q_odom, params):
+            return u, q
+        turn = hc.line_turn(
+            extract_lines(previous, self.extraction),
+            extract_lines(scan, self.extraction),
+            (float(u[2]), float(u_odom[2])),
+            params,
+        )
+        if not hc.doubts_heading(u, q, u_odom, q_odom, turn, params):
+            return u, q
+        self.heading_doubted += 1
+        return hc.doubted_increment(u, q, u_odom, q_odom, params)
 
 
 class ScanToMapMotion:
