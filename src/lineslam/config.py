@@ -14,8 +14,8 @@ import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from lineslam.errors import ConfigError
-from lineslam.frontend.icp import IcpParams
 from lineslam.frontend.heading_check import HeadingCheckParams
+from lineslam.frontend.icp import IcpParams
 from lineslam.frontend.icp_failure import IcpRecoveryParams
 from lineslam.frontend.line_extraction import LineExtractionParams
 from lineslam.frontend.scan_to_map import ScanToMapParams

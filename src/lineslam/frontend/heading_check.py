@@ -133,8 +133,9 @@ def doubts_heading(
     return from_icp > math.radians(params.lines_agree_deg) and from_odometry < 0.5 * abs(gap)
 
 
-def needs_lines(u: FloatArray, q: FloatArray, u_odom: FloatArray, q_odom: FloatArray,
-                params: HeadingCheckParams) -> bool:
+def needs_lines(
+    u: FloatArray, q: FloatArray, u_odom: FloatArray, q_odom: FloatArray, params: HeadingCheckParams
+) -> bool:
     """The disagreement alone would be doubted: worth extracting the lines for the vote."""
     gap = wrap_scalar(float(u[2]) - float(u_odom[2]))
     sigma = math.sqrt(float(q[2, 2]) + float(q_odom[2, 2]))
@@ -142,7 +143,10 @@ def needs_lines(u: FloatArray, q: FloatArray, u_odom: FloatArray, q_odom: FloatA
 
 
 def doubted_increment(
-    u: FloatArray, q: FloatArray, u_odom: FloatArray, q_odom: FloatArray,
+    u: FloatArray,
+    q: FloatArray,
+    u_odom: FloatArray,
+    q_odom: FloatArray,
     params: HeadingCheckParams,
 ) -> tuple[FloatArray, FloatArray]:
     """(u, Q) for a match whose heading is doubted: Q widened by the heading disagreement, or

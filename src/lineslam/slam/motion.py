@@ -270,8 +270,12 @@ class IcpMotion:
         self._last_match = result.delta
         self.reseeded += seed_index > 0
         if has_odometry and self.motion.heading_check.enabled:
-            return (*self._checked_heading(result.delta, result.covariance, u_odom, q_odom,
-                                           previous, scan), "icp")
+            return (
+                *self._checked_heading(
+                    result.delta, result.covariance, u_odom, q_odom, previous, scan
+                ),
+                "icp",
+            )
         return result.delta, result.covariance, "icp"
 
     def _checked_heading(
