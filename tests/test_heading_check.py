@@ -80,6 +80,8 @@ def test_doubt_needs_the_odometry_gap_and_the_lines_on_its_side() -> None:
     assert doubts_heading(u, q, u_odom, q_odom, math.radians(10.5), CHECK)
     assert not doubts_heading(u, q, u_odom, q_odom, math.radians(19.0), CHECK)  # lines: ICP
     assert not doubts_heading(u, q, u_odom, q_odom, None, CHECK)  # lines silent
+    silent = HeadingCheckParams(disagreement_sigma=3.0, when_lines_silent=True)
+    assert doubts_heading(u, q, u_odom, q_odom, None, silent)
     close = np.array([0.3, 0.0, math.radians(12.0)])  # 2° off: within 3σ
     assert not doubts_heading(close, q, u_odom, q_odom, math.radians(10.0), CHECK)
     assert not doubts_heading(u, q, u_odom, q_odom, math.radians(10.5), HeadingCheckParams())

@@ -57,6 +57,11 @@ class HeadingCheckParams(Settings):
     line_kernel_deg: float = Field(
         0.5, gt=0.0, description="the vote's kernel width (deg): the lines' φ noise"
     )
+    when_lines_silent: bool = Field(
+        False,
+        description="also doubt the match when the lines cast no vote (no long segments in "
+        "both scans): the odometry's disagreement alone decides",
+    )
     action: str = Field(
         "widen",
         pattern="^(widen|odometry)$",
@@ -126,8 +131,10 @@ def doubts_heading(
     lines' turn sides with the odometry (see the module doc)."""
     gap = wrap_scalar(float(u[2]) - float(u_odom[2]))
     sigma = math.sqrt(float(q[2, 2]) + float(q_odom[2, 2]))
-    if not params.enabled or abs(gap) <= params.disagreement_sigma * sigma or lines_turn is None:
+    if not params.enabled or abs(gap) <= params.disagreement_sigma * sigma:
         return False
+    if lines_turn is None:
+        return params.when_lines_silent
     from_icp = abs(wrap_scalar(lines_turn - float(u[2])))
     from_odometry = abs(wrap_scalar(lines_turn - float(u_odom[2])))
     return from_icp > math.radians(params.lines_agree_deg) and from_odometry < 0.5 * abs(gap)
