@@ -279,6 +279,22 @@ _REAL_ODOMETRY: dict[str, Any] = {
     # None as well: Belgioioso 0.075 / 0.075 / 0.071 m (NEES share 0.85 / 0.85 / 0.91), CSAIL
     # 0.389 / 0.268 / 0.264 (0.70 / 0.91 / 0.90), but Infinite Corridor 2.87 / 12.4 / 5.5,
     # Örebro 0.277 at all three, Freiburg 079 1.24 / 1.30 / 0.362.
+    # The motion input's heading check (motion.heading_check, frontend/heading_check.py; issue
+    # 11, session 7) was measured and not taken. A match turning > 3σ unlike the odometry, with
+    # the scans' long segments siding with the odometry, gets σθ² += the gap². It is what
+    # Freiburg 079's anchored run lacked at steps 1312–1313 (ICP 9° and 11° off, its σθ 2–3°):
+    # anchors + check, gates 0.94 / 0.945 / 0.95 / 0.955 / 0.96, Freiburg 079 SLAM ATE m 1.79 /
+    # 1.07 / 1.00 / 1.83 / 3.19 → 0.483 / 0.136 / 0.132 / 0.152 / 0.896 (with when_lines_silent:
+    # 0.213 / 0.398 / 0.261 / 0.193 / 0.227). The motion input is bit-identical on Belgioioso,
+    # Örebro, Freiburg campus and the Infinite Corridor (the check never fires there; CSAIL: one
+    # step), so the anchored corridor stays at 3.22 m and anchors stay opt-in. On this default
+    # (gates as above, Freiburg 079): 0.227 / 0.307 / 0.201 / 0.176 / 0.271 → 0.475 / 0.307 /
+    # 0.21 / 0.23 / 0.216 (lines silent: 0.359 / 0.219 / 0.167 / 0.161 / 0.28); Intel relation
+    # error 0.0315 → 0.0318 (0.0313) m; CSAIL 0.268 → 0.268 (0.269). No gain that holds at
+    # every gate. Most > 3° steps against the references are the references' own: at 38 of
+    # Freiburg 079's 53 the scan lies on its local map better at ICP's heading than at the
+    # reference's, at CSAIL's 11° steps (41, 42, 396) at 0.34–0.58 of its points against
+    # 0.04–0.13 (/work/coord/s7/heading).
     "ekf": {"jacobians": "fej", "first_estimate_sigma_deg": 0.5},
 }
 
