@@ -663,16 +663,9 @@ class _InterpretationTree:
         if level == n_levels:
             self._leaf(pairs, d2)
             return
-        for col in self.options[level]:
-            if self._key(level, col) in used:
-                continue
-            self.nodes += 1
-            if self.nodes > self.max_nodes:
-                self.exhausted = True
-                return
-            self._pair(level, col, pairs, rows, used, l_inv, white, d2)
-            if self.exhausted:
-                return
+        self._pair_each_option(level, pairs, rows, used, l_inv, white, d2)
+        if self.exhausted:
+            return
         # The unpaired branch, only if it can still beat the best hypothesis.
         if s + (n_levels - level - 1) > len(self.best_pairs) - (1 if self.keep_ties else 0):
             self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
@@ -709,6 +702,24 @@ class _InterpretationTree:
         if level == len(self.levels):
             self.best_pairs, self.best_d2, self.best_score = list(pairs), d2, score
             return
+        self._pair_each_option(level, pairs, rows, used, l_inv, white, d2)
+        if self.exhausted:
+            return
+        if score + cost < self.best_score:
+            self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
+
+    def _pair_each_option(
+        self,
+        level: int,
+        pairs: list[tuple[int, int]],
+        rows: list[int],
+        used: set[object],
+        l_inv: FloatArray,
+        white: FloatArray,
+        d2: float,
+    ) -> None:
+        """Descend through every still-free candidate of this level's observation, until the
+        node budget runs out (``exhausted``)."""
         for col in self.options[level]:
             if self._key(level, col) in used:
                 continue
@@ -719,8 +730,6 @@ class _InterpretationTree:
             self._pair(level, col, pairs, rows, used, l_inv, white, d2)
             if self.exhausted:
                 return
-        if score + cost < self.best_score:
-            self.recurse(level + 1, pairs, rows, used, l_inv, white, d2)
 
     def _pair(
         self,
