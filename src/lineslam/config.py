@@ -157,6 +157,11 @@ class AssociationConfig(Settings):
     revisit_after_steps: int = Field(50, ge=1)
     revisit_sigma_xy_m: float = Field(0.5, ge=0.0)
     revisit_sigma_theta_deg: float = Field(5.0, ge=0.0)
+    #: Lines: the revisit search (and its verification) also scales the robot's own σ by this
+    #: factor (variances × factor², added on P's diagonal), for a filter whose pose σ is too
+    #: small by a calibrated factor (issue 11: on the Infinite Corridor the copies were made
+    #: 4.4–5.7 m from their twins' poses with σ 0.1–1.5 m). 1.0: off.
+    revisit_sigma_scale: float = Field(1.0, ge=1.0)
     revisit_min_pairs: int = Field(3, ge=1)
     revisit_min_spread_deg: float = Field(30.0, ge=0.0, le=90.0)
     #: Lines: geometric verification of a revisit hypothesis before it is applied (None: off).

@@ -16,6 +16,7 @@ from lineslam.slam.revisit import (
     old_lines_near,
     revisit_search,
     scan_support,
+    search_pose_variances,
 )
 from lineslam.slam.state import JointState, pose_variance_added
 
@@ -190,3 +191,48 @@ def test_the_verification_gain_is_measured_in_metres_of_scan() -> None:
     assert not revisit_search(
         state, obs, [0, 1, 2], 100, _config(revisit_verify_gain_m=9.5)
     ).verified
+
+
+# -- the pose σ scaled at revisit time (revisit_sigma_scale) -------------------------------------
+
+
+def test_the_search_variances_scale_the_filters_own_sigma_on_top_of_the_fixed_one() -> None:
+    state = _mapped_state(WORLD)
+    fixed = search_pose_variances(state, _config())
+    np.testing.assert_array_equal(fixed, [0.5**2, 0.5**2, np.deg2rad(5.0) ** 2])
+    own = np.diag(state.pose_covariance)
+    scaled = search_pose_variances(state, _config(revisit_sigma_scale=4.0))
+    np.testing.assert_allclose(scaled, fixed + 15.0 * own, rtol=1e-12)
+    # Only the fixed σ off: the robot's σ exactly ×4.
+    bare = search_pose_variances(
+        state,
+        _config(revisit_sigma_scale=4.0, revisit_sigma_xy_m=0.0, revisit_sigma_theta_deg=0.0),
+    )
+    np.testing.assert_allclose(np.sqrt(own + bare), 4.0 * np.sqrt(own), rtol=1e-12)
+
+
+def test_a_pose_error_beyond_the_fixed_sigma_is_found_with_the_filters_sigma_scaled() -> None:
+    # The error (0.4, -0.3 m, 3°) is 8σ of the filter's 5 cm / 1°; the fixed σ is off.
+    no_fixed = {"revisit_sigma_xy_m": 0.0, "revisit_sigma_theta_deg": 0.0}
+    state, obs = _mapped_state(WORLD), _observed(WORLD)
+    assert revisit_search(state, obs, [0, 1, 2], 100, _config(**no_fixed)).pairs == []
+    found = revisit_search(
+        state, obs, [0, 1, 2], 100, _config(revisit_sigma_scale=10.0, **no_fixed)
+    )
+    assert sorted(found.pairs) == [(0, 0), (1, 1), (2, 2)]
+    # Verified with the same scaled prior: the implied pose puts the scan back on the walls.
+    verified = revisit_search(
+        state,
+        obs,
+        [0, 1, 2],
+        100,
+        _config(revisit_sigma_scale=10.0, revisit_verify_gain_m=8.5, **no_fixed),
+    )
+    assert verified.pairs and verified.verified
+
+
+def test_scaling_the_sigma_does_not_make_parallel_walls_close_a_loop() -> None:
+    world = np.array([[2.0, 0.0], [1.5, np.pi], [4.0, 0.0]])
+    state, obs = _mapped_state(world), _observed(world)
+    wide = _config(revisit_sigma_scale=10.0)
+    assert revisit_search(state, obs, [0, 1, 2], step=100, config=wide).pairs == []

@@ -49,6 +49,18 @@ def _spread_deg(phis: np.ndarray) -> float:
     return float(np.rad2deg(d.max()))
 
 
+def search_pose_variances(state: JointState, config: Config) -> np.ndarray:
+    """What the revisit search adds to the robot's variances (x, y, θ): the fixed
+    ``revisit_sigma_*`` and, with ``revisit_sigma_scale`` c > 1, (c² − 1) times the filter's
+    own variances (its σ scaled by c, the correlations kept)."""
+    cfg = config.association
+    s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
+    extra = np.array([s_xy**2, s_xy**2, s_th**2])
+    if cfg.revisit_sigma_scale != 1.0:
+        extra = extra + (cfg.revisit_sigma_scale**2 - 1.0) * np.diag(state.pose_covariance)
+    return extra
+
+
 def old_lines_near(state: JointState, step: int, after_steps: int, radius_m: float) -> np.ndarray:
     """Confirmed lines last seen ``after_steps`` or more steps ago whose observed extent comes
     within ``radius_m`` of the robot."""
@@ -82,10 +94,14 @@ def revisit_search(
     old = old_lines_near(state, step, cfg.revisit_after_steps, config.map.view_range_m)
     if old.size < cfg.revisit_min_pairs:
         return Revisit([])
-    s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
+    extra = search_pose_variances(state, config)
+    # The extents' slack is 2σ of the search's position σ (the fixed one when unscaled).
+    s_xy = cfg.revisit_sigma_xy_m
+    if cfg.revisit_sigma_scale != 1.0:
+        s_xy = float(np.sqrt(max(extra[0], extra[1])))
     rows = np.asarray(unmatched, dtype=int)
     # The search sees the inflated pose covariance; the state is as before once it is done.
-    with pose_variance_added(state, [s_xy**2, s_xy**2, s_th**2]):
+    with pose_variance_added(state, extra.tolist()):
         # Only a search (close_loops updates with the state's own Jacobians): with
         # ekf.gate_jacobians current, all of it, joint S too, at the current estimate.
         compat = compatibility(
@@ -214,8 +230,7 @@ def verify_revisit(
     whose (ρ, φ) agree under the inflated covariance but whose extents or endpoints do not (the
     geometric verification of a loop hypothesis on the sensor data, as in place recognition)."""
     cfg = config.association
-    s_xy, s_th = cfg.revisit_sigma_xy_m, np.deg2rad(cfg.revisit_sigma_theta_deg)
-    prior = state.pose_covariance + np.diag([s_xy**2, s_xy**2, s_th**2])
+    prior = state.pose_covariance + np.diag(search_pose_variances(state, config))
     moved, _ = hypothesis_pose(state, lines, pairs, prior)
     ends = lines.endpoints[np.asarray(unmatched, dtype=int)].reshape(-1, 2, 2)
     length = np.hypot(ends[:, 1, 0] - ends[:, 0, 0], ends[:, 1, 1] - ends[:, 0, 1])
