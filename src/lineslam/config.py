@@ -162,6 +162,10 @@ class AssociationConfig(Settings):
     #: small by a calibrated factor (issue 11: on the Infinite Corridor the copies were made
     #: 4.4–5.7 m from their twins' poses with σ 0.1–1.5 m). 1.0: off.
     revisit_sigma_scale: float = Field(1.0, ge=1.0)
+    #: Lines: the revisit search's radius: old lines whose mapped extent comes this close to
+    #: the robot (None: ``map.view_range_m``). Outdoors the scan sees walls beyond the view
+    #: range: on Freiburg campus the copies' twins were a median 28 m away (issue 11).
+    revisit_radius_m: float | None = Field(None, gt=0.0)
     revisit_min_pairs: int = Field(3, ge=1)
     revisit_min_spread_deg: float = Field(30.0, ge=0.0, le=90.0)
     #: Lines: geometric verification of a revisit hypothesis before it is applied (None: off).

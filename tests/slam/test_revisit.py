@@ -236,3 +236,12 @@ def test_scaling_the_sigma_does_not_make_parallel_walls_close_a_loop() -> None:
     state, obs = _mapped_state(world), _observed(world)
     wide = _config(revisit_sigma_scale=10.0)
     assert revisit_search(state, obs, [0, 1, 2], step=100, config=wide).pairs == []
+
+
+def test_walls_beyond_the_view_range_are_searched_within_the_revisit_radius() -> None:
+    far = np.array([[11.0, 0.0], [12.0, np.pi / 2], [10.5, np.pi]])  # extents ≥ 10.5 m away
+    state, obs = _mapped_state(far), _observed(far)
+    assert old_lines_near(state, 100, 50, 8.0).size == 0
+    assert revisit_search(state, obs, [0, 1, 2], 100, _config()).pairs == []  # view range 8 m
+    found = revisit_search(state, obs, [0, 1, 2], 100, _config(revisit_radius_m=15.0))
+    assert sorted(found.pairs) == [(0, 0), (1, 1), (2, 2)]

@@ -91,7 +91,8 @@ def revisit_search(
     cfg = config.association
     if len(unmatched) < cfg.revisit_min_pairs:
         return Revisit([])
-    old = old_lines_near(state, step, cfg.revisit_after_steps, config.map.view_range_m)
+    radius = config.map.view_range_m if cfg.revisit_radius_m is None else cfg.revisit_radius_m
+    old = old_lines_near(state, step, cfg.revisit_after_steps, radius)
     if old.size < cfg.revisit_min_pairs:
         return Revisit([])
     extra = search_pose_variances(state, config)
