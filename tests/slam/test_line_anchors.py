@@ -220,3 +220,143 @@ def test_the_exclusion_bound_keeps_every_anchored_line_under_the_gate() -> None:
     assert np.isin(needed, _possible_lines(state, idx, obs, r, current, gate)).all()
     state.anchored_lines = False  # the premise: the global chart's lever would drop some
     assert not np.isin(needed, _possible_lines(state, idx, obs, r, current, gate)).all()
+
+
+def _explicit_anchored_update(
+    state: JointState, h: np.ndarray, v: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """An EKF update run in the anchored chart from ``state`` (H in the global chart at the
+    estimate, as the filter is given it), mapped back to the global chart at the new estimate
+    and brought to the canonical form (ρ ≥ 0: (ρ, φ) → (−ρ, φ + π) negates ρ's row)."""
+    xa, pa = to_anchored(state)
+    j = chart_jacobian(state)
+    ha = h @ j
+    s = ha @ pa @ ha.T + r
+    k = np.linalg.solve(s, ha @ pa).T
+    xa, pa = xa + k @ v, pa - k @ s @ k.T
+    a = line_anchors(state, np.arange(state.n_features))
+    x = xa.copy()
+    x[3::2] += np.einsum("ij,ij->i", a, _normal(xa[4::2]))
+    lever = np.einsum("ij,ij->i", a, _tangent(xa[4::2]))
+    j_new = np.eye(state.dim)
+    for i, c in enumerate(lever):
+        j_new[3 + 2 * i, 4 + 2 * i] = c
+    p = j_new @ pa @ j_new.T
+    for i in range(state.n_features):
+        o = 3 + 2 * i
+        if x[o] < 0.0:
+            x[o], x[o + 1] = -x[o], x[o + 1] + np.pi
+            p[o, :] *= -1.0
+            p[:, o] *= -1.0
+        x[o + 1] = np.angle(np.exp(1j * x[o + 1]))
+    x[2] = np.angle(np.exp(1j * x[2]))
+    return x, p
+
+
+def _stacked(state: JointState, idx: np.ndarray, h_r: np.ndarray, h_f: np.ndarray) -> np.ndarray:
+    h = np.zeros((2 * idx.size, state.dim))
+    for b, j in enumerate(idx):
+        h[2 * b : 2 * b + 2, :3] = h_r[b]
+        h[2 * b : 2 * b + 2, state.offset(j) : state.offset(j) + 2] += h_f[b]
+    return h
+
+
+def _augmented_in_chart(
+    pose: np.ndarray, p_rr: np.ndarray, z: np.ndarray, r: np.ndarray
+) -> np.ndarray:
+    """The new lines' anchored covariance by central differences of g_a(x_r, z): the line seen
+    as z from x_r, as (ρ − a·n(φ), φ) with the anchor a held at the robot's position."""
+    a = pose[:2].copy()
+
+    def g(xr: np.ndarray, zz: np.ndarray) -> np.ndarray:
+        phi = zz[1] + xr[2]
+        n = np.array([np.cos(phi), np.sin(phi)])
+        return np.array([zz[0] + xr[:2] @ n - a @ n, phi])
+
+    eps = 1e-6
+    out = np.zeros((2 * len(z), 2 * len(z)))
+    gr = [np.column_stack([(g(pose + e, zi) - g(pose - e, zi)) / (2 * eps) for e in np.eye(3) * eps]) for zi in z]
+    for i, zi in enumerate(z):
+        gz = np.column_stack([(g(pose, zi + e) - g(pose, zi - e)) / (2 * eps) for e in np.eye(2) * eps])
+        for k in range(len(z)):
+            out[2 * i : 2 * i + 2, 2 * k : 2 * k + 2] = gr[i] @ p_rr @ gr[k].T
+        out[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] += gz @ r[i] @ gz.T
+    for i, zi in enumerate(z):  # the state keeps ρ ≥ 0: (ρ, φ) → (−ρ, φ + π) negates ρ_a
+        phi = zi[1] + pose[2]
+        if zi[0] + pose[:2] @ [np.cos(phi), np.sin(phi)] < 0.0:
+            out[2 * i, :] *= -1.0
+            out[:, 2 * i] *= -1.0
+    return out
+
+
+def _block(r: np.ndarray) -> np.ndarray:
+    out = np.zeros((2 * len(r), 2 * len(r)))
+    for b, rb in enumerate(r):
+        out[2 * b : 2 * b + 2, 2 * b : 2 * b + 2] = rb
+    return out
+
+
+def test_a_sequence_with_alias_pairings_sign_flips_and_fusion_is_the_explicit_anchored_ekf() -> None:
+    """Far from the origin (the corridor's case): every augment is the chart's own augmentation,
+    a prediction leaves the lines' chart alone, and every update — lines paired through their
+    (−ρ, φ + π) alias, a line through the world origin whose ρ changes sign (the canonical
+    flip), and a fusion of two lines with different anchors — equals the EKF run explicitly in
+    the anchored chart, to 1e-9."""
+    from lineslam.slam.state import constrain_features
+
+    rng = np.random.default_rng(11)
+    start = np.array([140.0, -60.0, 2.8])
+    state = JointState(start, covariance=np.diag([0.04, 0.03, 3e-4]), anchored_lines=True)
+    r_line = np.diag([0.02**2, np.deg2rad(1.0) ** 2])
+    q = np.diag([4e-3, 4e-3, 3e-4])
+    # A wall whose extension passes 5 cm from the world origin: its global ρ changes sign.
+    phi0 = np.arctan2(start[1], start[0]) + np.pi / 2
+    through_origin = np.array([[0.05 - start[:2] @ _normal(np.array([phi0]))[0], phi0 - start[2]]])
+    flips = aliases = 0
+    for leg in range(5):
+        z = np.column_stack([rng.uniform(0.5, 6.0, 3), rng.uniform(-np.pi, np.pi, 3)])
+        if leg == 0:
+            z = np.vstack([LINE_MODEL.canonical(through_origin)[0], z])
+        r = np.array([r_line] * len(z))
+        before = to_anchored(state)[1]
+        pose, p_rr = state.pose.copy(), state.pose_covariance.copy()
+        state.augment(z, r, FeatureKind.LINE)
+        pa = to_anchored(state)[1]
+        old = before.shape[0]
+        np.testing.assert_allclose(pa[:old, :old], before, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            pa[old:, old:], _augmented_in_chart(pose, p_rr, z, r), rtol=0, atol=1e-9
+        )
+        kept = pa[3:, 3:].copy()
+        state.predict(np.array([1.5, 0.4, 0.6 + 0.3 * leg]), q)
+        np.testing.assert_allclose(to_anchored(state)[1][3:, 3:], kept, rtol=0, atol=1e-12)
+        idx = np.arange(state.n_features)
+        pred, h_r, h_f = LINE_MODEL.predict(state.pose, state.feature_values(idx))
+        obs, _ = LINE_MODEL.canonical(pred + rng.normal(size=pred.shape) * [0.05, 0.02])
+        v, r_al = LINE_MODEL.innovations(obs, np.array([r_line] * idx.size), pred)
+        v, r_al = v[idx, idx], r_al[idx, idx]
+        aliases += int(np.sum(pred[:, 0] < 0.0))  # paired through (−ρ, φ + π)
+        want = _explicit_anchored_update(state, _stacked(state, idx, h_r, h_f), v.ravel(), _block(r_al))
+        phi_before = state.feature_values(idx)[:, 1].copy()
+        state.update(idx, v, h_r, h_f, r_al)
+        turned = np.abs(np.angle(np.exp(1j * (state.feature_values(idx)[:, 1] - phi_before))))
+        flips += int(np.sum(turned > np.pi / 2))
+        d = state.x - want[0]
+        d[2], d[4::2] = np.angle(np.exp(1j * d[2])), np.angle(np.exp(1j * d[4::2]))
+        np.testing.assert_allclose(d, 0.0, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(state.P, want[1], rtol=0, atol=1e-9)
+    # Fusion (slam/fuse.py): a constraint between two lines with different anchors.
+    a, b = np.array([1]), np.array([9])
+    assert np.abs(line_anchors(state, a) - line_anchors(state, b)).max() > 1.0
+    d = (state.feature_values(a) - state.feature_values(b)).reshape(1, 2)
+    h = np.zeros((2, state.dim))
+    h[:, state.offset(1) : state.offset(1) + 2] = np.eye(2)
+    h[:, state.offset(9) : state.offset(9) + 2] = -np.eye(2)
+    rf = np.array([np.diag([1e-4, 1e-6])])
+    want = _explicit_anchored_update(state, h, -d.ravel(), rf[0])
+    constrain_features(state, (a, b), -d, np.stack([np.eye(2)[None], -np.eye(2)[None]]), rf)
+    dx = state.x - want[0]
+    dx[2], dx[4::2] = np.angle(np.exp(1j * dx[2])), np.angle(np.exp(1j * dx[4::2]))
+    np.testing.assert_allclose(dx, 0.0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(state.P, want[1], rtol=0, atol=1e-9)
+    assert aliases > 0 and flips > 0  # the premises: both paths were taken
