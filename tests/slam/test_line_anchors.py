@@ -275,9 +275,14 @@ def _augmented_in_chart(
 
     eps = 1e-6
     out = np.zeros((2 * len(z), 2 * len(z)))
-    gr = [np.column_stack([(g(pose + e, zi) - g(pose - e, zi)) / (2 * eps) for e in np.eye(3) * eps]) for zi in z]
+    gr = [
+        np.column_stack([(g(pose + e, zi) - g(pose - e, zi)) / (2 * eps) for e in np.eye(3) * eps])
+        for zi in z
+    ]
     for i, zi in enumerate(z):
-        gz = np.column_stack([(g(pose, zi + e) - g(pose, zi - e)) / (2 * eps) for e in np.eye(2) * eps])
+        gz = np.column_stack(
+            [(g(pose, zi + e) - g(pose, zi - e)) / (2 * eps) for e in np.eye(2) * eps]
+        )
         for k in range(len(z)):
             out[2 * i : 2 * i + 2, 2 * k : 2 * k + 2] = gr[i] @ p_rr @ gr[k].T
         out[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] += gz @ r[i] @ gz.T
@@ -296,7 +301,7 @@ def _block(r: np.ndarray) -> np.ndarray:
     return out
 
 
-def test_a_sequence_with_alias_pairings_sign_flips_and_fusion_is_the_explicit_anchored_ekf() -> None:
+def test_alias_pairings_sign_flips_and_fusion_are_the_explicit_anchored_ekf() -> None:
     """Far from the origin (the corridor's case): every augment is the chart's own augmentation,
     a prediction leaves the lines' chart alone, and every update — lines paired through their
     (−ρ, φ + π) alias, a line through the world origin whose ρ changes sign (the canonical
@@ -336,7 +341,9 @@ def test_a_sequence_with_alias_pairings_sign_flips_and_fusion_is_the_explicit_an
         v, r_al = LINE_MODEL.innovations(obs, np.array([r_line] * idx.size), pred)
         v, r_al = v[idx, idx], r_al[idx, idx]
         aliases += int(np.sum(pred[:, 0] < 0.0))  # paired through (−ρ, φ + π)
-        want = _explicit_anchored_update(state, _stacked(state, idx, h_r, h_f), v.ravel(), _block(r_al))
+        want = _explicit_anchored_update(
+            state, _stacked(state, idx, h_r, h_f), v.ravel(), _block(r_al)
+        )
         phi_before = state.feature_values(idx)[:, 1].copy()
         state.update(idx, v, h_r, h_f, r_al)
         turned = np.abs(np.angle(np.exp(1j * (state.feature_values(idx)[:, 1] - phi_before))))
