@@ -225,14 +225,18 @@ def test_stopped_run_keeps_its_steps_and_leaves_no_worker(
     assert [pid for pid in workers if _alive(pid)] == []
 
 
-@pytest.mark.parametrize(("gate", "disorder"), [(None, False), (1.0, False), (None, True)])
+@pytest.mark.parametrize(
+    ("gate", "disorder", "check"),
+    [(None, False, False), (1.0, False, False), (None, True, False), (None, False, True)],
+)
 def test_motion_computed_ahead_replaces_the_filters_own(
-    data_dir: Path, gate: float | None, disorder: bool
+    data_dir: Path, gate: float | None, disorder: bool, check: bool
 ) -> None:
     """In one process: MotionOnly's calls, fed to a filter, give its run and its ICP outcome
-    counts (used, fallbacks by reason, reseeds) exactly. A tight odometry gate makes
-    fallbacks; ``disorder`` repeats scans (same instant: no motion call) and replays old
-    ones (out of order: skipped)."""
+    counts (used, fallbacks by reason, reseeds, doubted headings) exactly. A tight odometry
+    gate makes fallbacks; ``disorder`` repeats scans (same instant: no motion call) and
+    replays old ones (out of order: skipped); ``check``: a heading check tight enough to doubt
+    some matches."""
     from lineslam.jobs.runner import slam_for
     from lineslam.slam.motion_ahead import MotionOnly
     from lineslam.sources import open_source
@@ -241,6 +245,9 @@ def test_motion_computed_ahead_replaces_the_filters_own(
     sets: dict[str, Any] = {"source.max_scans": 250}
     if gate is not None:
         sets["motion.icp.odometry_gate"] = gate
+    if check:
+        sets["motion.heading_check.disagreement_sigma"] = 1.0
+        sets["motion.heading_check.when_lines_silent"] = True
     config, kind = build_config(None, path, sets)
     with open_source(path, config.source) as source:
         records = list(source)
@@ -266,6 +273,9 @@ def test_motion_computed_ahead_replaces_the_filters_own(
     assert sum(slams[0].icp_counts.values()) == 249  # repeated and old scans: no call
     assert len(slams[0].icp_counts) > (1 if gate else 0)
     assert slams[0].motion.icp.reseeded == slams[1].motion.icp.reseeded
+    doubted = [slam.motion.icp.heading_doubted for slam in slams]
+    assert doubted[0] == doubted[1] == shadow.motion.icp.heading_doubted
+    assert (doubted[0] > 0) == check
     assert next(slams[1].motion.ahead, None) is None  # every call was taken, in order
 
 

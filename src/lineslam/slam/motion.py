@@ -370,9 +370,11 @@ class AheadMotion(NamedTuple):
     u: FloatArray | None
     q: FloatArray | None
     source: str
-    #: The outcomes the call counted: ("icp" | "scan_to_map", key) pairs; matches reseeded.
+    #: The outcomes the call counted: ("icp" | "scan_to_map", key) pairs; matches reseeded;
+    #: matches whose heading the heading check doubted.
     counted: tuple[tuple[str, str], ...]
     reseeded: int
+    heading_doubted: int = 0
 
 
 class MotionAheadError(RuntimeError):
@@ -408,6 +410,7 @@ class MotionInput:
         for counter, key in item.counted:
             (self.icp.counts if counter == "icp" else self.scan_to_map.counts)[key] += 1
         self.icp.reseeded += item.reseeded
+        self.icp.heading_doubted += item.heading_doubted
         return item
 
     def start(self, scan: ScanRecord | None) -> None:

@@ -51,7 +51,7 @@ class MotionOnly(Slam):
     def _filter_step(self, event: _Event, odom: FloatArray | None) -> None:
         motion = self.motion
         icp_before, s2m_before = Counter(motion.icp.counts), Counter(motion.scan_to_map.counts)
-        reseeded = motion.icp.reseeded
+        reseeded, doubted = motion.icp.reseeded, motion.icp.heading_doubted
         stamp = None if event.scan is None else event.scan.stamp
         if not self._started:  # Slam: the state is None until the first step
             self._started = True
@@ -62,7 +62,14 @@ class MotionOnly(Slam):
             counted = _counted(icp_before, motion.icp.counts, "icp")
             counted += _counted(s2m_before, motion.scan_to_map.counts, "scan_to_map")
             item = AheadMotion(
-                "increment", stamp, u, q, source, tuple(counted), motion.icp.reseeded - reseeded
+                "increment",
+                stamp,
+                u,
+                q,
+                source,
+                tuple(counted),
+                motion.icp.reseeded - reseeded,
+                motion.icp.heading_doubted - doubted,
             )
         else:  # another record of the same instant: Slam calls no motion
             item = None
