@@ -95,22 +95,19 @@ def test_the_trim_leaves_a_straight_wall_alone() -> None:
 def test_the_trim_needs_the_scans_own_noise_not_the_configured_sigma() -> None:
     """The configured σ of real logs (4 cm) covers more than the beams' noise; the trim's
     threshold comes from the scan's own scatter, so it still takes the junction beam off."""
-    p = LineExtractionParams(range_sigma_m=0.04, end_trim_sigmas=3.0)
-    worst = 0.0
-    for i, x0 in enumerate(np.linspace(-2.5, 1.5, 81)):
-        scan, truth = stub_scan(float(x0), 0.01, i)
-        obs = extract_lines(scan, p)
-        assert obs.truth_ids is not None
-        for k in np.flatnonzero(obs.truth_ids == 1).tolist():
-            worst = max(worst, abs(math.degrees(obs.lines[k, 1] - truth[1, 1])))
-    plain = LineExtractionParams(range_sigma_m=0.04)
-    worst_plain = 0.0
-    for i, x0 in enumerate(np.linspace(-2.5, 1.5, 81)):
-        scan, truth = stub_scan(float(x0), 0.01, i)
-        obs = extract_lines(scan, plain)
-        assert obs.truth_ids is not None
-        for k in np.flatnonzero(obs.truth_ids == 1).tolist():
-            worst_plain = max(worst_plain, abs(math.degrees(obs.lines[k, 1] - truth[1, 1])))
+
+    def worst_stub_phi_error_deg(params: LineExtractionParams) -> float:
+        worst = 0.0
+        for i, x0 in enumerate(np.linspace(-2.5, 1.5, 81)):
+            scan, truth = stub_scan(float(x0), 0.01, i)
+            obs = extract_lines(scan, params)
+            assert obs.truth_ids is not None
+            for k in np.flatnonzero(obs.truth_ids == 1).tolist():
+                worst = max(worst, abs(math.degrees(obs.lines[k, 1] - truth[1, 1])))
+        return worst
+
+    worst = worst_stub_phi_error_deg(LineExtractionParams(range_sigma_m=0.04, end_trim_sigmas=3.0))
+    worst_plain = worst_stub_phi_error_deg(LineExtractionParams(range_sigma_m=0.04))
     assert worst < 0.6 * worst_plain
 
 
