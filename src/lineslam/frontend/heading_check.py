@@ -129,10 +129,9 @@ def doubts_heading(
 ) -> bool:
     """The match (u, q) turns unlike the odometry by more than ``disagreement_sigma`` and the
     lines' turn sides with the odometry (see the module doc)."""
-    gap = wrap_scalar(float(u[2]) - float(u_odom[2]))
-    sigma = math.sqrt(float(q[2, 2]) + float(q_odom[2, 2]))
-    if not params.enabled or abs(gap) <= params.disagreement_sigma * sigma:
+    if not needs_lines(u, q, u_odom, q_odom, params):
         return False
+    gap = wrap_scalar(float(u[2]) - float(u_odom[2]))
     if lines_turn is None:
         return params.when_lines_silent
     from_icp = abs(wrap_scalar(lines_turn - float(u[2])))
